@@ -14,10 +14,16 @@ Common keys (every service)::
     connect = ["tcp/127.0.0.1:7447"]      # the router (in-car, or `driftgate up --sim`'s)
     listen = []
     allow_non_loopback = false            # true only in the in-car configuration
+    lowlatency = true                     # Zenoh's low-latency transport (see bus/session.py)
+    [realtime]                            # optional: how the OS schedules the service
+    sched_priority = 0                    # 1..49: SCHED_FIFO (needs CAP_SYS_NICE)
+    cpus = []                             # CPU affinity, e.g. [3]
 
-Shell pattern: Zenoh callbacks only decode (counting and dropping malformed payloads) and hand the
-message to the service's main thread (a queue) or to a cheap locked update; the main thread owns
-the pure core. Timestamps are `time.monotonic_ns()` of the receiving process (one clock on one
+Shell pattern: Zenoh callbacks decode (counting and dropping malformed payloads) and, on the
+latency path, run the service's step right there under the service's lock (controller: the control
+step; gateway: shaping and the CAN frames) instead of handing the message to another thread, which
+cost a thread wake-up per stage (0.1-0.3 ms measured on the 2-core machine); the main thread keeps
+the timers. Timestamps are `time.monotonic_ns()` of the receiving process (one clock on one
 machine); the cores never read it.
 """
 
@@ -26,6 +32,7 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import sys
 import threading
 import time
 import tomllib
@@ -58,11 +65,22 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     connect: list[str] = msgspec.field(default_factory=lambda: [zs.DEFAULT_ENDPOINT])
     listen: list[str] = msgspec.field(default_factory=list)
     allow_non_loopback: bool = False
+    lowlatency: bool = True  # Zenoh's low-latency unicast transport (bus/session.py)
+
+
+class RealtimeSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """How the OS schedules the service (applied before its Zenoh session opens, so Zenoh's
+    threads, where the latency path runs, inherit it). Needs CAP_SYS_NICE (root, or systemd's
+    AmbientCapabilities=CAP_SYS_NICE); without it the service says so and runs normally."""
+
+    sched_priority: int = 0  # 0: the normal scheduler; 1..49: SCHED_FIFO at that priority
+    cpus: list[int] = msgspec.field(default_factory=list)  # CPU affinity; empty: any CPU
 
 
 class ServiceConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
     vehicle: str = keys.DEFAULT_VEHICLE
     zenoh: ZenohSection = ZenohSection()
+    realtime: RealtimeSection = RealtimeSection()
 
 
 def load_config(path: str | Path, typ: type[C]) -> C:
@@ -95,6 +113,13 @@ def check_config(cfg: ServiceConfig, where: str | Path = "config") -> None:
                 raise ConfigFileError(f"{where}: zenoh.{field}: {exc}") from None
     if z.mode == "client" and not z.connect:
         raise ConfigFileError(f"{where}: zenoh.connect: a client needs at least one endpoint")
+    rt = cfg.realtime
+    if not 0 <= rt.sched_priority <= MAX_SCHED_PRIORITY:
+        raise ConfigFileError(f"{where}: realtime.sched_priority={rt.sched_priority}: expected 0 (normal) or "
+                              f"1..{MAX_SCHED_PRIORITY} (SCHED_FIFO; the kernel's IRQ threads run at 50)")
+    n_cpu = os.cpu_count() or 1
+    if len(set(rt.cpus)) != len(rt.cpus) or any(not 0 <= c < n_cpu for c in rt.cpus):
+        raise ConfigFileError(f"{where}: realtime.cpus={rt.cpus}: expected distinct CPU numbers 0..{n_cpu - 1}")
 
 
 def _toml_value(v: Any) -> str:
@@ -150,6 +175,28 @@ def service_main(config_path: str, typ: type[C], check: Callable[[C, str], None]
     return run(cfg)
 
 
+MAX_SCHED_PRIORITY = 49
+
+
+def apply_realtime(rt: RealtimeSection) -> str:
+    """Set this thread's (and so every thread it starts later: Zenoh's) CPU affinity and
+    scheduling policy; returns what was done, or why not, as one line for the log."""
+    done = []
+    if rt.cpus:
+        try:
+            os.sched_setaffinity(0, set(rt.cpus))
+            done.append(f"CPUs {sorted(rt.cpus)}")
+        except OSError as exc:
+            done.append(f"CPUs {sorted(rt.cpus)} refused ({exc.strerror})")
+    if rt.sched_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt.sched_priority))
+            done.append(f"SCHED_FIFO {rt.sched_priority}")
+        except OSError as exc:  # no CAP_SYS_NICE: run, but say so
+            done.append(f"SCHED_FIFO {rt.sched_priority} refused ({exc.strerror}): normal scheduling")
+    return ", ".join(done) or "normal scheduling, any CPU"
+
+
 def now_ns() -> int:
     return time.monotonic_ns()
 
@@ -179,21 +226,36 @@ class Shell:
         self.stop = threading.Event()
         self.errors = ErrorCounters()
         self.deadline_misses = 0
+        self.failed: BaseException | None = None
         if install_signals:
             log_long_gc(name)
         if install_signals and threading.current_thread() is threading.main_thread():
             die_with_parent()
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
+            if cfg.realtime != RealtimeSection():
+                print(f"{name}: {apply_realtime(cfg.realtime)}", flush=True)
         z = cfg.zenoh
         self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None,
-                                       allow_non_loopback=z.allow_non_loopback)
+                                       allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency)
         self._entities: list[Any] = []
         self.heartbeat = HeartbeatPublisher(self.session, cfg.vehicle, name)
         self._hb_next = 0
         self._hb_period_ns = int(1e9 / keys.spec(f"health/{name}").rate_hz)
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
+        self.stop.set()
+
+    def fail(self, exc: BaseException) -> None:
+        """A fatal error in a callback (e.g. the core raised): print it, remember it, stop. The
+        service's main thread then returns 1 (`driftgate up` reports the dead service)."""
+        import traceback
+
+        if self.failed is None:
+            self.failed = exc
+            print(f"{self.name}: fatal error in a callback:", file=sys.stderr, flush=True)
+            traceback.print_exception(exc, file=sys.stderr)
+            sys.stderr.flush()
         self.stop.set()
 
     def ready(self) -> None:
@@ -219,8 +281,10 @@ class Shell:
                 msg = decode_counted(name, sample.payload.to_bytes(), self.errors)
                 if msg is not None:
                     on_msg(msg, t)
-            except Exception:  # never let a callback raise into zenoh's thread
-                self.errors.count(f"callback/{name}")
+            except Exception as exc:  # never let a callback raise into zenoh's thread
+                if self.errors.count(f"callback/{name}") == 1:
+                    print(f"{self.name}: callback on {name} raised (counted as callback/{name}): {exc!r}",
+                          file=sys.stderr, flush=True)
 
         sub = self.session.declare_subscriber(self.key(name), cb)
         self._entities.append(sub)

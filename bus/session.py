@@ -90,12 +90,20 @@ def config_dict(
     gossip_scouting: bool = False,
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
+    lowlatency: bool = True,
 ) -> dict[str, Any]:
     """The configuration as a plain dict (what `make_config` feeds to zenoh as JSON5).
 
     Defaults: a router listens on DEFAULT_ENDPOINT, a client connects to it; a peer with neither
     listens and connects nowhere. Multicast scouting is off unless asked for, and even then only
     with `allow_non_loopback` (multicast leaves the loopback interface).
+
+    `lowlatency` (default on): Zenoh's low-latency unicast transport, which writes each message
+    to the link from the publishing thread instead of through the priority queues and their tx
+    task (no QoS priorities then; we use none). A session without it still talks to one with it
+    (tested), so outside tools need not change.
+    Measured on the 2-core machine, two chained hops with Python callbacks: 0.63/0.75 ms -> 0.52/0.56 ms p50
+    through the router, 0.46/0.45 -> 0.40/0.42 ms peer to peer.
     """
     if mode not in MODES:
         raise ConfigError(f"mode {mode!r}: expected one of {MODES}")
@@ -114,9 +122,14 @@ def config_dict(
     if multicast_scouting and not allow_non_loopback:
         raise ConfigError("multicast scouting leaves the loopback interface; needs allow_non_loopback=True")
     connect_cfg: dict[str, Any] = {"endpoints": con}
+    if mode == "peer" and con:
+        # a peer whose other end is not up yet keeps retrying in the background (zenoh's default
+        # for peers), here from 0.1 s up to every 1 s instead of 1..4 s: a service mesh started
+        # in any order links up within about a second
+        connect_cfg["retry"] = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2.0}
     if connect_timeout_ms is not None:
         connect_cfg["timeout_ms"] = int(connect_timeout_ms)
-    return {
+    cfg: dict[str, Any] = {
         "mode": mode,
         "listen": {"endpoints": lst},
         "connect": connect_cfg,
@@ -125,6 +138,9 @@ def config_dict(
             "gossip": {"enabled": bool(gossip_scouting)},
         },
     }
+    if lowlatency:
+        cfg["transport"] = {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
+    return cfg
 
 
 def make_config(
@@ -136,6 +152,7 @@ def make_config(
     gossip_scouting: bool = False,
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
+    lowlatency: bool = True,
 ) -> zenoh.Config:
     """A zenoh.Config that uses only the given endpoints (see `config_dict`)."""
     d = config_dict(
@@ -146,6 +163,7 @@ def make_config(
         gossip_scouting=gossip_scouting,
         allow_non_loopback=allow_non_loopback,
         connect_timeout_ms=connect_timeout_ms,
+        lowlatency=lowlatency,
     )
     return zenoh.Config.from_json5(json.dumps(d))
 

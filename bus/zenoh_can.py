@@ -9,6 +9,11 @@ works on it unchanged; the simulator's ECU emulation sits on the other end.
 Semantics:
 - A bus does not receive its own frames (SocketCAN's default), `receive_own_messages=True` to
   get them; each bus tags its frames with a random sender id.
+- Frames are published to other sessions only (`Locality.REMOTE`); buses sharing one session get
+  each other's frames handed over in `send` directly. So a send never runs this process's own
+  subscriber callback inside the Zenoh put (measured ~30 us per frame on the 2-core machine:
+  the gateway sends four per command). A plain Zenoh subscriber declared on a bus's own session
+  does not see that bus's frames; one in any other session does.
 - Timestamps are the sender's: `time.time()` at `send` (seconds, float), or the Message's own
   timestamp with `preserve_timestamps=True` (e.g. simulation time).
 - Filters are python-can's software filters (`_recv_internal` returns `(msg, False)`).
@@ -39,6 +44,11 @@ from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 
 _SHUTDOWN = object()  # wakes a blocked _recv_internal on shutdown
+
+# Open buses per (session, key) in this process: the frames one of them sends are handed to the
+# others here, since the publisher reaches remote sessions only.
+_LOCAL_BUSES: dict[tuple[int, str], tuple["ZenohBus", ...]] = {}  # tuples: iterated without the lock
+_LOCAL_LOCK = threading.Lock()
 
 
 def _matching(publisher: Any) -> bool:
@@ -102,7 +112,8 @@ class ZenohBus(BusABC):
                 self._session, self._own_session = session, False
             # express: no batching (one frame, one message: latency); default congestion control (drop
             # under congestion rather than block the sender — the receivers' counter checks see a loss)
-            self._pub = self._session.declare_publisher(self.key, express=True)
+            self._pub = self._session.declare_publisher(self.key, express=True,
+                                                        allowed_destination=zenoh.Locality.REMOTE)
             self._sub = self._session.declare_subscriber(self.key, self._on_sample)
         except zs.ConfigError as exc:
             self._close_zenoh()
@@ -111,6 +122,9 @@ class ZenohBus(BusABC):
             self._close_zenoh()
             raise can.CanInitializationError(f"zenoh: {exc}") from exc
         self._open = True
+        self._local_key = (id(self._session), self.key)
+        with _LOCAL_LOCK:
+            _LOCAL_BUSES[self._local_key] = _LOCAL_BUSES.get(self._local_key, ()) + (self,)
         self.channel_info = f"Zenoh CAN bus {self.key}"
         super().__init__(channel=channel, can_filters=can_filters, **kwargs)
 
@@ -125,6 +139,10 @@ class ZenohBus(BusABC):
         except Exception:  # never let anything escape into zenoh's thread
             self.rx_errors += 1
             return
+        self._on_frame(frame)
+
+    def _on_frame(self, frame: m.CanFrame) -> None:
+        """A decoded frame from the bus (another session, a bus on this session, or our own)."""
         if frame.sender == self.sender_id and not self.receive_own_messages:
             return
         if frame.is_fd and not self._fd:
@@ -199,6 +217,8 @@ class ZenohBus(BusABC):
         except Exception as exc:
             raise CanOperationError(f"zenoh put failed: {exc}") from exc
         self.tx_count += 1
+        for bus in _LOCAL_BUSES.get(self._local_key, ()):  # this session's buses, incl. ourselves
+            bus._on_frame(frame)  # (our own is dropped there unless receive_own_messages)
 
     # ------------------------------------------------------------------ lifecycle
     def wait_for_peers(self, timeout: float = 5.0, poll_s: float = 0.01) -> bool:
@@ -240,6 +260,12 @@ class ZenohBus(BusABC):
         super().shutdown()
         if self._open:
             self._open = False
+            with _LOCAL_LOCK:
+                rest = tuple(b for b in _LOCAL_BUSES.get(self._local_key, ()) if b is not self)
+                if rest:
+                    _LOCAL_BUSES[self._local_key] = rest
+                else:
+                    _LOCAL_BUSES.pop(self._local_key, None)
             self._close_zenoh()
             self._put(_SHUTDOWN)
 

@@ -16,7 +16,7 @@ activates on a fresh stream).
 from __future__ import annotations
 
 import math
-import queue
+import threading
 import time
 
 import msgspec
@@ -139,12 +139,60 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
 
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
-    inbox: queue.Queue = queue.Queue()
     state = {"fb": None, "gw": None}
+    lock = threading.Lock()  # the core, the counters and the heartbeat: one step at a time
     try:
         cmd_pub = shell.publisher("control/command")
         dbg_pub = shell.publisher("control/debug", express=False)
-        shell.subscribe("ins/state", lambda msg, t: inbox.put((msg, t)))
+        loop = {"seq": 0, "steps": 0, "initialised": False, "last_gw": None, "worst_ms": 0.0, "last_rx": 0, "mode": 0}
+        lat = LatencyWindow()  # ins/state receive -> command published
+
+        def note() -> str:
+            return (f"steps={loop['steps']} mode={loop['mode']} worst_ms={loop['worst_ms']:.2f} {lat.text()}")
+
+        def step(ins: m.InsState, t_rx: int) -> None:
+            """One control step, run in the Zenoh callback that delivered `ins` (no hand-off to
+            another thread: the command is published before the callback returns)."""
+            fb = state["fb"] or m.VehicleFeedback(t_ns=ins.t_ns, valid=False)
+            gw = state["gw"]
+            if not loop["initialised"] or (cfg.reset_on_activate and gw == m.MODE_ACTIVE and loop["last_gw"] != m.MODE_ACTIVE):
+                ctrl.reset(ins, fb)
+                loop["initialised"] = True
+            loop["last_gw"] = gw
+            t_step = now_ns()
+            cmd = ctrl.step(ins, fb)
+            loop["seq"] += 1
+            cmd = msgspec.structs.replace(cmd, seq=loop["seq"], source_seq=ins.seq)
+            cmd_pub.put(m.encode(cmd))
+            t_done = now_ns()
+            lat.add(t_done - t_rx)
+            loop["last_rx"], loop["mode"] = t_rx, cmd.mode
+            lat_ms = (t_done - t_rx) * 1e-6
+            loop["worst_ms"] = max(loop["worst_ms"], lat_ms)
+            steps = loop["steps"] = loop["steps"] + 1
+            if t_done - t_rx > cfg.deadline_s * 1e9:
+                shell.deadline_misses += 1
+                print(f"controller: deadline miss: step {steps} (mode {cmd.mode}) {lat_ms:.1f} ms from "
+                      f"ins/state receive to publish (step {(t_done - t_step) * 1e-6:.1f} ms)", flush=True)
+            if cfg.debug_every and steps % cfg.debug_every == 0:
+                try:
+                    dbg = _debug_msg(ctrl, cmd, loop["seq"], cfg.debug_tangent_space)
+                    if dbg is not None:
+                        dbg_pub.put(m.encode(dbg))
+                except (ValueError, msgspec.ValidationError):
+                    shell.errors.count("debug")
+            shell.beat(t_done, note=note)
+
+        def on_ins(ins: m.InsState, t_rx: int) -> None:
+            with lock:
+                if shell.stop.is_set():
+                    return
+                try:
+                    step(ins, t_rx)
+                except Exception as exc:  # a broken core is fatal: stop loudly, the gateway safe-stops
+                    shell.fail(exc)
+
+        shell.subscribe("ins/state", on_ins)
         shell.subscribe("vehicle/feedback", lambda msg, t: state.__setitem__("fb", msg))
 
         def on_status(st: m.GatewayStatus, _t: int) -> None:
@@ -152,60 +200,18 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
 
         shell.subscribe("gateway/status", on_status)
         print(f"controller: scenario {sc.name}, core {type(ctrl).__name__}", flush=True)
-        seq = 0
-        steps = 0
-        skipped = 0
-        initialised = False
-        last_gw = None
-        worst_ms = 0.0
-        lat = LatencyWindow()  # ins/state receive -> command published
         shell.ready()
-        while not shell.stop.is_set():
-            try:
-                ins, t_rx = inbox.get(timeout=0.05)
-            except queue.Empty:
-                shell.beat(now_ns(), m.HEALTH_DEGRADED, note="no ins/state")
-                continue
-            while True:  # fell behind: use the newest state
-                try:
-                    ins, t_rx = inbox.get_nowait()
-                    skipped += 1
-                except queue.Empty:
-                    break
-            fb = state["fb"] or m.VehicleFeedback(t_ns=ins.t_ns, valid=False)
-            gw = state["gw"]
-            if not initialised or (cfg.reset_on_activate and gw == m.MODE_ACTIVE and last_gw != m.MODE_ACTIVE):
-                ctrl.reset(ins, fb)
-                initialised = True
-            last_gw = gw
-            t_step = now_ns()
-            cmd = ctrl.step(ins, fb)
-            seq += 1
-            cmd = msgspec.structs.replace(cmd, seq=seq, source_seq=ins.seq)
-            cmd_pub.put(m.encode(cmd))
-            t_done = now_ns()
-            lat_ms = (t_done - t_rx) * 1e-6
-            worst_ms = max(worst_ms, lat_ms)
-            if t_done - t_rx > cfg.deadline_s * 1e9:
-                shell.deadline_misses += 1
-                print(f"controller: deadline miss: step {steps + 1} (mode {cmd.mode}) {lat_ms:.1f} ms from "
-                      f"ins/state receive to publish (step {(t_done - t_step) * 1e-6:.1f} ms)", flush=True)
-            steps += 1
-            if cfg.debug_every and steps % cfg.debug_every == 0:
-                try:
-                    dbg = _debug_msg(ctrl, cmd, seq, cfg.debug_tangent_space)
-                    if dbg is not None:
-                        dbg_pub.put(m.encode(dbg))
-                except (ValueError, msgspec.ValidationError):
-                    shell.errors.count("debug")
-            lat.add(t_done - t_rx)
-            shell.beat(t_done, note=lambda: f"steps={steps} mode={cmd.mode} skipped={skipped} worst_ms={worst_ms:.2f} "
-                                            f"{lat.text()}")
-        return 0
+        while not shell.stop.wait(0.05):
+            with lock:
+                t = now_ns()
+                if t - loop["last_rx"] > 50_000_000:
+                    shell.beat(t, m.HEALTH_DEGRADED, note="no ins/state")
+        return 1 if shell.failed else 0
     finally:
         shell.stop.set()
         if own:
-            shell.close()
+            with lock:  # no step may run on a closed session
+                shell.close()
 
 
 def main(config_path: str) -> int:

@@ -138,7 +138,8 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-_LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port"}
+_LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port",
+                  "realtime": "--no-realtime"}
 
 
 def cmd_bench(args) -> int:
@@ -156,7 +157,8 @@ def cmd_bench(args) -> int:
         err = link_args_error(args.endpoint, args.ncom_port)
         if err is not None:
             return _fail(f"bench latency: {err}")
-        return bench_latency(duration, args.out or "out/bench-latency", args.endpoint, args.ncom_port or 0)
+        return bench_latency(duration, args.out or "out/bench-latency", args.endpoint, args.ncom_port or 0,
+                             realtime=args.realtime is not False)
     if args.what == "plant":
         from driftgate.simulator import bench
 
@@ -263,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                 "(default out/bench-latency)")
     sp.add_argument("--endpoint", default=None, help="latency: Zenoh router endpoint (default: a free tcp/127.0.0.1 port)")
     sp.add_argument("--ncom-port", type=int, default=None, help="latency: NCOM UDP port (default: a free port)")
+    sp.add_argument("--no-realtime", dest="realtime", action="store_const", const=False, default=None,
+                    help="latency: the services on the normal scheduler (as `up --no-realtime`)")
     sp.set_defaults(func=cmd_bench)
 
     sp = sub.add_parser("equilibrium", help="drift equilibrium for a radius, sideslip and friction")
@@ -280,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--endpoint", default=None, help="Zenoh router endpoint to listen on (default: a free tcp/127.0.0.1 port)")
     sp.add_argument("--ncom-port", type=int, default=0, help="UDP port of the NCOM stream (default: a free port)")
     sp.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for every service's heartbeat")
+    sp.add_argument("--no-realtime", dest="realtime", action="store_false",
+                    help="run every service on the normal scheduler (default: SCHED_FIFO and a CPU of its own for "
+                         "the estimator -> controller -> gateway path, where permitted)")
     sp.set_defaults(func=cmd_up)
 
     for name in SERVICE_MODULES:

@@ -4,8 +4,8 @@ this module adds the end-to-end protection the DBC documents and strict checks.
 E2E protection (AUTOSAR E2E profile 1-like, see the DBC's file comment): byte 0 is `Crc`, the low
 nibble of byte 1 `AliveCounter`. Crc = CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, not reflected,
 xorout 0xFF) over the frame id's low byte followed by every data byte except the Crc byte. The
-frame is encoded with Crc = 0, the CRC computed over those encoded bytes, then set through the
-`Crc` signal and the frame encoded again.
+frame is encoded with Crc = 0 and the CRC, computed over those encoded bytes, written into the Crc
+byte (the same bytes as setting the `Crc` signal and encoding again, at half the cost; tested).
 
 Decoding rejects (FrameError with a `reason`): unknown id, wrong length, extended-flag mismatch,
 bad CRC, a signal outside its DBC range. Alive-counter sequencing is stateful and lives in
@@ -193,11 +193,13 @@ class Codec:
         data[COUNTER_SIGNAL] = int(counter)
         data[CRC_SIGNAL] = 0
         try:
-            raw = msg.encode(data, scaling=True, padding=False, strict=True)
-            data[CRC_SIGNAL] = self.frame_crc(msg.name, raw)
-            return bytes(msg.encode(data, scaling=True, padding=False, strict=True))
+            raw = bytearray(msg.encode(data, scaling=True, padding=False, strict=True))
         except cantools.database.EncodeError as exc:
             raise FrameError(OUT_OF_RANGE, str(exc), msg.name) from exc
+        # Crc is one whole unsigned byte (checked in __init__): setting it through the signal and
+        # encoding again gives exactly these bytes with that one byte replaced
+        raw[self._crc_byte[msg.name]] = self.frame_crc(msg.name, raw)
+        return bytes(raw)
 
     def encode_command(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
         """Encode a command frame (sent by the gateway); FrameError for a feedback frame."""

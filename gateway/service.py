@@ -17,14 +17,14 @@
 
 from __future__ import annotations
 
-import queue
 import threading
 
 import can
 import msgspec
 
 from driftgate.bus import messages as m
-from driftgate.bus.service import ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, now_ns, service_main
+from driftgate.bus.service import (ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, now_ns,
+                                   service_main, sleep_until_ns)
 
 SERVICE = "gateway"
 FEEDBACK_FRAMES = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
@@ -147,7 +147,11 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
     receiver = FrameReceiver(codec)
     fbs = FeedbackAssembler(int(cfg.feedback_timeout_s * 1e9))
     counts = {"frames_tx": 0, "frames_rx": 0, "tx_errors": 0}
-    inbox: queue.Queue = queue.Queue()
+    # One lock around the core, the bus writes and the counters. Three sources take it: the Zenoh
+    # callback of control/command (shapes and sends at once, in that thread), the CAN receive
+    # thread (feedback frames) and the 100 Hz timer in the main thread (watchdog, safe stop,
+    # status); so the core sees one event at a time, in the order they got the lock.
+    lock = threading.Lock()
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
     bus = None
@@ -155,8 +159,8 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
         bus = open_bus(cfg, shell)
         fb_pub = shell.publisher("vehicle/feedback")
         st_pub = shell.publisher("gateway/status", express=False)
-        shell.subscribe("control/command", lambda msg, t: inbox.put(("cmd", msg, t)))
-        shell.subscribe("operator/arm", lambda msg, t: inbox.put(("arm", msg, t)))
+        ev = {"last_operator": None, "last_cmd_rx": 0, "last_core_t": 0, "prev_state": core.state}
+        lat = LatencyWindow()
 
         def send_shaped(shaped) -> None:
             for name, values in command_frames(shaped):
@@ -167,6 +171,43 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                 except (FrameError, can.CanError):
                     counts["tx_errors"] += 1
 
+        def note_state(t: int, where: str) -> None:
+            """Log the moment of a SAFE_STOP with what the gateway knew (the diagnosis of a trip)."""
+            if core.state != ev["prev_state"] and core.state == m.MODE_SAFE_STOP:
+                last = ev["last_cmd_rx"]
+                print(f"gateway: SAFE_STOP ({core.arming.safe_stop_reason}) on {where}: last command received "
+                      f"{(t - last) * 1e-6 if last else float('nan'):.1f} ms ago", flush=True)
+            ev["prev_state"] = core.state
+
+        def core_time(t: int) -> int:
+            """Never before a time the core has already seen (the three sources race for the lock)."""
+            ev["last_core_t"] = max(t, ev["last_core_t"])
+            return ev["last_core_t"]
+
+        def on_command(msg: m.ControlCommand, t: int) -> None:
+            # the command's time is when it reached this process (the Zenoh callback's stamp)
+            with lock:
+                if shell.stop.is_set():
+                    return
+                ev["last_cmd_rx"] = t
+                send_shaped(core.on_command(msg, core_time(t)))
+                lat.add(now_ns() - t)  # command receive -> its four frames on the bus
+                note_state(t, "command")
+
+        def on_arm(msg: m.OperatorArm, t: int) -> None:
+            with lock:
+                ev["last_operator"] = t
+                core.on_operator(msg, core_time(t))
+                note_state(t, "operator")
+
+        def on_frame(name: str, values: dict, t: int) -> None:
+            fbs.on_frame(name, values, t)
+            if name == "VEHICLE_STATUS":
+                fb = fbs.feedback(t)
+                if fb is not None:
+                    core.on_feedback(fb)
+                    fb_pub.put(m.encode(fb))
+
         def can_rx() -> None:
             while not shell.stop.is_set():
                 try:
@@ -176,86 +217,32 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                 if msg is None:
                     continue
                 t = now_ns()
-                try:
-                    name, values = receiver.receive(msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id)
-                except FrameError:
-                    continue
-                if name in FEEDBACK_FRAMES:
-                    counts["frames_rx"] += 1
-                    inbox.put(("frame", (name, values), t))
+                with lock:
+                    try:
+                        name, values = receiver.receive(msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id)
+                    except FrameError:
+                        continue
+                    if name in FEEDBACK_FRAMES:
+                        counts["frames_rx"] += 1
+                        on_frame(name, values, t)
 
+        shell.subscribe("control/command", on_command)
+        shell.subscribe("operator/arm", on_arm)
         threading.Thread(target=can_rx, name="gateway-can-rx", daemon=True).start()
         print(f"gateway: CAN {cfg.can_interface}/{cfg.can_channel}", flush=True)
         period = 10_000_000
         next_tick = now_ns() + period
         next_status = now_ns()
         status_seq = 0
-        last_operator: int | None = None
-        last_cmd_rx = 0
-        prev_state = core.state
 
-        def note_state(prev: int, t: int, where: str) -> int:
-            """Log the moment of a SAFE_STOP with what the gateway knew (the diagnosis of a trip)."""
-            if core.state != prev and core.state == m.MODE_SAFE_STOP:
-                print(f"gateway: SAFE_STOP ({core.arming.safe_stop_reason}) on {where}: last command received "
-                      f"{(t - last_cmd_rx) * 1e-6 if last_cmd_rx else float('nan'):.1f} ms ago, "
-                      f"{inbox.qsize()} events queued", flush=True)
-            return core.state
-        last_core_t = 0
-        lat = LatencyWindow()
-
-        def handle(kind: str, msg, t: int) -> None:
-            nonlocal last_cmd_rx, last_operator, last_core_t
-            if kind == "cmd":
-                last_cmd_rx = t
-                # the command's time is when it reached this process (the Zenoh callback's stamp),
-                # not when the main thread got to it: the watchdog judges the controller and the
-                # link, and a queue delay here must not count against them; never before a time
-                # the core has already seen (a timer tick may have run in between)
-                last_core_t = max(t, last_core_t)
-                send_shaped(core.on_command(msg, last_core_t))
-                lat.add(now_ns() - t)  # command receive -> its four frames on the bus
-            elif kind == "arm":
-                last_operator = t
-                core.on_operator(msg, t)
-            elif kind == "frame":
-                name, values = msg
-                fbs.on_frame(name, values, t)
-                if name == "VEHICLE_STATUS":
-                    fb = fbs.feedback(t)
-                    if fb is not None:
-                        core.on_feedback(fb)
-                        fb_pub.put(m.encode(fb))
-
-        shell.ready()
-        while not shell.stop.is_set():
-            timeout = max(next_tick - now_ns(), 0) * 1e-9
-            try:
-                ev = inbox.get(timeout=timeout)
-            except queue.Empty:
-                ev = None
-            # Everything already received is handled before the timer runs: after a late wake-up
-            # the inbox holds feedback frames *and* the commands that arrived meanwhile, and the
-            # watchdog must judge the newest command, not trip while it waits in the queue.
-            while ev is not None:
-                handle(*ev)
-                try:
-                    ev = inbox.get_nowait()
-                except queue.Empty:
-                    ev = None
-            t = now_ns()
-            prev_state = note_state(prev_state, t, "event")
-            if t < next_tick:
-                continue
-            next_tick += period
-            if t - next_tick > 10 * period:
-                next_tick = t + period  # fell far behind: re-base the timer
+        def timer(t: int, late_ms: float) -> None:
+            nonlocal next_status, status_seq
+            last_op = ev["last_operator"]
             if cfg.operator_deadman and core.state in (m.MODE_ARMED, m.MODE_ACTIVE) and (
-                    last_operator is None or t - last_operator > cfg.operator_stale_s * 1e9):
+                    last_op is None or t - last_op > cfg.operator_stale_s * 1e9):
                 core.on_operator(m.OperatorArm(request=m.MODE_OFF, operator="deadman"), t)
-            last_core_t = max(t, last_core_t)
-            shaped = core.tick(t)
-            prev_state = note_state(prev_state, t, f"timer, {(t - next_tick + period) * 1e-6:.1f} ms late")
+            shaped = core.tick(core_time(t))
+            note_state(t, f"timer, {late_ms:.1f} ms late")
             if shaped is not None:
                 send_shaped(shaped)
             if fbs.values and not fbs.check(t):
@@ -273,11 +260,25 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                 st_pub.put(m.encode(st))
                 health = m.HEALTH_OK if core.state != m.MODE_SAFE_STOP else m.HEALTH_DEGRADED
                 shell.beat(t, health, note=f"{m.MODE_NAMES[core.state]} {core.arming.safe_stop_reason} {lat.text()}")
+
+        shell.ready()
+        while not shell.stop.is_set():
+            sleep_until_ns(next_tick, shell.stop)
+            t = now_ns()
+            if t < next_tick:
+                continue  # stopped early
+            late_ms = (t - next_tick) * 1e-6
+            next_tick += period
+            if t - next_tick > 10 * period:
+                next_tick = t + period  # fell far behind: re-base the timer
+            with lock:
+                timer(now_ns(), late_ms)
         return 0
     finally:
         shell.stop.set()
-        if bus is not None:
-            bus.shutdown()
+        with lock:  # no callback may write to a bus that is shutting down
+            if bus is not None:
+                bus.shutdown()
         if own:
             shell.close()
 

@@ -14,8 +14,10 @@ goes ACTIVE, and records three keys on the supervisor's session:
                      MONOTONIC offset read in this process)
 
 Matching, by sequence number only: frame CmdSeq -> the newest command with that seq mod 2^16
-seen before the frame (no ambiguity below 655 s of commands) -> its source_seq -> the ins/state.
-Only the first frame carrying a CmdSeq counts (SAFE_STOP timer frames repeat the last one).
+whose ins/state's NCOM packet had arrived when the frame was sent (no ambiguity below 655 s of
+commands; not "seen by this observer before the frame": the command and the frame reach the
+observer over different links, in either order) -> its source_seq -> the ins/state. Only the
+first frame carrying a CmdSeq counts (SAFE_STOP timer frames repeat the last one).
 
 The issue's number, `end_to_end`, uses only stamps taken by the pipeline itself: NCOM arrival at
 the estimator -> the gateway putting the frame on the bus. CLOCK_MONOTONIC (and REALTIME) is one
@@ -25,13 +27,17 @@ one more loopback hop and this process's GIL later than the real hand-over, so a
 
     ncom_to_ins_state     NCOM arrival -> ins/state seen
     ins_state_to_command  ins/state seen -> control/command seen
-    command_to_can        control/command seen -> DRIFT_MODE_CMD seen
+    command_to_can        control/command seen -> DRIFT_MODE_CMD seen (negative when the frame got here first)
     end_to_end_observed   NCOM arrival -> DRIFT_MODE_CMD seen
     end_to_end            NCOM arrival -> DRIFT_MODE_CMD sent (the gateway's stamp)
 
-Controller deadline: an ins/state whose command was seen more than 10 ms after the state (or
-never: the controller skipped it) is a miss; count and % of the valid ins/states in the window.
-The controller's own count (receive -> publish, its heartbeat) is reported beside it.
+Controller deadline: an ins/state without a command (the controller skipped it), or whose
+command's frames went on the bus more than 10 ms after the NCOM packet arrived (the pipeline's
+stamps; for a command without a frame, command seen - state seen by this observer) is a miss;
+count and % of the valid ins/states in the window. This includes the gateway, so it is stricter
+than the controller's own count (receive -> publish, its heartbeat), reported beside it. (Not the
+observer's stamps throughout: on the normal scheduler next to the real-time services, this
+process and the router may lag 10 ms between two messages that were on time.)
 
 Writes OUT/latency.json (plus up's configs, logs and metrics.json in OUT). Numbers, not
 assertions: the machine is shared; the issue's targets are printed next to them.
@@ -127,10 +133,11 @@ def _gaps(ts: list[int]) -> dict:
 
 def _stats(xs_ns: list[int]) -> dict:
     if not xs_ns:
-        return {"n": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "mean_ms": math.nan}
+        return {"n": 0, "min_ms": math.nan, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan,
+                "mean_ms": math.nan}
     a = np.asarray(xs_ns, dtype=float) * 1e-6
-    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-            "max_ms": float(a.max()), "mean_ms": float(a.mean())}
+    return {"n": int(a.size), "min_ms": float(a.min()), "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()), "mean_ms": float(a.mean())}
 
 
 def realtime_offset_ns(samples: int = 101) -> int:
@@ -167,11 +174,13 @@ def analyse(ins_raw, cmd_raw, can_raw, codec, frame_error, t_start_ns, t_end_ns,
     # ins/state: valid states computed from a packet (a stale re-publication has valid=False and
     # t_ns = the timer's time, not an arrival); inside the window by arrival time
     ins: dict[int, tuple[int, int]] = {}  # seq -> (arrival ns, seen ns)
+    arrival: dict[int, int] = {}  # seq -> arrival ns, every valid state (also outside the window)
     n_ins_invalid = 0
     for t, s in _decoded(ins_raw, m.InsState, "ins/state", decode_errors):
         if not s.valid:
             n_ins_invalid += 1
             continue
+        arrival.setdefault(s.seq, s.t_ns)
         if t_start_ns <= s.t_ns <= t_last_arrival_ns and s.seq not in ins:
             ins[s.seq] = (s.t_ns, t)
 
@@ -202,14 +211,26 @@ def analyse(ins_raw, cmd_raw, can_raw, codec, frame_error, t_start_ns, t_end_ns,
             decode_errors["can/vehicle"] += 1
             continue
         n_frames += 1
-        cands = [s for s in by_low16.get(int(values["CmdSeq"]), ()) if cmd_seen[s][1] <= t]
+        sent = f.t_ns - rt_offset_ns if rt_offset_ns is not None else None
+
+        def caused(c: int) -> bool:
+            # the frame can only be computed from a command whose NCOM packet had arrived when
+            # the gateway sent it (the pipeline's own stamps; this observer may well see the
+            # command after the frame: they reach it over different links); without the send
+            # stamp, the command must have been seen first
+            if sent is None:
+                return cmd_seen[c][1] <= t
+            t_arr = arrival.get(cmd_seen[c][0])
+            return t_arr is not None and t_arr <= sent
+
+        cands = [c for c in by_low16.get(int(values["CmdSeq"]), ()) if caused(c)]
         if not cands:
             continue
         s = max(cands)
         if s not in frame_of_cmd:
             frame_of_cmd[s] = t
-            if rt_offset_ns is not None:
-                frame_sent[s] = f.t_ns - rt_offset_ns
+            if sent is not None:
+                frame_sent[s] = sent
 
     gaps = {"ncom_arrival": _gaps(sorted(a for a, _ in ins.values())),
             "ins_state": _gaps(sorted(t for _, t in ins.values())),
@@ -229,8 +250,11 @@ def analyse(ins_raw, cmd_raw, can_raw, codec, frame_error, t_start_ns, t_end_ns,
             continue
         cseq, t_cmd = c
         hops["ins_state_to_command"].append(t_cmd - t_ins)
-        if (t_cmd - t_ins) > DEADLINE_MS * 1e6:
-            late += 1
+        t_sent = frame_sent.get(cseq)
+        if t_sent is not None:  # the pipeline's own stamps: NCOM arrival -> its frames on the bus
+            late += (t_sent - t_arr) > DEADLINE_MS * 1e6
+        else:  # no frame (e.g. SAFE_STOP): this observer's stamps, an upper bound
+            late += (t_cmd - t_ins) > DEADLINE_MS * 1e6
         t_can = frame_of_cmd.get(cseq)
         if t_can is None:
             no_frame += 1
@@ -269,6 +293,23 @@ def analyse(ins_raw, cmd_raw, can_raw, codec, frame_error, t_start_ns, t_end_ns,
     return out
 
 
+def scheduling_from_logs(out: Path, services) -> dict[str, str]:
+    """What each service reported about its scheduling (bus/service.apply_realtime's line in its
+    log: applied, or refused and why); "normal" when it logged none (no [realtime] section)."""
+    found = {}
+    for name in services:
+        found[name] = "normal"
+        try:
+            text = (out / f"{name}.log").read_text(errors="replace")
+        except OSError:
+            continue
+        for line in text.splitlines():
+            if line.startswith(f"{name}: ") and ("SCHED_FIFO" in line or "CPUs" in line or "normal scheduling" in line):
+                found[name] = line[len(name) + 2:]
+                break
+    return found
+
+
 def _fmt(x: float) -> str:
     return f"{x:7.3f}" if isinstance(x, float) and math.isfinite(x) else "    nan"
 
@@ -282,13 +323,15 @@ def report(res: dict) -> str:
         s = res["hops"][h]
         lines.append(f"  {h:24s} {s['n']:6d} {_fmt(s['p50_ms'])}  {_fmt(s['p99_ms'])}  {_fmt(s['max_ms'])}")
     d = res["deadline"]
-    lines.append(f"  controller deadline misses (> {d['threshold_ms']:.0f} ms ins/state -> command): {d['misses']} "
+    lines.append(f"  controller deadline misses (> {d['threshold_ms']:.0f} ms NCOM -> frames, or no command): {d['misses']} "
                  f"({d['pct']:.3f} %; late {d['late']}, no command {d['no_command']})")
     if res.get("controller_heartbeat"):
         lines.append(f"  controller's own count (receive -> publish): {res['controller_heartbeat']['deadline_misses']}")
     if res.get("gateway"):
         g = res["gateway"]
         lines.append(f"  gateway {g['state']} {g['safe_stop_reason']} (watchdog trips {g['watchdog_trips']})")
+    if res.get("scheduling"):
+        lines.append("  scheduling: " + "; ".join(f"{k} {v}" for k, v in res["scheduling"].items()))
     g = res.get("gaps", {})
     if g:
         lines.append("  max gaps (ms): " + ", ".join(
@@ -302,7 +345,7 @@ def report(res: dict) -> str:
 
 
 def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency", endpoint: str | None = None,
-                  ncom_port: int = 0, scenario: str = "figure8") -> int:
+                  ncom_port: int = 0, scenario: str = "figure8", realtime: bool = True) -> int:
     from driftgate.simulator import up
 
     # the observer's callbacks stamp arrivals: let them get the GIL soon (supervisor process only)
@@ -310,7 +353,7 @@ def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency
     probe = LatencyProbe()
     args = argparse.Namespace(sim=True, scenario=scenario, set=[], duration=float(duration_s), out=str(out),
                               endpoint=endpoint, ncom_port=int(ncom_port), startup_timeout=180.0,
-                              stop_on_complete=False)
+                              stop_on_complete=False, realtime=realtime)
     rc = up.main(args, probe=probe)
     if probe.t_active_ns is None:
         print("driftgate: bench latency: the gateway never became ACTIVE; nothing measured", file=sys.stderr)
@@ -320,6 +363,7 @@ def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency
     res["up_exit_status"] = rc
     outp = Path(out)
     outp.mkdir(parents=True, exist_ok=True)
+    res["scheduling"] = scheduling_from_logs(outp, up.SERVICES)
     (outp / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
     print(report(res))
     print(f"  wrote {outp / 'latency.json'}")

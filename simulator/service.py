@@ -9,10 +9,12 @@
   DRIFT_MODE_CMD says ACTIVE or SAFE_STOP and every command frame is fresher than
   `command_timeout_s` (50 ms); otherwise the "driver" takes over: engine torque 0, brake
   `driver_brake_nm`, steering held where it is.
-- Every 10 ms (at the INS sample of the lockstep runner, with the same Sensors model: noise,
-  quantisation, delayed rear wheel speed): feedback frames STEER_FB, ENGINE_FB, WHEEL_SPEEDS,
-  BRAKE_FB, VEHICLE_STATUS on the CAN bus (VEHICLE_STATUS last: it closes the cycle); an NCOM
-  packet over UDP to `ncom_host:ncom_port` (127.0.0.1 unless allow_non_loopback); `sim/truth`.
+- Every 10 ms, at the INS sample of the lockstep runner (same Sensors model: noise,
+  quantisation): an NCOM packet over UDP to `ncom_host:ncom_port` (127.0.0.1 unless
+  allow_non_loopback). `feedback_offset_ms` (5) later: feedback frames STEER_FB, ENGINE_FB,
+  WHEEL_SPEEDS, BRAKE_FB, VEHICLE_STATUS on the CAN bus (VEHICLE_STATUS last: it closes the cycle;
+  delayed rear wheel speed as in Sensors) and `sim/truth`. With offset 0 both are sampled with
+  the INS and the frames go out just before the packet (the lockstep runner's timing).
 """
 
 from __future__ import annotations
@@ -59,6 +61,12 @@ class SimulatorConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw
     command_timeout_s: float = 0.05
     driver_brake_nm: float = 1500.0
     substep_ticks: int = 2  # plant ticks (1 ms) per wake-up (2: 500 wake-ups/s, half the CPU of 1)
+    # the ECU's 100 Hz feedback cycle (the five frames) and sim/truth run this many 1 ms ticks
+    # after the INS sample. On the car the two are not synchronised; 5 (half the period) keeps the
+    # feedback burst (five frames through the gateway) off the NCOM -> command path, which it
+    # otherwise shares two cores with (measured: end-to-end p50 2.6 -> 1.8 ms in the same hour).
+    # 0: sampled with the INS and sent just before it, the lockstep runner's timing.
+    feedback_offset_ms: int = 5
     max_lag_s: float = 0.2
     # niceness added to this process (0..19, no privileges needed). 0 by default: measured, a
     # niced simulator is starved instead of the gateway (it is the NCOM source: a 60 ms simulator
@@ -85,6 +93,8 @@ def check_simulator_config(cfg: SimulatorConfig, where: str = "config") -> None:
         raise ConfigFileError(f"{where}: nice={cfg.nice}: expected 0..19")
     if not 1 <= cfg.substep_ticks <= 10:
         raise ConfigFileError(f"{where}: substep_ticks={cfg.substep_ticks}: expected 1..10")
+    if not 0 <= cfg.feedback_offset_ms <= 9:
+        raise ConfigFileError(f"{where}: feedback_offset_ms={cfg.feedback_offset_ms}: expected 0..9 (within the 10 ms cycle)")
     try:
         apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
     except ScenarioError as exc:
@@ -231,40 +241,54 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
         t0 = now_ns()
         print(f"simulator: scenario {sc.name}, NCOM -> udp {cfg.ncom_host}:{cfg.ncom_port}, "
               f"CAN {cfg.can_interface}/{cfg.can_channel}", flush=True)
+        fb_phase = cfg.feedback_offset_ms % per_sample
+
+        def send_feedback(t_s: float, x: np.ndarray) -> int:
+            errors = 0
+            fb = sensors.feedback(t_s, x)
+            for name, values in feedback_signals(x, fb, gear, ecu).items():
+                try:
+                    fid, data = sender.encode(name, values)
+                    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                except (FrameError, can.CanError):
+                    errors += 1
+            return errors
+
+        def publish_truth(t_ns: int, x: np.ndarray, seq: int) -> None:
+            vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
+            V = math.hypot(vx, vy)
+            truth_pub.put(m.encode(m.SimTruth(
+                t_ns=t_ns, seq=seq, x_m=float(x[tt.S_X]), y_m=float(x[tt.S_Y]), psi_rad=float(x[tt.S_PSI]),
+                vx_mps=vx, vy_mps=vy, yaw_rate_radps=float(x[tt.S_R]), speed_mps=V,
+                beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=float(x[tt.S_W_R]),
+                steer_angle_rad=float(x[tt.S_DELTA]), engine_torque_nm=float(x[tt.S_TAU]),
+                brake_torque_nm=float(x[tt.S_TB]), mu=float(0.5 * (plant.mu[2] + plant.mu[3])),
+                ecu_mode=ecu.mode)))
+
         while not shell.stop.is_set():
             x = plant.x
-            if k % per_sample == 0:
+            phase = k % per_sample
+            if phase == 0:
                 t_s = k * 1e-3
-                t_ns = k * tick_ns
                 ins = sensors.ins(t_s, x, plant.aux)
-                fb = sensors.feedback(t_s, x)
-                for name, values in feedback_signals(x, fb, gear, ecu).items():
-                    try:
-                        fid, data = sender.encode(name, values)
-                        bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-                    except (FrameError, can.CanError):
-                        send_errors += 1
-                pkt = emu.packet(t_ns, ins.x_m, ins.y_m, ins.psi_rad, ins.vx_mps, ins.vy_mps,
+                if fb_phase == 0:
+                    send_errors += send_feedback(t_s, x)  # the cycle before the NCOM packet
+                pkt = emu.packet(k * tick_ns, ins.x_m, ins.y_m, ins.psi_rad, ins.vx_mps, ins.vy_mps,
                                  ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2)
                 try:
                     udp.sendto(pkt, (cfg.ncom_host, cfg.ncom_port))
                 except OSError:
                     send_errors += 1
-                vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
-                V = math.hypot(vx, vy)
+            if phase == fb_phase:
+                if fb_phase != 0:
+                    send_errors += send_feedback(k * 1e-3, x)
                 seq += 1
-                truth_pub.put(m.encode(m.SimTruth(
-                    t_ns=t_ns, seq=seq, x_m=float(x[tt.S_X]), y_m=float(x[tt.S_Y]), psi_rad=float(x[tt.S_PSI]),
-                    vx_mps=vx, vy_mps=vy, yaw_rate_radps=float(x[tt.S_R]), speed_mps=V,
-                    beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=float(x[tt.S_W_R]),
-                    steer_angle_rad=float(x[tt.S_DELTA]), engine_torque_nm=float(x[tt.S_TAU]),
-                    brake_torque_nm=float(x[tt.S_TB]), mu=float(0.5 * (plant.mu[2] + plant.mu[3])),
-                    ecu_mode=ecu.mode)))
-                wall = now_ns()
-                shell.beat(wall, note=f"t={t_s:.2f}s overruns={overruns} ecu={m.MODE_NAMES[ecu.mode]} "
-                                      f"rejected={ecu.frames_rejected}")
-            n = cfg.substep_ticks - (k % cfg.substep_ticks)
-            n = min(n, per_sample - (k % per_sample))
+                publish_truth(k * tick_ns, x, seq)
+                shell.beat(now_ns(), note=f"t={k * 1e-3:.2f}s overruns={overruns} ecu={m.MODE_NAMES[ecu.mode]} "
+                                          f"rejected={ecu.frames_rejected}")
+            n = min(cfg.substep_ticks - (k % cfg.substep_ticks), per_sample - phase)  # wake at each event
+            if phase < fb_phase:
+                n = min(n, fb_phase - phase)
             with lock:
                 steer, tau, brake, _mode = ecu.apply(now_ns(), float(x[tt.S_DELTA]))
             plant.advance(steer, tau, brake, n)

@@ -40,7 +40,7 @@ import numpy as np
 from driftgate.bus import keys
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
-from driftgate.bus.service import ENV_PARENT_PID, ZenohSection, write_config
+from driftgate.bus.service import ENV_PARENT_PID, RealtimeSection, ZenohSection, write_config
 
 SERVICES = ("gateway", "estimator", "controller", "simulator")
 SETTLE_S = 1.5  # commands without a gap over SETTLE_MAX_GAP_S for this long before arming
@@ -54,19 +54,68 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def service_configs(endpoint: str, ncom_port: int, scenario: str, overrides: list[str], vehicle: str = keys.DEFAULT_VEHICLE):
+def mesh_sections(router: str, peer_endpoints: dict[str, str]) -> dict[str, ZenohSection]:
+    """The services' Zenoh sections: peers in a full mesh, each also connected to the router.
+
+    Every service listens on its own endpoint and connects to the router and to each service
+    before it in `peer_endpoints` (one link per pair; a peer not up yet is retried). So the
+    latency path (estimator -> controller -> gateway -> the emulated ECU) is one direct hop per
+    stage, not two through the router process; the router serves clients (the supervisor, the
+    monitor, a trackside laptop) and is the only endpoint they need. Zenoh's routers do not
+    forward between peers here (no gossip), hence every pair of services has its link."""
+    names = list(peer_endpoints)
+    return {name: ZenohSection(mode="peer", listen=[peer_endpoints[name]],
+                               connect=[router] + [peer_endpoints[n] for n in names[:i]])
+            for i, name in enumerate(names)}
+
+
+# SCHED_FIFO priorities of the latency path: each stage above the one that feeds it, so a stage
+# runs the moment its input is written (preempting the sender, which finishes its put after),
+# the gateway (safety: watchdog, safe stop) highest; the plant below them, everything else
+# (router, supervisor, monitor, tests) on the normal scheduler.
+SCHED_PRIORITY = {"gateway": 30, "controller": 29, "estimator": 28, "simulator": 20}
+
+
+def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSection]:
+    """The services' [realtime] sections for this machine (`cpus`: the CPUs we may use).
+
+    With two CPUs or more, the latency path (estimator, controller, gateway: a pipeline, one
+    stage at a time, so one CPU serves it) gets the last CPU to itself and the simulator the
+    others: the plant, the supervisor and the router then neither queue in front of the path
+    nor evict its caches (measured on the 2-core machine, 20 s runs: end-to-end p50 1.55 ms with
+    the normal scheduler, 1.02-1.24 with SCHED_FIFO, 0.90 with SCHED_FIFO and this split)."""
+    cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
+    path = [cpus[-1]] if len(cpus) >= 2 else []
+    rest = cpus[:-1] if len(cpus) >= 2 else []
+    return {name: RealtimeSection(sched_priority=prio, cpus=rest if name == "simulator" else path)
+            for name, prio in SCHED_PRIORITY.items()}
+
+
+def service_configs(endpoint: str, ncom_port: int, scenario: str, overrides: list[str], vehicle: str = keys.DEFAULT_VEHICLE,
+                    peer_endpoints: dict[str, str] | None = None, realtime: dict[str, RealtimeSection] | None = None):
+    """One config per service. With `peer_endpoints` (service -> its listen endpoint) the
+    services form the peer mesh of `mesh_sections`; without, each is a client of the router.
+    `realtime`: service -> [realtime] section (default: normal scheduling)."""
     from driftgate.controller.service import ControllerServiceConfig
     from driftgate.estimator.service import EstimatorServiceConfig
     from driftgate.gateway.service import GatewayServiceConfig
     from driftgate.simulator.service import SimulatorConfig
 
-    z = ZenohSection(mode="client", connect=[endpoint])
+    if peer_endpoints:
+        z = mesh_sections(endpoint, peer_endpoints)
+    else:
+        z = dict.fromkeys(SERVICES, ZenohSection(mode="client", connect=[endpoint]))
+    rt = realtime or dict.fromkeys(SERVICES, RealtimeSection())
     return {
-        "gateway": GatewayServiceConfig(vehicle=vehicle, zenoh=z, can_interface="zenoh", can_channel="vehicle"),
-        "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z, ncom_port=ncom_port),
-        "controller": ControllerServiceConfig(vehicle=vehicle, zenoh=z, scenario=scenario, overrides=list(overrides)),
-        "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z, scenario=scenario, overrides=list(overrides),
-                                     ncom_port=ncom_port, can_interface="zenoh", can_channel="vehicle"),
+        "gateway": GatewayServiceConfig(vehicle=vehicle, zenoh=z["gateway"], realtime=rt["gateway"],
+                                        can_interface="zenoh", can_channel="vehicle"),
+        "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z["estimator"], realtime=rt["estimator"],
+                                            ncom_port=ncom_port),
+        "controller": ControllerServiceConfig(vehicle=vehicle, zenoh=z["controller"], realtime=rt["controller"],
+                                              scenario=scenario, overrides=list(overrides)),
+        "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z["simulator"], realtime=rt["simulator"], scenario=scenario,
+                                     overrides=list(overrides), ncom_port=ncom_port, can_interface="zenoh",
+                                     can_channel="vehicle"),
     }
 
 
@@ -288,7 +337,12 @@ def main(args, probe=None) -> int:
         sess = zs.open_session("client", connect=[endpoint])
         _say(f"Zenoh router on {endpoint} — external clients join with mode client/peer, connect={endpoint}, "
              f"keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
-        cfgs = service_configs(endpoint, ncom_port, args.scenario, overrides)
+        peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in SERVICES}
+        rt = realtime_sections() if getattr(args, "realtime", True) else None
+        cfgs = service_configs(endpoint, ncom_port, args.scenario, overrides, peer_endpoints=peers, realtime=rt)
+        if rt is not None:
+            _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}" for n, r in rt.items())
+                 + " (--no-realtime: the normal scheduler)")
         for name in SERVICES:
             write_config(cfgs[name], out / f"{name}.toml")
 

@@ -50,8 +50,13 @@ def test_analyse_matches_by_sequence_and_counts_misses():
         t_cmd = next(t for t, p in cmd if m.decode(p, m.ControlCommand).source_seq == k)
         can.append(_mode_frame(sender, 65536 + 100 + k, t_cmd + 1 * MS))
     can.append(_mode_frame(sender, 65536 + 102, base + 200 * MS))
-    # a frame before any command with its seq was seen: unmatched
+    # a frame sent before the NCOM packet of the only command with its seq arrived: unmatched
     can.insert(0, _mode_frame(sender, 65536 + 101, base))
+    # the observer may see a frame before its command (different links): still matched, by the
+    # pipeline's stamps; here the frame of 103 comes in 0.2 ms before command 103 does
+    k3 = 3  # can = [early 101, 101, 102, 103, repeat of 102]
+    i3 = next(i for i, (_t, p) in enumerate(cmd) if m.decode(p, m.ControlCommand).source_seq == 3)
+    cmd[i3] = (can[k3][0] + MS // 5, cmd[i3][1])
     res = analyse(ins, cmd, can, codec, FrameError, base, base + 1_000 * MS, rt_offset_ns=OFFSET)
     assert res["ins_states"] == 5 and res["ins_states_invalid"] == 1
     assert res["decode_errors"]["ins/state"] == 1
@@ -63,6 +68,7 @@ def test_analyse_matches_by_sequence_and_counts_misses():
     assert h["ncom_to_ins_state"]["p50_ms"] == pytest.approx(1.0)
     assert h["command_to_can"]["max_ms"] == pytest.approx(1.0)  # the late repeat of 102 is not used
     assert h["end_to_end_observed"]["max_ms"] == pytest.approx(1 + 12 + 1)
+    assert h["command_to_can"]["min_ms"] == pytest.approx(-0.2)  # the frame of 103 was seen first
     # the end-to-end: NCOM arrival -> the frame's own send stamp (sender clock converted)
     assert h["end_to_end"]["max_ms"] == pytest.approx(1 + 12 + 1 - 0.5)
     assert h["end_to_end"]["n"] == 3
@@ -116,7 +122,12 @@ def test_bench_latency_short_run(tmp_path):
         for hop in HOPS:
             s = res["hops"][hop]
             assert set(s) >= {"n", "p50_ms", "p99_ms", "max_ms"}
-            assert math.isfinite(s["p50_ms"]) and s["p50_ms"] > 0, (hop, s)
+            assert math.isfinite(s["p50_ms"]), (hop, s)
+        # causal by construction (each later stamp is taken after the earlier one happened); the
+        # observed hops between two links (state -> command -> frame) may come in either order
+        for hop in ("ncom_to_ins_state", "end_to_end_observed", "end_to_end"):
+            assert res["hops"][hop]["min_ms"] > 0, (hop, res["hops"][hop])
+        assert set(res["scheduling"]) == {"gateway", "estimator", "controller", "simulator"}
         assert {"misses", "pct", "late", "no_command"} <= set(res["deadline"])
         assert "end_to_end" in text and "deadline misses" in text
     finally:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import time
+
 import pytest
 
 from driftgate.bus import session as zs
@@ -37,7 +39,32 @@ def test_config_dict_defaults_and_scouting_off():
     both = zs.config_dict("peer", listen="tcp/127.0.0.1:1, tcp/127.0.0.1:2", connect=["tcp/127.0.0.1:3"],
                           connect_timeout_ms=500)
     assert both["listen"]["endpoints"] == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
-    assert both["connect"] == {"endpoints": ["tcp/127.0.0.1:3"], "timeout_ms": 500}
+    assert both["connect"]["endpoints"] == ["tcp/127.0.0.1:3"] and both["connect"]["timeout_ms"] == 500
+    assert both["connect"]["retry"]["period_init_ms"] == 100  # a peer keeps retrying a peer not up yet
+    assert "retry" not in zs.config_dict("client")["connect"]
+    assert peer["transport"] == {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
+    assert "transport" not in zs.config_dict("peer", lowlatency=False)
+
+
+def test_lowlatency_and_default_transport_sessions_talk():
+    """A router with the low-latency transport serves a client without it, and the reverse (an
+    outside tool need not know our transport settings)."""
+    for router_ll, client_ll in ((True, False), (False, True)):
+        ep = zs.loopback_endpoint(zs.free_tcp_port())
+        r = zs.open_session("router", listen=[ep], lowlatency=router_ll)
+        a = zs.open_session("client", connect=[ep], lowlatency=client_ll)
+        b = zs.open_session("client", connect=[ep], lowlatency=router_ll)
+        got: list[bytes] = []
+        try:
+            b.declare_subscriber("t/ll", lambda smp: got.append(smp.payload.to_bytes()))
+            deadline = time.monotonic() + 5.0
+            while not got and time.monotonic() < deadline:
+                a.put("t/ll", b"x")
+                time.sleep(0.05)
+            assert got and got[0] == b"x", (router_ll, client_ll)
+        finally:
+            for s in (a, b, r):
+                s.close()
 
 
 def test_config_dict_rejections():

@@ -170,6 +170,19 @@ def test_encode_decode_identity_within_scaling(case):
 KNOWN_IDS = [m.frame_id for m in CODEC.db.messages]
 
 
+@given(frame_values())
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_patched_crc_byte_equals_encoding_the_crc_signal(case):
+    """The codec encodes once and writes the CRC into its byte; that must be exactly what
+    cantools gives with the Crc signal set to that CRC (the DBC's definition of the frame), and
+    the CRC must be the reference CRC-8 over the frame id's low byte and the other bytes."""
+    m, values, counter = case
+    data = CODEC.encode_frame(m.name, values, counter)
+    again = m.encode({**values, "AliveCounter": counter, "Crc": data[0]}, scaling=True, padding=False, strict=True)
+    assert data == bytes(again)
+    assert data[0] == ref_crc8(bytes([m.frame_id & 0xFF]) + data[1:])
+
+
 @given(st.sampled_from(KNOWN_IDS + [0x000, 0x7FF, 0x1FFFFFFF]), st.binary(max_size=12), st.booleans())
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_any_bytes_decoded_or_frame_error(fid, data, ext):

@@ -211,6 +211,31 @@ def test_shared_session_not_closed():
         s.close()
 
 
+def test_shared_session_delivery_without_zenoh_loopback():
+    """Buses on one session get each other's frames (handed over in send), own frames only with
+    receive_own_messages, and the Zenoh put reaches remote sessions only: a plain subscriber on
+    the same session sees nothing, one on another session sees every frame."""
+    s = zs.open_session("peer")
+    got_same: list = []
+    try:
+        s.declare_subscriber(keys.can_key("amg", "vehicle"), lambda smp: got_same.append(smp))
+        own = ZenohBus("vehicle", session=s, receive_own_messages=True)
+        other = ZenohBus("vehicle", session=s)
+        own.send(can.Message(arbitration_id=0x11, data=b"\x01\x02", is_extended_id=False))
+        echo = own.recv(timeout=1.0)
+        assert echo is not None and echo.arbitration_id == 0x11 and not echo.is_rx
+        seen = other.recv(timeout=1.0)
+        assert seen is not None and seen.arbitration_id == 0x11 and seen.is_rx and bytes(seen.data) == b"\x01\x02"
+        other.shutdown()
+        own.send(can.Message(arbitration_id=0x12, data=b"", is_extended_id=False))  # after a sibling left
+        assert own.recv(timeout=1.0).arbitration_id == 0x12
+        time.sleep(0.2)
+        assert got_same == []
+        own.shutdown()
+    finally:
+        s.close()
+
+
 SENDER = textwrap.dedent(
     """
     import sys, can
