@@ -265,6 +265,8 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
                 brake_torque_nm=float(x[tt.S_TB]), mu=float(0.5 * (plant.mu[2] + plant.mu[3])),
                 ecu_mode=ecu.mode)))
 
+        woke_ns = now_ns()  # diagnosis of a late loop: was it our work or the wake-up?
+        overshoot_ns = 0
         while not shell.stop.is_set():
             x = plant.x
             phase = k % per_sample
@@ -300,13 +302,17 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
             lag = now_ns() - target
             if lag > 20_000_000 and late_logged < 50:
                 late_logged += 1
-                print(f"simulator: {lag * 1e-6:.1f} ms behind real time at t={k * 1e-3:.3f} s (monotonic {now_ns() * 1e-9:.3f} s)", flush=True)
+                print(f"simulator: {lag * 1e-6:.1f} ms behind real time at t={k * 1e-3:.3f} s (monotonic "
+                      f"{now_ns() * 1e-9:.3f} s; this step's work {(now_ns() - woke_ns) * 1e-6:.1f} ms, the last "
+                      f"wake-up {overshoot_ns * 1e-6:.1f} ms late)", flush=True)
             if lag > cfg.max_lag_s * 1e9:
                 overruns += 1
                 shell.deadline_misses = overruns
                 t0 += lag  # re-base: the plant cannot catch up, keep real time from here
                 continue
             sleep_until_ns(target, shell.stop)
+            woke_ns = now_ns()
+            overshoot_ns = woke_ns - target
         return 0
     finally:
         shell.stop.set()
