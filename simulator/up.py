@@ -2,8 +2,10 @@
 
 The supervisor (this process) starts the Zenoh router as its own process (bus/router.py: mode
 "router", listening on the one 127.0.0.1 endpoint, no Python callbacks, so routing never waits for
-a GIL; every service and the supervisor connect to it as clients), writes one config per service
-into OUT/, and starts
+a GIL; the supervisor and any outside tool connect to it as clients), writes one config per
+service into OUT/ — the services are Zenoh peers linked to each other directly and to the router
+(`mesh_sections`), and, unless --no-realtime, the estimator -> controller -> gateway path runs
+SCHED_FIFO on a CPU of its own (`realtime_sections`) — and starts
 
     gateway, estimator, controller, simulator      (`python -m driftgate <svc> --config OUT/<svc>.toml`)
 

@@ -32,7 +32,24 @@ def test_deploy_examples_load(name):
     typ, check = SERVICES[name]
     cfg = load_config(ROOT / "deploy" / f"{name}.toml", typ)
     check(cfg)
-    assert cfg.vehicle == "amg" and cfg.zenoh.mode == "client"
+    assert cfg.vehicle == "amg" and cfg.zenoh.connect[0] == "tcp/127.0.0.1:7447"  # everyone reaches the router
+    if name in PATH:  # the latency path: peers linked directly, SCHED_FIFO above the stage feeding them
+        assert cfg.zenoh.mode == "peer" and cfg.zenoh.listen and cfg.realtime.sched_priority == PATH[name]
+    else:
+        assert cfg.zenoh.mode == "client" and cfg.realtime.sched_priority == 0
+
+
+PATH = {"estimator": 28, "controller": 29, "gateway": 30}
+
+
+def test_deploy_mesh_links_every_pair_of_path_services():
+    """Zenoh's router does not forward between peers: each pair must have its own link."""
+    cfgs = {n: load_config(ROOT / "deploy" / f"{n}.toml", SERVICES[n][0]) for n in PATH}
+    for a in PATH:
+        for b in PATH:
+            if a < b:
+                za, zb = cfgs[a].zenoh, cfgs[b].zenoh
+                assert set(za.listen) & set(zb.connect) or set(zb.listen) & set(za.connect), (a, b)
 
 
 @pytest.mark.parametrize("name", sorted(SERVICES))
