@@ -22,7 +22,7 @@ Common keys (every service)::
 Shell pattern: Zenoh callbacks decode (counting and dropping malformed payloads) and, on the
 latency path, run the service's step right there under the service's lock (controller: the control
 step; gateway: shaping and the CAN frames) instead of handing the message to another thread, which
-cost a thread wake-up per stage (0.1-0.3 ms measured on the 2-core machine); the main thread keeps
+cost a thread wake-up per stage (0.07-0.1 ms each, measured on the 2-core machine); the main thread keeps
 the timers. Timestamps are `time.monotonic_ns()` of the receiving process (one clock on one
 machine); the cores never read it.
 """

@@ -139,14 +139,15 @@ def cmd_sweep(args) -> int:
 
 
 _LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port",
-                  "realtime": "--no-realtime"}
+                  "realtime": "--no-realtime", "baseline": "--baseline"}
 
 
 def cmd_bench(args) -> int:
     if args.what != "latency":
         given = [flag for dest, flag in _LATENCY_FLAGS.items() if getattr(args, dest) is not None]
         if given:
-            return _fail(f"bench {args.what}: {', '.join(given)} only apply to `bench latency`")
+            return _fail(f"bench {args.what}: {', '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} "
+                         "to `bench latency`")
     if args.what == "latency":
         from driftgate.simulator.bench_latency import bench_latency
         from driftgate.simulator.up import link_args_error
@@ -158,7 +159,7 @@ def cmd_bench(args) -> int:
         if err is not None:
             return _fail(f"bench latency: {err}")
         return bench_latency(duration, args.out or "out/bench-latency", args.endpoint, args.ncom_port or 0,
-                             realtime=args.realtime is not False)
+                             realtime=args.realtime is not False, baseline=bool(args.baseline))
     if args.what == "plant":
         from driftgate.simulator import bench
 
@@ -267,6 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--ncom-port", type=int, default=None, help="latency: NCOM UDP port (default: a free port)")
     sp.add_argument("--no-realtime", dest="realtime", action="store_const", const=False, default=None,
                     help="latency: the services on the normal scheduler (as `up --no-realtime`)")
+    sp.add_argument("--baseline", action="store_const", const=True, default=None,
+                    help="latency: then the same run on the normal scheduler, and the ratio (twice the time)")
     sp.set_defaults(func=cmd_bench)
 
     sp = sub.add_parser("equilibrium", help="drift equilibrium for a radius, sideslip and friction")

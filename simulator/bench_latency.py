@@ -344,12 +344,11 @@ def report(res: dict) -> str:
     return "\n".join(lines)
 
 
-def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency", endpoint: str | None = None,
-                  ncom_port: int = 0, scenario: str = "figure8", realtime: bool = True) -> int:
+def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int, scenario: str,
+             realtime: bool) -> tuple[dict | None, int]:
+    """One `up --sim` run with the probe: (result, up's exit status); result None if never ACTIVE."""
     from driftgate.simulator import up
 
-    # the observer's callbacks stamp arrivals: let them get the GIL soon (supervisor process only)
-    sys.setswitchinterval(0.0005)
     probe = LatencyProbe()
     args = argparse.Namespace(sim=True, scenario=scenario, set=[], duration=float(duration_s), out=str(out),
                               endpoint=endpoint, ncom_port=int(ncom_port), startup_timeout=180.0,
@@ -357,14 +356,41 @@ def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency
     rc = up.main(args, probe=probe)
     if probe.t_active_ns is None:
         print("driftgate: bench latency: the gateway never became ACTIVE; nothing measured", file=sys.stderr)
-        return rc or 1
+        return None, rc or 1
     res = probe.analyse()
     res["duration_s"] = float(duration_s)
     res["up_exit_status"] = rc
+    out.mkdir(parents=True, exist_ok=True)
+    res["scheduling"] = scheduling_from_logs(out, up.SERVICES)
+    (out / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
+    return res, rc
+
+
+def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency", endpoint: str | None = None,
+                  ncom_port: int = 0, scenario: str = "figure8", realtime: bool = True,
+                  baseline: bool = False) -> int:
+    """`baseline`: afterwards the same run with every service on the normal scheduler (OUT/baseline,
+    free ports), and the ratio of the two end-to-end latencies."""
+    # the observer's callbacks stamp arrivals: let them get the GIL soon (supervisor process only)
+    sys.setswitchinterval(0.0005)
     outp = Path(out)
-    outp.mkdir(parents=True, exist_ok=True)
-    res["scheduling"] = scheduling_from_logs(outp, up.SERVICES)
-    (outp / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
+    res, rc = _measure(duration_s, outp, endpoint, ncom_port, scenario, realtime)
+    if res is None:
+        return rc
     print(report(res))
     print(f"  wrote {outp / 'latency.json'}")
+    if not baseline:
+        return rc
+    print("bench latency: baseline, the same run on the normal scheduler (--no-realtime)", flush=True)
+    base, rc_b = _measure(duration_s, outp / "baseline", None, 0, scenario, False)
+    if base is None:
+        return rc or rc_b
+    print(report(base))
+    a, b = res["hops"]["end_to_end"], base["hops"]["end_to_end"]
+    ratio = {q: b[q] / a[q] if a[q] > 0 else math.nan for q in ("p50_ms", "p99_ms")}
+    print(f"  end-to-end, {'real-time layout' if realtime else 'normal'} vs the normal scheduler: "
+          f"p50 {a['p50_ms']:.3f} vs {b['p50_ms']:.3f} ms (x{ratio['p50_ms']:.2f}), "
+          f"p99 {a['p99_ms']:.3f} vs {b['p99_ms']:.3f} ms (x{ratio['p99_ms']:.2f})")
+    res["baseline_normal_scheduler"] = {"end_to_end": b, "ratio": ratio, "out": str(outp / "baseline")}
+    (outp / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
     return rc

@@ -85,7 +85,8 @@ def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSectio
     stage at a time, so one CPU serves it) gets the last CPU to itself and the simulator the
     others: the plant, the supervisor and the router then neither queue in front of the path
     nor evict its caches (measured on the 2-core machine, 20 s runs: end-to-end p50 1.55 ms with
-    the normal scheduler, 1.02-1.24 with SCHED_FIFO, 0.90 with SCHED_FIFO and this split)."""
+    the normal scheduler, 1.02-1.24 with SCHED_FIFO, 0.90 with SCHED_FIFO and this split; 60 s,
+    `bench latency --baseline`: 0.83 against 1.29 ms)."""
     cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
     path = [cpus[-1]] if len(cpus) >= 2 else []
     rest = cpus[:-1] if len(cpus) >= 2 else []

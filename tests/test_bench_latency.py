@@ -98,7 +98,10 @@ def test_bench_latency_flags_one_line_exit_2():
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     r = subprocess.run([sys.executable, "-m", "driftgate", "bench", "plant", "--duration", "3"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "only apply to `bench latency`" in r.stderr
+    assert r.returncode == 2 and "--duration only applies to `bench latency`" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "driftgate", "bench", "controller", "--no-realtime", "--out", "x"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--out, --no-realtime only apply to `bench latency`" in r.stderr
 
 
 @pytest.mark.integration
