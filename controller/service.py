@@ -2,9 +2,12 @@
 
 Triggered by each `ins/state` (100 Hz): the controller core from `make_controller` (the very object
 the lockstep runner steps) computes a ControlCommand from the latest INS state and the latest
-vehicle feedback; it is published at once. Then, decimated (`debug_every`), `control/debug`
-(tangent space, prediction, references). Deadline: ins/state receive -> command published
-> `deadline_s` (10 ms) counts as a miss (heartbeat `deadline_misses`).
+vehicle feedback; it is published at once, from the Zenoh callback that delivered the state (no
+hand-off to another thread; one lock around the core; a core that raises stops the service with
+status 1, and the gateway safe-stops on the silence). Then, decimated (`debug_every`),
+`control/debug` (tangent space, prediction, references). Deadline: ins/state receive -> command
+published > `deadline_s` (10 ms) counts as a miss (heartbeat `deadline_misses`). States that
+arrive in a burst after a stall are each stepped, in order (their own t_ns).
 
 Arming: the core is reset on the gateway's transition to ACTIVE (gateway/status), so the
 manoeuvre starts when the car is handed over, not when the process started; the published

@@ -4,8 +4,9 @@
   service's own Zenoh session), `socketcan` / `vector` on the car (`can_channel`, `can_bitrate`).
 - `control/command` -> GatewayCore.on_command -> the shaped command is encoded with the DBC
   (alive counter + CRC) and sent at once: DRIFT_STEER_CMD, DRIFT_TORQUE_CMD, DRIFT_BRAKE_CMD,
-  DRIFT_MODE_CMD (mode last). A command's time is its receive time in this process; every event
-  already queued is handled before the timer's watchdog check.
+  DRIFT_MODE_CMD (mode last), right in the Zenoh callback that delivered the command (no hand-off
+  to another thread). A command's time is its receive time in this process. The callback, the
+  CAN receive thread and the timer share one lock around the core.
 - 100 Hz timer: GatewayCore.tick (watchdog, safe-stop frames), per-frame feedback timeouts.
 - Feedback frames (FrameReceiver: CRC, alive counter) -> `vehicle/feedback`, published when a
   cycle completes (VEHICLE_STATUS, the ECU's last frame of each 10 ms cycle), i.e. at 100 Hz;

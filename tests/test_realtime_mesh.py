@@ -75,3 +75,45 @@ def test_apply_realtime_sets_fifo_and_affinity_and_says_when_refused():
     assert said == "CPUs [0], SCHED_FIFO 5" and state == "True [0]"
     said, state = _apply("nobody")  # an unprivileged service runs on, normally scheduled, and says why
     assert "SCHED_FIFO 5 refused" in said and "normal scheduling" in said and state.startswith("False")
+
+
+def test_controller_service_stops_with_status_1_when_its_core_raises(monkeypatch, capsys):
+    """The step runs in the Zenoh callback: an exception there must not vanish into a counter —
+    the service stops and returns 1 (its process exits 1; the gateway's watchdog safe-stops)."""
+    import threading
+    import time
+
+    from driftgate.bus import keys, messages as m
+    from driftgate.bus import session as zs
+    from driftgate.bus.service import Shell, ZenohSection
+    from driftgate.controller import service as cs
+
+    class Broken:
+        def reset(self, ins, fb):
+            pass
+
+        def step(self, ins, fb):
+            raise RuntimeError("core bug")
+
+    monkeypatch.setattr("driftgate.controller.base.make_controller", lambda sc, world: Broken())
+    ep = zs.loopback_endpoint(zs.free_tcp_port())
+    cfg = cs.ControllerServiceConfig(zenoh=ZenohSection(mode="peer", listen=[ep], connect=[]), warm_up=False)
+    shell = Shell("controller", cfg, install_signals=False)
+    rc: list[int] = []
+    th = threading.Thread(target=lambda: rc.append(cs.run(cfg, shell)), daemon=True)
+    th.start()
+    pub = zs.open_session("peer", connect=[ep])
+    try:
+        deadline = time.monotonic() + 30.0
+        k = 0
+        while th.is_alive() and time.monotonic() < deadline:
+            k += 1
+            pub.put(keys.key("amg", "ins/state"), m.encode(m.InsState(t_ns=k, seq=k)))
+            time.sleep(0.02)
+        th.join(5.0)
+    finally:
+        pub.close()
+        shell.close()
+    assert rc == [1]
+    assert isinstance(shell.failed, RuntimeError)
+    assert "core bug" in capsys.readouterr().err
