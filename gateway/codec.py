@@ -17,10 +17,11 @@ signals.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import can
 import cantools
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "vehicle.dbc"
@@ -273,6 +274,19 @@ class FrameSender:
         data = self.codec.encode_frame(name, values, self.counters[name])
         self.counters[name] = (self.counters[name] + 1) % COUNTER_MODULUS
         return self.codec.frame_id(name), data
+
+    def send(self, bus, frames: Iterable[tuple[str, Mapping[str, float]]]) -> tuple[int, int]:
+        """Encode each (name, values) and send it on the python-can `bus`, in order; a frame that
+        cannot be encoded or sent is skipped. Returns (sent, failed)."""
+        sent = failed = 0
+        for name, values in frames:
+            try:
+                fid, data = self.encode(name, values)
+                bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                sent += 1
+            except (FrameError, can.CanError):
+                failed += 1
+        return sent, failed
 
 
 _default: Codec | None = None

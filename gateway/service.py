@@ -164,13 +164,9 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
         lat = LatencyWindow()
 
         def send_shaped(shaped) -> None:
-            for name, values in command_frames(shaped):
-                try:
-                    fid, data = sender.encode(name, values)
-                    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-                    counts["frames_tx"] += 1
-                except (FrameError, can.CanError):
-                    counts["tx_errors"] += 1
+            sent, failed = sender.send(bus, command_frames(shaped))
+            counts["frames_tx"] += sent
+            counts["tx_errors"] += failed
 
         def note_state(t: int, where: str) -> None:
             """Log the moment of a SAFE_STOP with what the gateway knew (the diagnosis of a trip)."""

@@ -244,15 +244,9 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
         fb_phase = cfg.feedback_offset_ms % per_sample
 
         def send_feedback(t_s: float, x: np.ndarray) -> int:
-            errors = 0
-            fb = sensors.feedback(t_s, x)
-            for name, values in feedback_signals(x, fb, gear, ecu).items():
-                try:
-                    fid, data = sender.encode(name, values)
-                    bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-                except (FrameError, can.CanError):
-                    errors += 1
-            return errors
+            """The ECU's five feedback frames from the plant now; returns how many failed."""
+            frames = feedback_signals(x, sensors.feedback(t_s, x), gear, ecu).items()
+            return sender.send(bus, frames)[1]
 
         def publish_truth(t_ns: int, x: np.ndarray, seq: int) -> None:
             vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])

@@ -328,3 +328,20 @@ def test_sender_counter_wraps_and_skips_failed_encodes():
 def test_dbc_loads_with_plain_cantools():
     db = cantools.database.load_file(str(C.DEFAULT_DBC), strict=True)
     assert len(db.messages) == 9
+
+
+def test_sender_send_puts_frames_on_a_bus_in_order_and_counts_failures():
+    import can
+
+    sender, rx = C.FrameSender(CODEC), C.FrameReceiver(CODEC)
+    channel = f"codec-send-{id(sender)}"
+    with can.Bus(interface="virtual", channel=channel) as tx, can.Bus(interface="virtual", channel=channel) as bus_rx:
+        frames = [("DRIFT_STEER_CMD", {"SteerAngleCmd": 0.1, "CmdSeq": 7}),
+                  ("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": float("nan"), "CmdSeq": 7}),  # NaN: not sent
+                  ("DRIFT_MODE_CMD", {"Mode": 2, "CmdSeq": 7})]
+        assert sender.send(tx, frames) == (2, 1)
+        got = [bus_rx.recv(1.0) for _ in range(2)]
+        assert bus_rx.recv(0.05) is None
+    names = [rx.receive(g.arbitration_id, bytes(g.data))[0] for g in got]
+    assert names == ["DRIFT_STEER_CMD", "DRIFT_MODE_CMD"]
+    assert sender.counters["DRIFT_BRAKE_CMD"] == 0  # the failed frame did not advance its counter
