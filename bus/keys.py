@@ -26,11 +26,13 @@ DEFAULT_VEHICLE = "amg"
 class KeySpec:
     name: str  # key suffix under drift/<vehicle>/, "family/*" for per-instance keys
     type: type[msgspec.Struct]
-    publisher: str  # service name; for families the instance's own service (see below)
+    publisher: str  # the owner: the only service that may publish it ("*": every service its own instance)
     rate_hz: float  # nominal publication rate
     stale_s: float | None  # a subscriber treats the key as stale after this; None: event stream
     logged: bool
     decimation: int  # the logger keeps every n-th message
+    subscribers: tuple[str, ...] = ()  # who reads it (services and the tools that may)
+    doc: str = ""
 
     @property
     def is_family(self) -> bool:
@@ -40,23 +42,60 @@ class KeySpec:
     def family(self) -> str:
         return self.name[:-2] if self.is_family else self.name
 
+    def may_publish(self, service: str) -> bool:
+        return self.publisher in (service, "*") or (self.name == "can/*" and service in CAN_NODES)
 
-# publisher "*" = every service publishes its own instance of the family.
+
+# Nodes of the vehicle CAN bus (can/<bus>): the gateway, and the car itself (in simulation the
+# simulator's ECU emulation; python-can tools may listen).
+CAN_NODES = ("gateway", "simulator")
+
+# publisher "*" = every service publishes its own instance of the family. "operator" is the arming
+# key's holder: `driftgate up --sim`'s supervisor in simulation, the operator tool on the car.
 _TABLE: tuple[KeySpec, ...] = (
     #        suffix              type                 publisher    Hz      stale   logged decim
-    KeySpec("ins/state", m.InsState, "estimator", 100.0, 0.03, True, 1),
-    KeySpec("vehicle/feedback", m.VehicleFeedback, "gateway", 100.0, 0.05, True, 1),
-    KeySpec("control/command", m.ControlCommand, "controller", 100.0, 0.03, True, 1),
-    KeySpec("control/debug", m.ControlDebug, "controller", 20.0, 0.5, True, 1),
-    KeySpec("gateway/status", m.GatewayStatus, "gateway", 10.0, 0.5, True, 1),
-    KeySpec("health/*", m.Heartbeat, "*", 10.0, 0.5, True, 10),
-    KeySpec("sim/truth", m.SimTruth, "simulator", 100.0, 0.05, True, 1),
-    KeySpec("can/*", m.CanFrame, "gateway", 1000.0, None, False, 1),  # frames; per-frame timeouts in gateway/codec
-    KeySpec("operator/arm", m.OperatorArm, "operator", 10.0, 0.5, True, 1),  # held key: stale = released
+    KeySpec("ins/state", m.InsState, "estimator", 100.0, 0.03, True, 1, ("controller", "monitor"),
+            "vehicle state from the INS (track frame, ISO axes), one per NCOM packet"),
+    KeySpec("vehicle/feedback", m.VehicleFeedback, "gateway", 100.0, 0.05, True, 1,
+            ("estimator", "controller", "monitor"), "decoded feedback frames of one ECU cycle"),
+    KeySpec("control/command", m.ControlCommand, "controller", 100.0, 0.03, True, 1, ("gateway", "monitor"),
+            "the controller's set-points, one per ins/state"),
+    KeySpec("control/debug", m.ControlDebug, "controller", 20.0, 0.5, True, 1, ("monitor",),
+            "tangent space, prediction and references for the trackside view"),
+    KeySpec("gateway/status", m.GatewayStatus, "gateway", 10.0, 0.5, True, 1, ("monitor", "operator"),
+            "arming state, safe-stop reason and counters"),
+    KeySpec("health/*", m.Heartbeat, "*", 10.0, 0.5, True, 10, ("operator",),
+            "heartbeat and liveliness token of each service"),
+    KeySpec("sim/truth", m.SimTruth, "simulator", 100.0, 0.05, True, 1, ("operator",),
+            "simulation only: the plant's ground truth, one per control period"),
+    KeySpec("sim/clock", m.SimClock, "simulator", 200.0, None, False, 1,
+            ("gateway", "estimator", "controller", "operator"),
+            "simulation only (--clock sim): the simulated time, from the plant"),
+    KeySpec("sim/ack/*", m.ClockAck, "*", 800.0, None, False, 1, ("simulator",),
+            "simulation only (--clock sim): what each participant has handled"),
+    KeySpec("can/*", m.CanFrame, "gateway", 1000.0, None, False, 1, ("gateway", "simulator"),  # frames; per-frame timeouts in gateway/codec
+            "frames of the Zenoh-backed CAN bus (the gateway's commands, the car's feedback)"),
+    KeySpec("operator/arm", m.OperatorArm, "operator", 10.0, 0.5, True, 1, ("gateway",),  # held key: stale = released
+            "the operator's arming key (held: 10 Hz while armed)"),
 )
 
 KEYS: dict[str, KeySpec] = {s.name: s for s in _TABLE}
 SERVICES: tuple[str, ...] = ("gateway", "estimator", "controller", "simulator", "monitor")
+# Keys whose publisher sits off the car's service mesh (the router's relay lets only these in).
+INBOUND_PUBLISHERS: tuple[str, ...] = ("operator",)
+
+
+class NotOwner(PermissionError):
+    """A service tried to publish a key that the key table gives to another."""
+
+
+def check_owner(service: str, name: str) -> KeySpec:
+    """The table entry of `name` if `service` may publish it, else NotOwner."""
+    s = spec(name)
+    if not s.may_publish(service):
+        raise NotOwner(f"{service} may not publish {name!r}: the key table gives it to {s.publisher}")
+    return s
+
 
 _CHUNK = re.compile(r"^[A-Za-z0-9_\-]+$")  # one key-expression chunk, no wildcards or '/'
 
@@ -115,7 +154,26 @@ def split_key(full: str) -> tuple[str, str]:
 
 def published_by(service: str) -> list[KeySpec]:
     """Entries a service publishes (families every service publishes included)."""
-    return [s for s in _TABLE if s.publisher in (service, "*")]
+    return [s for s in _TABLE if s.may_publish(service)]
+
+
+def subscribed_by(service: str) -> list[KeySpec]:
+    """Entries a service (or tool: "monitor", "operator") reads."""
+    return [s for s in _TABLE if service in s.subscribers]
+
+
+def markdown_table() -> str:
+    """The key table as the markdown table in deploy/README.md (a test keeps them equal)."""
+    rows = ["| key (under `drift/<vehicle>/`) | type | publisher | rate | stale after | read by | what |",
+            "|---|---|---|---|---|---|---|"]
+    for s in _TABLE:
+        pub = "every service (its own)" if s.publisher == "*" else s.publisher
+        if s.name == "can/*":
+            pub = " + ".join(CAN_NODES)
+        stale = f"{s.stale_s * 1e3:.0f} ms" if s.stale_s is not None else "-"
+        rows.append(f"| `{s.name.replace('/*', '/<name>')}` | `{s.type.__name__}` | {pub} | {s.rate_hz:g} Hz | "
+                    f"{stale} | {', '.join(s.subscribers) or '-'} | {s.doc} |")
+    return "\n".join(rows) + "\n"
 
 
 def staleness_limits() -> dict[str, float]:

@@ -10,6 +10,7 @@ drop).
 
 from __future__ import annotations
 
+import enum
 from typing import Annotated, Any, TypeVar
 
 import msgspec
@@ -72,7 +73,7 @@ class ControlCommand(_Msg, frozen=True):
     steer_angle_rad: float = 0.0
     engine_torque_nm: float = 0.0
     brake_torque_nm: float = 0.0
-    mode: int = 0  # controller mode (controller/modes.py)
+    mode: int = 0  # ControllerMode
     source_seq: int = 0  # ins/state seq this command was computed from
 
 
@@ -112,6 +113,29 @@ MODE_ARMED = 1
 MODE_ACTIVE = 2
 MODE_SAFE_STOP = 3
 MODE_NAMES = {MODE_OFF: "OFF", MODE_ARMED: "ARMED", MODE_ACTIVE: "ACTIVE", MODE_SAFE_STOP: "SAFE_STOP"}
+
+
+
+class ControllerMode(enum.IntEnum):
+    """The controller's mode (ControlCommand.mode, ControlDebug.mode, the DBC's `CtrlMode`, the
+    `mode` column of log.parquet); its names are part of the wire contract."""
+
+    STANDSTILL = 0
+    LAUNCH = 1  # Stanley launch / grip path tracking
+    DRIFT_ENTRY = 2
+    DRIFT = 3  # includes figure-eight transitions
+    EXIT = 4
+    RETURN = 5  # Stanley return to start
+    STOP = 6
+    ABORT = 7  # spin-out or stale input: safe stop requested
+
+
+def controller_mode_name(mode: int) -> str:
+    try:
+        return ControllerMode(int(mode)).name
+    except ValueError:
+        return f"mode {int(mode)}"
+
 
 # Heartbeat.status
 HEALTH_OK = 0
@@ -200,7 +224,11 @@ class Heartbeat(_Msg, frozen=True):
 
 
 class SimTruth(_Msg, frozen=True):
-    """Plant ground truth from the simulator (track frame, ISO body axes)."""
+    """Plant ground truth from the simulator (track frame, ISO body axes), one per control period:
+    the state at the period's INS sample (`t_ns`) and what the car's actuators were told to do
+    from then on (the set-points the emulated ECU applies after the chain answered). Everything a
+    log row of `driftgate sim` holds that the plant knows; the path-matching columns are computed
+    from it by the recorder (simulator/truthlog.py), the same in `sim` and `up --sim`."""
 
     seq: int = 0
     x_m: float = 0.0
@@ -212,11 +240,51 @@ class SimTruth(_Msg, frozen=True):
     speed_mps: float = 0.0
     beta_rad: float = 0.0
     omega_rear_radps: float = 0.0
+    omega_rear_meas_radps: float = 0.0  # the rear wheel speed the last feedback cycle reported
     steer_angle_rad: float = 0.0
     engine_torque_nm: float = 0.0
     brake_torque_nm: float = 0.0
-    mu: float = 1.0
+    steer_cmd_rad: float = 0.0  # set-points the ECU applies (driver fallback included)
+    engine_torque_cmd_nm: float = 0.0
+    brake_cmd_nm: float = 0.0
+    ax_mps2: float = 0.0
+    ay_mps2: float = 0.0
+    fz_rl_n: float = 0.0
+    fz_rr_n: float = 0.0
+    mu: float = 1.0  # surface friction scale under the rear wheels (mean)
     ecu_mode: int = 0  # MODE_* the emulated ECU applies (OFF = driver / ESC)
+    gateway_mode: int = 0  # MODE_* of the last command frames (the gateway's state)
+    controller_mode: int = 0  # ControllerMode of the applied command (DBC CtrlMode)
+
+
+class SimClock(_Msg, frozen=True):
+    """Simulated time from the time master (the simulator) in `up --sim --clock sim`.
+
+    Two phases per instant: phase 0 sets the time to `t_ns`; phase 1 (only when a participant
+    has a timer due) runs the timers due at `t_ns`. Each is answered with a ClockAck once handled,
+    so every participant's clock reads `t_ns` before any timer output exists.
+    `hello` messages (step 0, before time starts) only announce the participants; they are not
+    counted (see bus/clock.py)."""
+
+    step: int = 0
+    phase: Annotated[int, msgspec.Meta(ge=0, le=1)] = 0  # 0: the time is t_ns; 1: run the timers due at t_ns
+    hello: bool = False
+    participants: list[str] = msgspec.field(default_factory=list)
+
+
+class ClockAck(_Msg, frozen=True):
+    """A participant's answer on `sim/ack/<service>`: after each input it has handled, how many
+    messages it consumed and published per key (bus/clock.py counts them to see that the chain has
+    answered before simulated time moves on)."""
+
+    service: str = ""
+    seq: int = 0
+    step: int = 0  # the last SimClock step it handled
+    ready: bool = False  # subscriptions and publishers declared
+    linked: bool = False  # has seen every participant's ready ack (its links carry data)
+    consumed: dict[str, int] = msgspec.field(default_factory=dict)
+    published: dict[str, int] = msgspec.field(default_factory=dict)
+    next_timer_ns: int = 0  # when its next timer on the control path is due (the master sends phase 1 then)
 
 
 class OperatorArm(_Msg, frozen=True):

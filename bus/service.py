@@ -14,17 +14,22 @@ Common keys (every service)::
     connect = ["tcp/127.0.0.1:7447"]      # the router (in-car, or `driftgate up --sim`'s)
     listen = []
     allow_non_loopback = false            # true only in the in-car configuration
-    lowlatency = true                     # Zenoh's low-latency transport (see bus/session.py)
+    lowlatency = false                    # true in the services' mesh (see bus/session.py, bus/router.py)
     [realtime]                            # optional: how the OS schedules the service
     sched_priority = 0                    # 1..49: SCHED_FIFO (needs CAP_SYS_NICE)
     cpus = []                             # CPU affinity, e.g. [3]
+    [clock]
+    mode = "wall"                         # wall: CLOCK_MONOTONIC (the car); sim: the plant's time
 
-Shell pattern: Zenoh callbacks decode (counting and dropping malformed payloads) and, on the
-latency path, run the service's step right there under the service's lock (controller: the control
-step; gateway: shaping and the CAN frames) instead of handing the message to another thread, which
-cost a thread wake-up per stage (0.07-0.1 ms each, measured on the 2-core machine); the main thread keeps
-the timers. Timestamps are `time.monotonic_ns()` of the receiving process (one clock on one
-machine); the cores never read it.
+Shell pattern: one lock per service; every input (a Zenoh sample, a UDP datagram, a CAN frame)
+and every timer runs its handler under it, so the node (the pure core of the service) sees one
+event at a time. Zenoh callbacks decode (counting and dropping malformed payloads) and, on the
+latency path, run the service's step right there instead of handing the message to another
+thread, which cost a thread wake-up per stage (0.07-0.1 ms each, measured on the 2-core machine).
+Timestamps come from the injected clock (`shell.now()`, bus/clock.py): CLOCK_MONOTONIC with
+`mode = "wall"`, the simulated time with `mode = "sim"`, where the shell also answers the time
+master's lockstep protocol (counts per key, `sim/ack/<service>` after every input). The cores
+never read a clock.
 """
 
 from __future__ import annotations
@@ -42,7 +47,9 @@ from typing import Any, Callable, Literal, TypeVar
 import msgspec
 
 from driftgate.bus import keys
+from driftgate.bus import messages as m
 from driftgate.bus import session as zs
+from driftgate.bus.clock import CLOCK_KEY, Counts, MonotonicClock, PeriodicTimer, SimClock
 from driftgate.bus.health import ErrorCounters, HeartbeatPublisher, decode_counted
 
 # Track-frame origin shared by the simulator's OxTS emulation and the estimator (any fixed point
@@ -65,7 +72,9 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     connect: list[str] = msgspec.field(default_factory=lambda: [zs.DEFAULT_ENDPOINT])
     listen: list[str] = msgspec.field(default_factory=list)
     allow_non_loopback: bool = False
-    lowlatency: bool = True  # Zenoh's low-latency unicast transport (bus/session.py)
+    # Zenoh's low-latency unicast transport (bus/session.py): on for the services' mesh, off
+    # (Zenoh's default) for anything that connects to the router
+    lowlatency: bool = False
 
 
 class RealtimeSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -77,10 +86,18 @@ class RealtimeSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     cpus: list[int] = msgspec.field(default_factory=list)  # CPU affinity; empty: any CPU
 
 
+class ClockSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """Which clock the service reads: "wall" = CLOCK_MONOTONIC (the car, `up --sim --clock wall`),
+    "sim" = the plant's simulated time from `sim/clock` (`up --sim`, the default there)."""
+
+    mode: Literal["wall", "sim"] = "wall"
+
+
 class ServiceConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_only=True):
     vehicle: str = keys.DEFAULT_VEHICLE
     zenoh: ZenohSection = ZenohSection()
     realtime: RealtimeSection = RealtimeSection()
+    clock: ClockSection = ClockSection()
 
 
 def load_config(path: str | Path, typ: type[C]) -> C:
@@ -216,10 +233,49 @@ def die_with_parent() -> None:
         raise SystemExit(0)
 
 
-class Shell:
-    """Session, heartbeat, error counters and the stop event of one service process."""
+# Keys a participant of the lockstep protocol does not count (protocol and observation only).
+UNCOUNTED_FAMILIES = ("health", "sim/ack")
 
-    def __init__(self, name: str, cfg: ServiceConfig, *, install_signals: bool = True):
+
+def _counted(name: str) -> bool:
+    return not any(name == f or name.startswith(f + "/") for f in UNCOUNTED_FAMILIES)
+
+
+class CountedPublisher:
+    """A Zenoh publisher of one key of the table that counts what it puts (lockstep protocol)."""
+
+    __slots__ = ("_pub", "_counts", "_key", "name")
+
+    def __init__(self, pub, counts: Counts | None, name: str):
+        self._pub = pub
+        self._counts = counts if _counted(name) else None
+        self._key = name
+        self.name = name
+
+    def put(self, payload: bytes) -> None:
+        self._pub.put(payload)
+        if self._counts is not None:
+            self._counts.publish(self._key)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+class _Timer:
+    __slots__ = ("timer", "fn", "counted")
+
+    def __init__(self, timer: PeriodicTimer, fn: Callable[[int], None], counted: bool):
+        self.timer, self.fn, self.counted = timer, fn, counted
+
+
+class Shell:
+    """Session, clock, lock, timers, heartbeat, error counters and the stop event of one service.
+
+    `role`: "participant" (a service or tool on the control path; in sim-clock mode it follows
+    the time master's clock and answers its protocol) or "master" (the simulator: it sets the time
+    itself). In wall-clock mode the role does not matter."""
+
+    def __init__(self, name: str, cfg: ServiceConfig, *, install_signals: bool = True, role: str = "participant"):
         self.name = name
         self.cfg = cfg
         self.vehicle = cfg.vehicle
@@ -227,6 +283,19 @@ class Shell:
         self.errors = ErrorCounters()
         self.deadline_misses = 0
         self.failed: BaseException | None = None
+        self.lock = threading.RLock()  # every handler and timer of the service, one at a time
+        self.simulated = cfg.clock.mode == "sim"
+        self.clock = SimClock() if self.simulated else MonotonicClock()
+        self.role = role
+        self.counts = Counts()
+        self._timers: list[_Timer] = []
+        self._lockstep = self.simulated and role == "participant"
+        self._ack_seq = 0
+        self._ready = False
+        self._linked = False
+        self._participants: tuple[str, ...] = ()
+        self._seen_ready: set[str] = set()
+        self._closed = False
         if install_signals:
             log_long_gc(name)
         if install_signals and threading.current_thread() is threading.main_thread():
@@ -242,6 +311,114 @@ class Shell:
         self.heartbeat = HeartbeatPublisher(self.session, cfg.vehicle, name)
         self._hb_next = 0
         self._hb_period_ns = int(1e9 / keys.spec(f"health/{name}").rate_hz)
+        self._ack_pub = None
+        if self._lockstep:
+            self._ack_pub = self.session.declare_publisher(keys.key(self.vehicle, f"sim/ack/{name}"), express=True)
+            self._entities.append(self._ack_pub)
+            self._entities.append(self.session.declare_subscriber(keys.key(self.vehicle, CLOCK_KEY), self._on_clock))
+            self._entities.append(self.session.declare_subscriber(keys.wildcard(self.vehicle, "sim/ack/*"),
+                                                                  self._on_peer_ack))
+            self.counts.reads(CLOCK_KEY)
+
+    # --- time -----------------------------------------------------------------------------------
+    def now(self) -> int:
+        return self.clock.now_ns()
+
+    def every(self, period_ns: int, fn: Callable[[int], None], phase_ns: int = 0, *, counted: bool = True) -> None:
+        """Run `fn(t_ns)` under the lock on the clock's grid k * period + phase (wall clock: from
+        `run_timers`; simulated clock: when the time master's clock reaches a grid point).
+        `counted=False` for timers that publish nothing on the control path (heartbeats)."""
+        self._timers.append(_Timer(PeriodicTimer(period_ns, phase_ns), fn, counted))
+
+    def _fire_timers(self, t: int) -> None:
+        for tm in self._timers:
+            if tm.timer.due(t):
+                tm.fn(t)
+
+    def next_timer_ns(self, t: int) -> int:
+        due = [tm.timer.next_due(t) for tm in self._timers if tm.counted]
+        return min(due) if due else 1 << 62
+
+    def run_timers(self) -> None:
+        """The service's main loop until `stop`: fire the timers on the wall clock (a simulated
+        clock fires them from its own callback; then this only waits)."""
+        if self.simulated:
+            while not self.stop.wait(0.2):
+                pass
+            return
+        while not self.stop.is_set():
+            t = self.now()
+            nxt = min((tm.timer.next_due(t) for tm in self._timers), default=t + 100_000_000)
+            sleep_until_ns(nxt, self.stop)
+            if self.stop.is_set():
+                return
+            with self.lock:
+                t = self.now()
+                if t >= nxt:
+                    self._fire_timers(t)
+
+    def _on_clock(self, sample) -> None:
+        if self._closed:
+            return
+        try:
+            msg = m.decode(sample.payload.to_bytes(), m.SimClock)
+        except m.MessageError:
+            self.errors.count(f"decode/{CLOCK_KEY}")
+            msg = None
+        with self.lock:
+            if msg is None:
+                self.counts.consume(CLOCK_KEY)
+                self._ack()
+                return
+            if msg.hello:
+                self._participants = tuple(msg.participants)
+                self._update_linked()
+                if self._ready:
+                    self._ack()
+                return
+            try:
+                self.clock.set(msg.t_ns, msg.step)
+                if msg.phase == 1:
+                    self._fire_timers(msg.t_ns)
+            except Exception as exc:
+                self.fail(exc)
+            self.counts.consume(CLOCK_KEY)
+            self._ack()
+
+    def _on_peer_ack(self, sample) -> None:
+        try:
+            ack = m.decode(sample.payload.to_bytes(), m.ClockAck)
+        except m.MessageError:
+            return
+        if ack.ready and ack.service not in self._seen_ready:
+            with self.lock:
+                self._seen_ready.add(ack.service)
+                was = self._linked
+                self._update_linked()
+                if self._linked and not was:
+                    self._ack()
+
+    def _update_linked(self) -> None:
+        self._linked = bool(self._participants) and self._ready and set(self._participants) <= (
+            self._seen_ready | {self.name})
+
+    def _ack(self) -> None:
+        """After every handled input (lockstep participants only; caller holds the lock)."""
+        if self._ack_pub is None or not self._ready or self._closed:
+            return
+        self._ack_seq += 1
+        c = self.counts
+        self._ack_pub.put(m.encode(m.ClockAck(
+            t_ns=self.clock.now_ns(), service=self.name, seq=self._ack_seq, step=self.clock.step, ready=True,
+            linked=self._linked, consumed=dict(c.consumed), published=dict(c.published),
+            next_timer_ns=self.next_timer_ns(self.clock.now_ns()))))
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def input(self, key: str) -> "_Input":
+        """`with shell.input("can/vehicle"):` around the handling of one input that does not come
+        through `subscribe` (a CAN frame, a UDP datagram): the lock, then the count and the ack."""
+        self.counts.reads(key)
+        return _Input(self, key)
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
         self.stop.set()
@@ -260,31 +437,49 @@ class Shell:
 
     def ready(self) -> None:
         """Call once set-up (imports, numba warm-up, world, subscriptions) is done, right before the
-        service loop: see `freeze_heap`."""
+        service loop: see `freeze_heap`. In the lockstep protocol: from now on this participant
+        answers (its subscriptions are declared)."""
         freeze_heap()
+        with self.lock:
+            self._ready = True
+            self._seen_ready.add(self.name)
+            self._update_linked()
+            self._ack()
 
     def key(self, name: str) -> str:
         return keys.key(self.vehicle, name)
 
-    def publisher(self, name: str, express: bool = True):
+    def publisher(self, name: str, express: bool = True) -> CountedPublisher:
+        """A publisher of key suffix `name`; only the key's owner in the table may publish it
+        (keys.NotOwner otherwise)."""
+        keys.check_owner(self.name, name)
         pub = self.session.declare_publisher(self.key(name), express=express)
         self._entities.append(pub)
-        return pub
+        return CountedPublisher(pub, self.counts, name)
 
     def subscribe(self, name: str, on_msg: Callable[[Any, int], None]):
-        """Subscribe to key suffix `name`; `on_msg(msg, t_rx_ns)` gets each valid message (in the
-        Zenoh thread: keep it short). Malformed payloads are counted under decode/<name>."""
+        """Subscribe to key suffix `name`; `on_msg(msg, t_rx_ns)` gets each valid message under the
+        service's lock (in the Zenoh thread: keep it short), `t_rx_ns` from the injected clock.
+        Malformed payloads are counted under decode/<name> and dropped."""
+        counted = _counted(name)
+        if counted:
+            self.counts.reads(name)
 
         def cb(sample) -> None:
-            t = now_ns()
-            try:
-                msg = decode_counted(name, sample.payload.to_bytes(), self.errors)
-                if msg is not None:
-                    on_msg(msg, t)
-            except Exception as exc:  # never let a callback raise into zenoh's thread
-                if self.errors.count(f"callback/{name}") == 1:
-                    print(f"{self.name}: callback on {name} raised (counted as callback/{name}): {exc!r}",
-                          file=sys.stderr, flush=True)
+            payload = sample.payload.to_bytes()
+            with self.lock:
+                t = self.now()
+                try:
+                    msg = decode_counted(name, payload, self.errors)
+                    if msg is not None and not self.stop.is_set():
+                        on_msg(msg, t)
+                except Exception as exc:  # never let a callback raise into zenoh's thread
+                    if self.errors.count(f"callback/{name}") == 1:
+                        print(f"{self.name}: callback on {name} raised (counted as callback/{name}): {exc!r}",
+                              file=sys.stderr, flush=True)
+                if counted:
+                    self.counts.consume(name)
+                    self._ack()
 
         sub = self.session.declare_subscriber(self.key(name), cb)
         self._entities.append(sub)
@@ -300,6 +495,9 @@ class Shell:
                             deadline_misses=self.deadline_misses, note=note() if callable(note) else note)
 
     def close(self) -> None:
+        self.stop.set()
+        with self.lock:
+            self._closed = True
         for ent in reversed(self._entities):
             try:
                 ent.undeclare()
@@ -314,6 +512,25 @@ class Shell:
             self.session.close()
         except Exception:
             pass
+
+
+class _Input:
+    __slots__ = ("shell", "key")
+
+    def __init__(self, shell: Shell, key: str):
+        self.shell, self.key = shell, key
+
+    def __enter__(self) -> int:
+        self.shell.lock.acquire()
+        return self.shell.now()
+
+    def __exit__(self, *exc) -> None:
+        sh = self.shell
+        try:
+            sh.counts.consume(self.key)
+            sh._ack()
+        finally:
+            sh.lock.release()
 
 
 def freeze_heap() -> None:

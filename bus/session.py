@@ -27,6 +27,11 @@ _LOCAL_PROTOCOLS = ("unixsock-stream",)
 _ENDPOINT = re.compile(r"^(?P<proto>[a-z\-]+)/(?P<addr>[^#?]+)(?P<meta>[#?].*)?$")
 
 
+TX_QUEUE_BATCHES = 16
+_QUEUE_PRIORITIES = ("control", "real_time", "interactive_high", "interactive_low", "data_high", "data",
+                     "data_low", "background")
+
+
 class ConfigError(ValueError):
     """A Zenoh configuration this project refuses (bad endpoint, non-loopback, bad mode)."""
 
@@ -90,7 +95,7 @@ def config_dict(
     gossip_scouting: bool = False,
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
-    lowlatency: bool = True,
+    lowlatency: bool = False,
 ) -> dict[str, Any]:
     """The configuration as a plain dict (what `make_config` feeds to zenoh as JSON5).
 
@@ -98,12 +103,18 @@ def config_dict(
     listens and connects nowhere. Multicast scouting is off unless asked for, and even then only
     with `allow_non_loopback` (multicast leaves the loopback interface).
 
-    `lowlatency` (default on): Zenoh's low-latency unicast transport, which writes each message
-    to the link from the publishing thread instead of through the priority queues and their tx
-    task (no QoS priorities then; we use none). A session without it still talks to one with it
-    (tested), so outside tools need not change.
-    Measured on the 2-core machine, two chained hops with Python callbacks: 0.63/0.75 ms -> 0.52/0.56 ms p50
-    through the router, 0.46/0.45 -> 0.40/0.42 ms peer to peer.
+    `lowlatency`: Zenoh's low-latency unicast transport, which writes each message to the link
+    from the publishing thread instead of through the priority queues and their tx task (no QoS
+    priorities then; we use none). The services' mesh uses it (measured on the 2-core machine,
+    a chain of three hops with Python callbacks: p50 1.2 ms against 1.6 ms). Both ends of a link
+    must agree: a link between a low-latency session and a default one carries 0.5-50 % of the
+    messages (measured, zenoh 1.10), so everything that joins the router, whose clients may be
+    any stock Zenoh tool, uses the default transport (off, the default here), and the router's
+    relay bridges the two (bus/router.py).
+
+    Without it, the transmit queues are `TX_QUEUE_BATCHES` deep instead of Zenoh's 2: a burst of
+    nine CAN frames and five messages then never meets a full queue (measured: 0.1-0.4 % of such
+    bursts dropped with the default depth, none with 16).
     """
     if mode not in MODES:
         raise ConfigError(f"mode {mode!r}: expected one of {MODES}")
@@ -140,6 +151,8 @@ def config_dict(
     }
     if lowlatency:
         cfg["transport"] = {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
+    else:
+        cfg["transport"] = {"link": {"tx": {"queue": {"size": dict.fromkeys(_QUEUE_PRIORITIES, TX_QUEUE_BATCHES)}}}}
     return cfg
 
 
@@ -152,7 +165,7 @@ def make_config(
     gossip_scouting: bool = False,
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
-    lowlatency: bool = True,
+    lowlatency: bool = False,
 ) -> zenoh.Config:
     """A zenoh.Config that uses only the given endpoints (see `config_dict`)."""
     d = config_dict(

@@ -8,19 +8,18 @@ service calls the very same object from its Zenoh callback.
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Protocol
 
 from driftgate.bus.messages import ControlCommand, InsState, VehicleFeedback
 
+from driftgate.mission.trajectory import Trajectory
+
 from .modes import Mode
 from .path_matching import PathMatcher
 from .stanley import StanleyController
-from .trajectory import Trajectory
 
 if TYPE_CHECKING:
-    from driftgate.simulator.scenario import Scenario
-    from driftgate.simulator.world import World
+    from driftgate.mission.build import Mission
     from driftgate.vehicle.params import VehicleParams
 
 
@@ -84,26 +83,23 @@ def ideal_actuator_model(vp: "VehicleParams") -> "VehicleParams":
     return vp.replace(steering=steering, engine=engine)
 
 
-def make_controller(sc: "Scenario", world: "World") -> ControllerCore:
-    """The controller a scenario asks for: `stanley` drives the whole path in grip,
-    `auto` is the full drift controller with its mode machine."""
-    c = sc.controller
+def make_controller(mission: "Mission") -> ControllerCore:
+    """The controller a mission asks for: `stanley` drives the whole path in grip, `auto` is the
+    full drift controller with its mode machine. Everything comes from the mission (its
+    controller settings, vehicle model, trajectory and planned equilibrium): no plant value."""
+    mc = mission.config
+    c = mc.controller
     if c.kind == "stanley":
-        return GripController(world.vp_model, world.traj, grip_mu=sc.track.grip_mu)
+        return GripController(mission.vp_model, mission.traj, grip_mu=mc.track.grip_mu)
     if c.kind == "auto":
         from .drift import DriftController
 
-        eq = world.equilibrium
-        mu_r = None
-        if eq is not None and eq.fz_rear_n > 0:
-            mu_r = math.hypot(eq.fx_rear_n, eq.fy_rear_n) / eq.fz_rear_n
-        vp = world.vp_model
-        if sc.plant.ideal_actuators:
+        vp = mission.vp_model
+        if c.actuator_model == "ideal":
             vp = ideal_actuator_model(vp)
         return DriftController(
-            vp, world.traj, predictor=c.predictor, brake=c.brake, dw_constraint=c.dw_constraint,
-            horizon_s=round(sc.plant.extra_latency_s, 2) if c.horizon_from_latency else c.horizon_s,
-            extra_latency_s=sc.plant.extra_latency_s, mu_model=c.mu_model,
-            mu_r=mu_r, grip_mu=sc.track.grip_mu,
+            vp, mission.traj, predictor=c.predictor, brake=c.brake, dw_constraint=c.dw_constraint,
+            horizon_s=c.horizon_s, extra_latency_s=c.extra_latency_s, mu_model=c.mu_model,
+            mu_r=mission.rear_friction, grip_mu=mc.track.grip_mu,
         )
     raise ValueError(f"controller.kind={c.kind!r}: unknown")

@@ -51,7 +51,7 @@ from .slip_mapping import (
     rear_force_angle,
 )
 from .stanley import StanleyController
-from .trajectory import SEG_ENTRY, SEG_EXIT, Trajectory
+from driftgate.mission.trajectory import SEG_ENTRY, SEG_EXIT, Trajectory
 from .wheel_speed import WheelSpeedGains, wheel_speed_torque
 
 

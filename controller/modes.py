@@ -1,16 +1,8 @@
-"""Controller modes (the `mode` column of log.parquet and ControlCommand.mode)."""
+"""Controller modes (the `mode` column of log.parquet and ControlCommand.mode): the wire
+contract's `ControllerMode` (bus/messages.py), under the controller's short name."""
 
 from __future__ import annotations
 
-import enum
+from driftgate.bus.messages import ControllerMode as Mode
 
-
-class Mode(enum.IntEnum):
-    STANDSTILL = 0
-    LAUNCH = 1  # Stanley launch / grip path tracking
-    DRIFT_ENTRY = 2
-    DRIFT = 3  # includes figure-eight transitions
-    EXIT = 4
-    RETURN = 5  # Stanley return to start
-    STOP = 6
-    ABORT = 7  # spin-out or stale input: safe stop requested
+__all__ = ["Mode"]

@@ -28,7 +28,7 @@ import msgspec
 import numpy as np
 from numba import njit
 
-from driftgate.controller.trajectory import (
+from driftgate.mission.trajectory import (
     N_REF, REF_A, REF_BETA, REF_DBETA, REF_DRIFT, REF_KAPPA, REF_LAP, REF_PSI, REF_R, REF_SEG,
     REF_V, Trajectory,
 )

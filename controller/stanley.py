@@ -34,7 +34,7 @@ import msgspec
 import numpy as np
 from numba import njit
 
-from driftgate.controller.trajectory import SEG_STOP
+from driftgate.mission.trajectory import SEG_STOP
 from driftgate.vehicle.params import VehicleParams, load_params
 
 

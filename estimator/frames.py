@@ -16,10 +16,13 @@ The same rotation is its own inverse, used by the NCOM emulator through
 Track-frame projection
 ----------------------
 Local ENU tangent plane at a configured geodetic origin on the WGS-84 ellipsoid
-(pymap3d.geodetic2enu / enu2geodetic: geodetic -> ECEF -> rotation into the
+(what pymap3d.geodetic2enu / enu2geodetic compute: geodetic -> ECEF -> rotation into the
 origin's east-north-up axes). Exact (not a flat-earth approximation) for the
 point itself; the tangent plane departs from the ellipsoid surface by about
 d^2 / (2 R), i.e. 0.2 mm "height" at 50 m, which the planar car model ignores.
+The per-packet conversions are written out here (geodetic -> ECEF directly, ECEF -> geodetic
+with Vermeille's exact closed form, J. Geodesy 76, 2002): ~2 us each against ~40 us through
+pymap3d's general functions; tests check both against pymap3d to 1e-9 m.
 """
 
 from __future__ import annotations
@@ -28,7 +31,6 @@ import functools
 import math
 from dataclasses import dataclass
 
-import pymap3d
 
 TWO_PI = 2.0 * math.pi
 
@@ -101,30 +103,63 @@ def iso_to_oxts(k: IsoKinematics) -> tuple[float, float, float, float, float, fl
 # --- position ---------------------------------------------------------------------------------
 
 
-class TangentPlane:
-    """Local ENU tangent plane at `origin` (WGS-84), via pymap3d.
+WGS84_A = 6378137.0
+WGS84_F = 1.0 / 298.257223563
+WGS84_E2 = WGS84_F * (2.0 - WGS84_F)
 
-    Forward: pymap3d.geodetic2ecef, minus the origin's ECEF, rotated into the
-    origin's east-north-up axes -- the same computation as pymap3d.geodetic2enu,
-    with the origin's ECEF position and rotation computed once (the per-packet
-    path is ~10 us instead of ~45 us). Inverse: the transposed rotation and
-    pymap3d.ecef2geodetic. Tests check both against pymap3d's own
-    geodetic2enu / enu2geodetic.
+
+def geodetic_to_ecef(lat_rad: float, lon_rad: float, alt_m: float) -> tuple[float, float, float]:
+    """WGS-84 geodetic -> ECEF [m]."""
+    sl, cl = math.sin(lat_rad), math.cos(lat_rad)
+    n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * sl * sl)
+    r = (n + alt_m) * cl
+    return r * math.cos(lon_rad), r * math.sin(lon_rad), (n * (1.0 - WGS84_E2) + alt_m) * sl
+
+
+def ecef_to_geodetic(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """ECEF [m] -> WGS-84 latitude, longitude [rad], ellipsoidal height [m] (Vermeille 2002,
+    exact closed form; valid away from the earth's centre, i.e. anywhere a car drives)."""
+    a, e2 = WGS84_A, WGS84_E2
+    e4 = e2 * e2
+    rho2 = x * x + y * y
+    p = rho2 / (a * a)
+    q = (1.0 - e2) / (a * a) * z * z
+    r = (p + q - e4) / 6.0
+    s = e4 * p * q / (4.0 * r * r * r)
+    t = (1.0 + s + math.sqrt(s * (2.0 + s))) ** (1.0 / 3.0)
+    u = r * (1.0 + t + 1.0 / t)
+    v = math.sqrt(u * u + e4 * q)
+    w = e2 * (u + v - q) / (2.0 * v)
+    k = math.sqrt(u + v + w * w) - w
+    rho = math.sqrt(rho2)
+    d = k * rho / (k + e2)
+    dz = math.hypot(d, z)
+    lat = 2.0 * math.atan2(z, d + dz)
+    h = (k + e2 - 1.0) / k * dz
+    return lat, math.atan2(y, x), h
+
+
+class TangentPlane:
+    """Local ENU tangent plane at `origin` (WGS-84).
+
+    Forward: geodetic -> ECEF, minus the origin's ECEF, rotated into the origin's
+    east-north-up axes -- the computation of pymap3d.geodetic2enu, with the origin's
+    ECEF position and rotation computed once. Inverse: the transposed rotation and
+    ECEF -> geodetic. Tests check both against pymap3d's own geodetic2enu / enu2geodetic.
     """
 
     def __init__(self, origin: GeodeticOrigin):
         self.origin = origin
         lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
-        x0, y0, z0 = pymap3d.geodetic2ecef(lat0, lon0, origin.alt_m, deg=False)
-        self._o = (float(x0), float(y0), float(z0))
+        self._o = geodetic_to_ecef(lat0, lon0, origin.alt_m)
         sl, cl = math.sin(lat0), math.cos(lat0)
         so, co = math.sin(lon0), math.cos(lon0)
         # rows: east, north, up unit vectors in ECEF
         self._r = ((-so, co, 0.0), (-sl * co, -sl * so, cl), (cl * co, cl * so, sl))
 
     def to_enu(self, lat_rad: float, lon_rad: float, alt_m: float) -> tuple[float, float, float]:
-        x, y, z = pymap3d.geodetic2ecef(lat_rad, lon_rad, alt_m, deg=False)
-        dx, dy, dz = float(x) - self._o[0], float(y) - self._o[1], float(z) - self._o[2]
+        x, y, z = geodetic_to_ecef(lat_rad, lon_rad, alt_m)
+        dx, dy, dz = x - self._o[0], y - self._o[1], z - self._o[2]
         (e0, e1, e2), (n0, n1, n2), (u0, u1, u2) = self._r
         return (e0 * dx + e1 * dy + e2 * dz, n0 * dx + n1 * dy + n2 * dz, u0 * dx + u1 * dy + u2 * dz)
 
@@ -133,8 +168,7 @@ class TangentPlane:
         x = self._o[0] + e0 * e + n0 * n + u0 * u
         y = self._o[1] + e1 * e + n1 * n + u1 * u
         z = self._o[2] + e2 * e + n2 * n + u2 * u
-        lat, lon, alt = pymap3d.ecef2geodetic(x, y, z, deg=False)
-        return float(lat), float(lon), float(alt)
+        return ecef_to_geodetic(x, y, z)
 
 
 @functools.lru_cache(maxsize=8)

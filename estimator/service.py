@@ -1,11 +1,13 @@
 """`driftgate estimator --config FILE`: OxTS NCOM over UDP -> `ins/state`.
 
-A UDP socket bound to `ncom_host:ncom_port` (127.0.0.1:3000 by default; the in-car config binds
-the INS-facing interface with allow_non_loopback). Each datagram goes to EstimatorCore.on_ncom
-with its receive time (monotonic ns) and the resulting InsState is published at once (100 Hz,
-one per packet). When no packet arrives for the core's staleness limit, `tick` republishes the
-last state flagged invalid (every `stale_republish_s`). `vehicle/feedback` is joined
-(EstimatorCore.on_feedback). Heartbeat on health/estimator with the decoder's counters.
+The service is the estimator core (estimator/core.py) plus its transport: a UDP socket bound to
+`ncom_host:ncom_port` (127.0.0.1:3000 by default; the in-car config binds the INS-facing
+interface with allow_non_loopback), read by a receive thread. Each datagram goes to
+EstimatorCore.on_ncom with its receive time (the shell's injected clock) and the resulting
+InsState is published at once (100 Hz, one per packet). A timer every `stale_republish_s` runs
+`tick`: once no packet arrived for the core's staleness limit it republishes the last state
+flagged invalid. `vehicle/feedback` is joined (EstimatorCore.on_feedback). Heartbeat on
+health/estimator with the decoder's counters.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from driftgate.bus.service import (
 )
 
 SERVICE = "estimator"
+INPUT_GAP_NS = 20_000_000  # a 100 Hz stream this late is logged (wall clock)
 
 
 class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -54,56 +57,75 @@ def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -
 
 
 def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
+    import threading
+    import time
+
+    from driftgate.bus.clock import NCOM_KEY
     from driftgate.estimator.core import EstimatorConfig, EstimatorCore
     from driftgate.estimator.frames import GeodeticOrigin
 
     core = EstimatorCore(GeodeticOrigin(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m),
                          EstimatorConfig(stale_after_ns=int(cfg.stale_after_s * 1e9)))
-    lock = threading.Lock()
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind((cfg.ncom_host, cfg.ncom_port))
-        sock.settimeout(cfg.stale_republish_s)
+        sock.settimeout(0.1)
         pub = shell.publisher("ins/state")
-
-        def on_feedback(fb: m.VehicleFeedback, _t: int) -> None:
-            with lock:
-                core.on_feedback(fb)
-
-        shell.subscribe("vehicle/feedback", on_feedback)
-        print(f"estimator: NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}", flush=True)
-        rx_errors = 0
+        shell.subscribe("vehicle/feedback", lambda fb, _t: core.on_feedback(fb))
+        print(f"estimator: NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}, {cfg.clock.mode} clock", flush=True)
+        rx_errors = [0]
         lat = LatencyWindow()
+        ncom_in = shell.input(NCOM_KEY)  # declared before ready(): the count exists from the start
+        last_rx, gaps_logged = [0], [0]  # wall clock: the diagnosis of a late chain starts at its input
 
         def note() -> str:
             st = core.decoder.stats if hasattr(core.decoder, "stats") else None
             return (f"published={core.stats.published} stale={core.stats.stale_published} "
-                    f"decoder={_stats_text(st)} {lat.text()}")
+                    f"decoder={_stats_text(st)} rx_errors={rx_errors[0]} {lat.text()}")
 
-        shell.ready()
-        while not shell.stop.is_set():
-            try:
-                data = sock.recv(2048)
-                t = now_ns()
-                with lock:
+        def rx() -> None:
+            while not shell.stop.is_set():
+                try:
+                    data = sock.recv(2048)
+                except socket.timeout:
+                    continue
+                except OSError:
+                    if shell.stop.is_set():
+                        return
+                    rx_errors[0] += 1
+                    shell.stop.wait(0.01)
+                    continue
+                w0 = time.monotonic_ns()
+                gap = w0 - last_rx[0]
+                if last_rx[0] and gap > INPUT_GAP_NS and not shell.simulated and gaps_logged[0] < 50:
+                    gaps_logged[0] += 1
+                    print(f"estimator: no NCOM packet for {gap * 1e-6:.1f} ms before t={w0 * 1e-9:.3f} s (packet {core.decoder.stats.received + 1})",
+                          flush=True)
+                last_rx[0] = w0
+                with ncom_in as t:
                     out = core.on_ncom(data, t)
-            except socket.timeout:
-                t = now_ns()
-                with lock:
-                    out = core.tick(t)
-            except OSError:
-                rx_errors += 1
-                shell.stop.wait(0.01)
-                continue
+                    if out is not None:
+                        pub.put(m.encode(out))
+                        if out.valid:
+                            lat.add(time.monotonic_ns() - w0)  # NCOM receive -> ins/state published
+
+        def tick(t: int) -> None:
+            out = core.tick(t)
             if out is not None:
                 pub.put(m.encode(out))
-                if out.valid:
-                    lat.add(now_ns() - t)  # NCOM receive -> ins/state published
+
+        def heartbeat(t: int) -> None:
             shell.beat(t, m.HEALTH_OK if (core.last is not None and core.last.valid) else m.HEALTH_DEGRADED,
                        note=note)
-        return 0
+
+        shell.every(int(cfg.stale_republish_s * 1e9), tick)
+        shell.every(100_000_000, heartbeat, counted=False)
+        threading.Thread(target=rx, name="estimator-ncom-rx", daemon=True).start()
+        shell.ready()
+        shell.run_timers()
+        return 1 if shell.failed else 0
     finally:
         shell.stop.set()
         sock.close()

@@ -1,5 +1,13 @@
-"""DBC codec of the vehicle CAN: cantools encodes and decodes every signal (no hand bit shifts);
-this module adds the end-to-end protection the DBC documents and strict checks.
+"""DBC codec of the vehicle CAN, compiled once from cantools' database; this module adds the
+end-to-end protection the DBC documents and strict checks.
+
+The signal layouts (start bit, length, sign, scaling, range) are read from cantools' parsed
+database, and each frame is packed / unpacked with integer shifts over those layouts, using
+cantools' own scaled<->raw conversion objects for the rounding: byte-identical to cantools'
+`Message.encode` / `decode` (a hypothesis test compares both over random signal values), at a
+fraction of the cost (~4 us against ~25 us per frame; the gateway sends four per command and the
+lockstep simulator runs 18 per control period). A message with a layout the fast path does not
+cover (big-endian, float or multiplexed signals) is encoded and decoded by cantools itself.
 
 E2E protection (AUTOSAR E2E profile 1-like, see the DBC's file comment): byte 0 is `Crc`, the low
 nibble of byte 1 `AliveCounter`. Crc = CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, not reflected,
@@ -24,7 +32,9 @@ from typing import Any
 import can
 import cantools
 
-DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "vehicle.dbc"
+# dbc/vehicle.dbc: beside the package in the repository (driftgate/dbc links to it), package data
+# in an installed wheel
+DEFAULT_DBC = Path(__file__).parent.parent / "dbc" / "vehicle.dbc"
 
 CRC_SIGNAL = "Crc"
 COUNTER_SIGNAL = "AliveCounter"
@@ -124,6 +134,55 @@ class CounterCheck:
 
 
 # ----------------------------------------------------------------------------- codec
+class _Signal:
+    """One signal's layout, compiled from cantools (little-endian integer signals)."""
+
+    __slots__ = ("name", "shift", "length", "mask", "signed", "to_raw", "scale", "offset", "lo", "hi",
+                 "raw_lo", "raw_hi", "choices")
+
+    def __init__(self, sig) -> None:
+        self.name = sig.name
+        self.shift = sig.start
+        self.length = sig.length
+        self.mask = (1 << sig.length) - 1
+        self.signed = bool(sig.is_signed)
+        conv = sig.conversion
+        self.to_raw = conv.numeric_scaled_to_raw  # cantools' own rounding
+        self.scale, self.offset = conv.scale, conv.offset
+        tol = abs(conv.scale) * 1e-6  # cantools' strict range check tolerance
+        self.lo = None if sig.minimum is None else sig.minimum - tol
+        self.hi = None if sig.maximum is None else sig.maximum + tol
+        self.raw_lo = -(1 << (sig.length - 1)) if self.signed else 0
+        self.raw_hi = (1 << (sig.length - 1)) - 1 if self.signed else self.mask
+        self.choices = frozenset(conv.choices) if conv.choices else frozenset()
+
+
+class _Layout:
+    __slots__ = ("msg", "name", "frame_id", "length", "signals", "payload", "crc_byte", "id_byte", "fast")
+
+    def __init__(self, msg) -> None:
+        self.msg = msg
+        self.name = msg.name
+        self.frame_id = msg.frame_id
+        self.length = msg.length
+        self.fast = not msg.is_multiplexed() and all(
+            s.byte_order == "little_endian" and not s.conversion.is_float for s in msg.signals)
+        self.signals = tuple(_Signal(s) for s in msg.signals) if self.fast else ()
+        self.payload = frozenset(s.name for s in msg.signals if s.name not in E2E_SIGNALS)
+        self.crc_byte = msg.get_signal_by_name(CRC_SIGNAL).start // 8
+        self.id_byte = bytes([msg.frame_id & 0xFF])
+
+
+def _crc_excluding(id_byte: bytes, data: bytes | bytearray, i: int) -> int:
+    crc = 0xFF
+    t = _J1850
+    crc = t[crc ^ id_byte[0]]
+    for k, b in enumerate(data):
+        if k != i:
+            crc = t[crc ^ b]
+    return crc ^ 0xFF
+
+
 class Codec:
     """Encode/decode the frames of a DBC with E2E protection (see module docstring)."""
 
@@ -132,6 +191,8 @@ class Codec:
         self.command_sender = command_sender
         self._by_id = {msg.frame_id: msg for msg in self.db.messages}
         self._by_name = {msg.name: msg for msg in self.db.messages}
+        self._layout = {msg.name: _Layout(msg) for msg in self.db.messages}
+        self._layout_by_id = {lay.frame_id: lay for lay in self._layout.values()}
         self._crc_byte: dict[str, int] = {}
         for msg in self.db.messages:
             names = {s.name for s in msg.signals}
@@ -169,37 +230,57 @@ class Codec:
 
     def frame_crc(self, name: str, data: bytes | bytearray) -> int:
         """CRC of an encoded frame: over the frame id's low byte + every byte but the Crc byte."""
-        msg = self.message(name)
-        i = self._crc_byte[msg.name]
-        return crc8_j1850(bytes([msg.frame_id & 0xFF]) + bytes(data[:i]) + bytes(data[i + 1 :]))
+        lay = self._layout.get(name) if isinstance(name, str) else None
+        if lay is None:
+            lay = self._layout[self.message(name).name]
+        return _crc_excluding(lay.id_byte, data, lay.crc_byte)
 
     # -- encode
     def encode_frame(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
         """Encode any frame (commands, and feedback for the ECU emulation)."""
-        msg = self.message(name)
-        want = set(self.payload_signals(msg.name))
-        got = set(values)
-        if got != want:
-            raise FrameError(BAD_SIGNALS, f"missing {sorted(want - got)}, unknown {sorted(got - want)}", msg.name)
+        lay = self._layout.get(name)
+        if lay is None:
+            raise FrameError(UNKNOWN_ID, f"no frame {name!r} in the DBC") from None
+        if lay.payload != values.keys():
+            got = set(values)
+            raise FrameError(BAD_SIGNALS, f"missing {sorted(lay.payload - got)}, unknown {sorted(got - lay.payload)}",
+                             lay.name)
         for k, v in values.items():
             try:
                 ok = math.isfinite(v)
             except TypeError:
-                raise FrameError(BAD_SIGNALS, f"{k}={v!r} is not a number", msg.name) from None
+                raise FrameError(BAD_SIGNALS, f"{k}={v!r} is not a number", lay.name) from None
             if not ok:
-                raise FrameError(NON_FINITE, f"{k}={v!r}", msg.name)
+                raise FrameError(NON_FINITE, f"{k}={v!r}", lay.name)
         if not 0 <= int(counter) < COUNTER_MODULUS or int(counter) != counter:
-            raise FrameError(COUNTER, f"alive counter {counter!r} outside 0..15", msg.name)
+            raise FrameError(COUNTER, f"alive counter {counter!r} outside 0..15", lay.name)
+        if not lay.fast:
+            return self._encode_cantools(lay, values, int(counter))
+        word = 0
+        for sig in lay.signals:
+            n = sig.name
+            v = values[n] if n in values else (int(counter) if n == COUNTER_SIGNAL else 0)
+            raw = sig.to_raw(v)
+            if raw not in sig.choices and ((sig.lo is not None and v < sig.lo) or (sig.hi is not None and v > sig.hi)):
+                raise FrameError(OUT_OF_RANGE, f"{n}={v} outside [{sig.lo}, {sig.hi}]", lay.name)
+            if not sig.raw_lo <= raw <= sig.raw_hi:
+                raise FrameError(OUT_OF_RANGE, f"{n}={v}: raw {raw} does not fit {sig.length} bits", lay.name)
+            word |= (raw & sig.mask) << sig.shift
+        raw_bytes = bytearray(word.to_bytes(lay.length, "little"))
+        raw_bytes[lay.crc_byte] = _crc_excluding(lay.id_byte, raw_bytes, lay.crc_byte)
+        return bytes(raw_bytes)
+
+    def _encode_cantools(self, lay: _Layout, values: Mapping[str, float], counter: int) -> bytes:
         data: dict[str, Any] = dict(values)
-        data[COUNTER_SIGNAL] = int(counter)
+        data[COUNTER_SIGNAL] = counter
         data[CRC_SIGNAL] = 0
         try:
-            raw = bytearray(msg.encode(data, scaling=True, padding=False, strict=True))
+            raw = bytearray(lay.msg.encode(data, scaling=True, padding=False, strict=True))
         except cantools.database.EncodeError as exc:
-            raise FrameError(OUT_OF_RANGE, str(exc), msg.name) from exc
+            raise FrameError(OUT_OF_RANGE, str(exc), lay.name) from exc
         # Crc is one whole unsigned byte (checked in __init__): setting it through the signal and
         # encoding again gives exactly these bytes with that one byte replaced
-        raw[self._crc_byte[msg.name]] = self.frame_crc(msg.name, raw)
+        raw[lay.crc_byte] = _crc_excluding(lay.id_byte, raw, lay.crc_byte)
         return bytes(raw)
 
     def encode_command(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
@@ -213,30 +294,48 @@ class Codec:
         self, arbitration_id: int, data: bytes | bytearray, *, is_extended: bool = False
     ) -> tuple[str, dict[str, float]]:
         """(frame name, signal values incl. Crc and AliveCounter) or FrameError."""
-        msg = self._by_id.get(arbitration_id)
-        if msg is None:
+        lay = self._layout_by_id.get(arbitration_id)
+        if lay is None:
             raise FrameError(UNKNOWN_ID, f"id 0x{arbitration_id:X}")
+        msg = lay.msg
         if bool(is_extended) != bool(msg.is_extended_frame):
-            raise FrameError(EXTENDED_MISMATCH, f"is_extended={is_extended}", msg.name)
+            raise FrameError(EXTENDED_MISMATCH, f"is_extended={is_extended}", lay.name)
         data = bytes(data)
-        if len(data) != msg.length:
-            raise FrameError(WRONG_LENGTH, f"{len(data)} bytes, expected {msg.length}", msg.name)
-        crc = data[self._crc_byte[msg.name]]
-        want = self.frame_crc(msg.name, data)
+        if len(data) != lay.length:
+            raise FrameError(WRONG_LENGTH, f"{len(data)} bytes, expected {lay.length}", lay.name)
+        crc = data[lay.crc_byte]
+        want = _crc_excluding(lay.id_byte, data, lay.crc_byte)
         if crc != want:
-            raise FrameError(BAD_CRC, f"crc 0x{crc:02X}, expected 0x{want:02X}", msg.name)
+            raise FrameError(BAD_CRC, f"crc 0x{crc:02X}, expected 0x{want:02X}", lay.name)
+        if not lay.fast:
+            return lay.name, self._decode_cantools(lay, data)
+        word = int.from_bytes(data, "little")
+        values: dict[str, Any] = {}
+        for sig in lay.signals:
+            raw = (word >> sig.shift) & sig.mask
+            if sig.signed and raw >> (sig.length - 1):
+                raw -= 1 << sig.length
+            v = raw * sig.scale + sig.offset  # cantools' raw_to_scaled, the same expression
+            if (sig.lo is not None and v < sig.lo - 0.5 * abs(sig.scale)) or \
+                    (sig.hi is not None and v > sig.hi + 0.5 * abs(sig.scale)):
+                raise FrameError(OUT_OF_RANGE, f"{sig.name}={v} outside [{sig.lo}, {sig.hi}]", lay.name)
+            values[sig.name] = v
+        return lay.name, values
+
+    def _decode_cantools(self, lay: _Layout, data: bytes) -> dict[str, Any]:
+        msg = lay.msg
         try:
             values = msg.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
         except cantools.database.DecodeError as exc:  # pragma: no cover - length checked above
-            raise FrameError(WRONG_LENGTH, str(exc), msg.name) from exc
+            raise FrameError(WRONG_LENGTH, str(exc), lay.name) from exc
         for sig in msg.signals:
             v = values[sig.name]
             tol = 0.5 * abs(sig.scale)
             if (sig.minimum is not None and v < sig.minimum - tol) or (
                 sig.maximum is not None and v > sig.maximum + tol
             ):
-                raise FrameError(OUT_OF_RANGE, f"{sig.name}={v} outside [{sig.minimum}, {sig.maximum}]", msg.name)
-        return msg.name, dict(values)
+                raise FrameError(OUT_OF_RANGE, f"{sig.name}={v} outside [{sig.minimum}, {sig.maximum}]", lay.name)
+        return dict(values)
 
 
 class FrameReceiver:
@@ -275,18 +374,21 @@ class FrameSender:
         self.counters[name] = (self.counters[name] + 1) % COUNTER_MODULUS
         return self.codec.frame_id(name), data
 
-    def send(self, bus, frames: Iterable[tuple[str, Mapping[str, float]]]) -> tuple[int, int]:
-        """Encode each (name, values) and send it on the python-can `bus`, in order; a frame that
-        cannot be encoded or sent is skipped. Returns (sent, failed)."""
-        sent = failed = 0
-        for name, values in frames:
-            try:
-                fid, data = self.encode(name, values)
-                bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-                sent += 1
-            except (FrameError, can.CanError):
-                failed += 1
-        return sent, failed
+
+
+def send_frames(bus, frames: Iterable[tuple[int, bytes]], t_ns: int | None = None) -> tuple[int, int]:
+    """Send encoded (arbitration id, data) classic frames on the python-can `bus`, in order; a frame
+    the bus refuses is skipped. `t_ns`: the sender's clock, as the frames' timestamp (a bus that
+    preserves timestamps, like the Zenoh bus of the services, carries it). Returns (sent, failed)."""
+    sent = failed = 0
+    ts = 0.0 if t_ns is None else t_ns * 1e-9
+    for fid, data in frames:
+        try:
+            bus.send(can.Message(timestamp=ts, arbitration_id=fid, data=data, is_extended_id=False))
+            sent += 1
+        except can.CanError:
+            failed += 1
+    return sent, failed
 
 
 _default: Codec | None = None

@@ -1,41 +1,39 @@
 """`driftgate gateway --config FILE`: the only process that owns the vehicle CAN bus.
 
+The service is the gateway node (gateway/node.py: safety core, DBC codec, feedback assembly) plus
+its transport:
+
 - python-can bus from the config: `can_interface = "zenoh"` in simulation (the bus rides on the
   service's own Zenoh session), `socketcan` / `vector` on the car (`can_channel`, `can_bitrate`).
-- `control/command` -> GatewayCore.on_command -> the shaped command is encoded with the DBC
-  (alive counter + CRC) and sent at once: DRIFT_STEER_CMD, DRIFT_TORQUE_CMD, DRIFT_BRAKE_CMD,
-  DRIFT_MODE_CMD (mode last), right in the Zenoh callback that delivered the command (no hand-off
-  to another thread). A command's time is its receive time in this process. The callback, the
-  CAN receive thread and the timer share one lock around the core.
-- 100 Hz timer: GatewayCore.tick (watchdog, safe-stop frames), per-frame feedback timeouts.
-- Feedback frames (FrameReceiver: CRC, alive counter) -> `vehicle/feedback`, published when a
-  cycle completes (VEHICLE_STATUS, the ECU's last frame of each 10 ms cycle), i.e. at 100 Hz;
-  if frames stop, the timer publishes it flagged invalid.
-- `gateway/status` at 10 Hz; `operator/arm` -> GatewayCore.on_operator. The operator key is a held
-  key (key table: stale = released): with `operator_deadman`, no operator message for
-  `operator_stale_s` while ARMED/ACTIVE counts as a disarm request.
+- `control/command` -> the node -> its four frames sent at once, in the Zenoh callback that
+  delivered the command (no hand-off to another thread). `operator/arm` -> the node.
+- A receive thread: feedback frames -> the node -> `vehicle/feedback` when a cycle completes.
+- The 100 Hz timer on the injected clock (watchdog, safe-stop frames, stale feedback, the
+  operator dead-man, `gateway/status` at 10 Hz) and the heartbeat.
+
+The command callback, the receive thread and the timer share the shell's lock: the node sees one
+event at a time, stamped with the shell's clock (CLOCK_MONOTONIC on the car, the simulated time
+in `up --sim`), never with a stamp the sender chose.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 
 import can
-import msgspec
 
 from driftgate.bus import messages as m
-from driftgate.bus.service import (ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, now_ns,
-                                   service_main, sleep_until_ns)
+from driftgate.bus.service import ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, service_main
 
 SERVICE = "gateway"
-FEEDBACK_FRAMES = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
 
 
 class GatewayServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
     can_interface: str = "zenoh"  # zenoh | socketcan | vector | ...
     can_channel: str = "vehicle"
     can_bitrate: int = 0  # 0: leave to the interface
-    dbc: str = ""  # empty: dbc/vehicle.dbc
+    dbc: str = ""  # empty: the DBC shipped with driftgate (dbc/vehicle.dbc)
     feedback_timeout_s: float = 0.05
     operator_deadman: bool = True
     operator_stale_s: float = 0.5
@@ -51,7 +49,7 @@ def check_gateway_config(cfg: GatewayServiceConfig, where: str = "config") -> No
     if not 0 < cfg.operator_stale_s <= 10.0:
         raise ConfigFileError(f"{where}: operator_stale_s={cfg.operator_stale_s}: expected (0, 10]")
     try:
-        core_config(cfg)
+        node_config(cfg)
     except ValueError as exc:
         raise ConfigFileError(f"{where}: {exc}") from None
 
@@ -67,143 +65,70 @@ def core_config(cfg: GatewayServiceConfig):
     return GatewayConfig(steer_rate_radps=cfg.steer_rate_radps, brake_max_nm=cfg.brake_max_nm, safe_stop=ss)
 
 
-class FeedbackAssembler:
-    """Feedback frames -> VehicleFeedback (clock-free): latest values per frame, per-frame timeouts."""
+def node_config(cfg: GatewayServiceConfig):
+    from driftgate.gateway.node import GatewayNodeConfig
 
-    def __init__(self, timeout_ns: int):
-        self.timeout_ns = timeout_ns
-        self.values: dict[str, dict[str, float]] = {}
-        self.last_ns: dict[str, int] = {}
-        self.timed_out: set[str] = set()
-        self.timeouts = 0
-        self.seq = 0
-
-    def on_frame(self, name: str, values: dict[str, float], t_ns: int) -> None:
-        self.values[name] = values
-        self.last_ns[name] = t_ns
-        self.timed_out.discard(name)
-
-    def check(self, t_ns: int) -> bool:
-        """True when every feedback frame is fresh; counts each frame's transition to timed out."""
-        ok = True
-        for n in FEEDBACK_FRAMES:
-            last = self.last_ns.get(n)
-            if last is None or t_ns - last > self.timeout_ns:
-                ok = False
-                if last is not None and n not in self.timed_out:
-                    self.timed_out.add(n)
-                    self.timeouts += 1
-        return ok
-
-    def feedback(self, t_ns: int) -> m.VehicleFeedback | None:
-        if not self.values:
-            return None
-        v = self.values
-        fresh = self.check(t_ns)
-        ws = v.get("WHEEL_SPEEDS", {})
-        self.seq += 1
-        return m.VehicleFeedback(
-            t_ns=t_ns,
-            steer_angle_rad=float(v.get("STEER_FB", {}).get("SteerAngle", 0.0)),
-            engine_torque_nm=float(v.get("ENGINE_FB", {}).get("EngineTorque", 0.0)),
-            brake_torque_nm=float(v.get("BRAKE_FB", {}).get("BrakeTorque", 0.0)),
-            wheel_speed_rear_radps=0.5 * float(ws.get("WheelSpeedRL", 0.0) + ws.get("WheelSpeedRR", 0.0)),
-            wheel_speed_fl_radps=float(ws.get("WheelSpeedFL", 0.0)),
-            wheel_speed_fr_radps=float(ws.get("WheelSpeedFR", 0.0)),
-            drift_mode=int(v.get("VEHICLE_STATUS", {}).get("DriftMode", 0)),
-            valid=fresh,
-            seq=self.seq,
-        )
-
-
-def command_frames(shaped) -> list[tuple[str, dict[str, float]]]:
-    """The four command frames of one shaped command. `CmdSeq` is the low 16 bits of the
-    ControlCommand.seq the set-points were shaped from (the DBC's definition, used to match a frame
-    to its command, e.g. by `driftgate bench latency`); frames the gateway sends on its own timer
-    (SAFE_STOP profile) repeat the last one, so a frame is "computed from" command N only when it
-    is the first to carry N."""
-    seq = shaped.source_seq % 65536
-    return [
-        ("DRIFT_STEER_CMD", {"SteerAngleCmd": shaped.steer_angle_rad, "CmdSeq": seq}),
-        ("DRIFT_TORQUE_CMD", {"EngineTorqueCmd": shaped.engine_torque_nm, "CmdSeq": seq}),
-        ("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": shaped.brake_torque_nm, "CmdSeq": seq}),
-        ("DRIFT_MODE_CMD", {"Mode": shaped.mode, "CmdSeq": seq}),
-    ]
+    return GatewayNodeConfig(core=core_config(cfg), feedback_timeout_ns=int(cfg.feedback_timeout_s * 1e9),
+                             operator_deadman=cfg.operator_deadman, operator_stale_ns=int(cfg.operator_stale_s * 1e9))
 
 
 def open_bus(cfg: GatewayServiceConfig, shell: Shell):
     if cfg.can_interface == "zenoh":
-        return can.Bus(interface="zenoh", channel=cfg.can_channel, vehicle=cfg.vehicle, session=shell.session)
+        # frames carry the sender's injected clock (DESIGN: can/<bus> frames keep their t_ns)
+        return can.Bus(interface="zenoh", channel=cfg.can_channel, vehicle=cfg.vehicle, session=shell.session,
+                       preserve_timestamps=True)
     kw = {"bitrate": cfg.can_bitrate} if cfg.can_bitrate else {}
     return can.Bus(interface=cfg.can_interface, channel=cfg.can_channel, **kw)
 
 
 def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
-    from driftgate.gateway.codec import Codec, FrameError, FrameReceiver, FrameSender
-    from driftgate.gateway.core import GatewayCore
+    from driftgate.bus import keys
+    from driftgate.gateway.codec import Codec, send_frames
+    from driftgate.gateway.node import TIMER_PERIOD_NS, GatewayNode
 
-    core = GatewayCore(core_config(cfg))
-    codec = Codec(cfg.dbc) if cfg.dbc else Codec()
-    sender = FrameSender(codec)
-    receiver = FrameReceiver(codec)
-    fbs = FeedbackAssembler(int(cfg.feedback_timeout_s * 1e9))
-    counts = {"frames_tx": 0, "frames_rx": 0, "tx_errors": 0}
-    # One lock around the core, the bus writes and the counters. Three sources take it: the Zenoh
-    # callback of control/command (shapes and sends at once, in that thread), the CAN receive
-    # thread (feedback frames) and the 100 Hz timer in the main thread (watchdog, safe stop,
-    # status); so the core sees one event at a time, in the order they got the lock.
-    lock = threading.Lock()
+    node = GatewayNode(node_config(cfg), Codec(cfg.dbc) if cfg.dbc else Codec())
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
+    can_key = f"can/{cfg.can_channel}"
+    keys.can_key(cfg.vehicle, cfg.can_channel)  # a valid key chunk (checked at config load too)
     bus = None
     try:
         bus = open_bus(cfg, shell)
         fb_pub = shell.publisher("vehicle/feedback")
         st_pub = shell.publisher("gateway/status", express=False)
-        ev = {"last_operator": None, "last_cmd_rx": 0, "last_core_t": 0, "prev_state": core.state}
         lat = LatencyWindow()
+        counts = {"tx_errors": 0}
+        gaps = {"last": 0, "n": 0}  # wall clock: where a late chain was late
 
-        def send_shaped(shaped) -> None:
-            sent, failed = sender.send(bus, command_frames(shaped))
-            counts["frames_tx"] += sent
-            counts["tx_errors"] += failed
+        def send(frames) -> None:
+            if frames:
+                sent, failed = send_frames(bus, frames, shell.now())
+                shell.counts.publish(can_key, sent)  # what went on the bus (the lockstep protocol's count)
+                if failed:
+                    counts["tx_errors"] += failed
+                    node.send_errors += failed
 
-        def note_state(t: int, where: str) -> None:
-            """Log the moment of a SAFE_STOP with what the gateway knew (the diagnosis of a trip)."""
-            if core.state != ev["prev_state"] and core.state == m.MODE_SAFE_STOP:
-                last = ev["last_cmd_rx"]
-                print(f"gateway: SAFE_STOP ({core.arming.safe_stop_reason}) on {where}: last command received "
-                      f"{(t - last) * 1e-6 if last else float('nan'):.1f} ms ago", flush=True)
-            ev["prev_state"] = core.state
-
-        def core_time(t: int) -> int:
-            """Never before a time the core has already seen (the three sources race for the lock)."""
-            ev["last_core_t"] = max(t, ev["last_core_t"])
-            return ev["last_core_t"]
+        def say_events() -> None:
+            for line in node.events:
+                print(f"gateway: {line}", flush=True)
+            node.events.clear()
 
         def on_command(msg: m.ControlCommand, t: int) -> None:
-            # the command's time is when it reached this process (the Zenoh callback's stamp)
-            with lock:
-                if shell.stop.is_set():
-                    return
-                ev["last_cmd_rx"] = t
-                send_shaped(core.on_command(msg, core_time(t)))
-                lat.add(now_ns() - t)  # command receive -> its four frames on the bus
-                note_state(t, "command")
+            w0 = time.monotonic_ns()
+            gap = w0 - gaps["last"]
+            if gaps["last"] and gap > 20_000_000 and not shell.simulated and gaps["n"] < 50:
+                gaps["n"] += 1
+                print(f"gateway: no control/command for {gap * 1e-6:.1f} ms before t={w0 * 1e-9:.3f} s", flush=True)
+            gaps["last"] = w0
+            send(node.on_command(msg, t))
+            lat.add(time.monotonic_ns() - w0)  # command receive -> its four frames on the bus
+            say_events()
 
         def on_arm(msg: m.OperatorArm, t: int) -> None:
-            with lock:
-                ev["last_operator"] = t
-                core.on_operator(msg, core_time(t))
-                note_state(t, "operator")
+            node.on_operator(msg, t)
+            say_events()
 
-        def on_frame(name: str, values: dict, t: int) -> None:
-            fbs.on_frame(name, values, t)
-            if name == "VEHICLE_STATUS":
-                fb = fbs.feedback(t)
-                if fb is not None:
-                    core.on_feedback(fb)
-                    fb_pub.put(m.encode(fb))
+        can_in = shell.input(can_key)  # declared before ready(): the count exists from the start
 
         def can_rx() -> None:
             while not shell.stop.is_set():
@@ -213,67 +138,38 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                     return
                 if msg is None:
                     continue
-                t = now_ns()
-                with lock:
-                    try:
-                        name, values = receiver.receive(msg.arbitration_id, bytes(msg.data), is_extended=msg.is_extended_id)
-                    except FrameError:
-                        continue
-                    if name in FEEDBACK_FRAMES:
-                        counts["frames_rx"] += 1
-                        on_frame(name, values, t)
+                with can_in as t:
+                    fb = node.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, t)
+                    if fb is not None:
+                        fb_pub.put(m.encode(fb))
+
+        def timer(t: int) -> None:
+            node.decode_errors = shell.errors.total
+            out = node.on_timer(t)
+            send(out.frames)
+            say_events()
+            if out.feedback is not None:
+                fb_pub.put(m.encode(out.feedback))  # stale: tell the controller and the estimator
+            if out.status is not None:
+                st_pub.put(m.encode(out.status))
+
+        def heartbeat(t: int) -> None:
+            health = m.HEALTH_OK if node.state != m.MODE_SAFE_STOP else m.HEALTH_DEGRADED
+            shell.beat(t, health, note=f"{m.MODE_NAMES[node.state]} {node.core.arming.safe_stop_reason} "
+                                       f"tx_errors={counts['tx_errors']} {lat.text()}")
 
         shell.subscribe("control/command", on_command)
         shell.subscribe("operator/arm", on_arm)
+        shell.every(TIMER_PERIOD_NS, timer)
+        shell.every(100_000_000, heartbeat, counted=False)
         threading.Thread(target=can_rx, name="gateway-can-rx", daemon=True).start()
-        print(f"gateway: CAN {cfg.can_interface}/{cfg.can_channel}", flush=True)
-        period = 10_000_000
-        next_tick = now_ns() + period
-        next_status = now_ns()
-        status_seq = 0
-
-        def timer(t: int, late_ms: float) -> None:
-            nonlocal next_status, status_seq
-            last_op = ev["last_operator"]
-            if cfg.operator_deadman and core.state in (m.MODE_ARMED, m.MODE_ACTIVE) and (
-                    last_op is None or t - last_op > cfg.operator_stale_s * 1e9):
-                core.on_operator(m.OperatorArm(request=m.MODE_OFF, operator="deadman"), t)
-            shaped = core.tick(core_time(t))
-            note_state(t, f"timer, {late_ms:.1f} ms late")
-            if shaped is not None:
-                send_shaped(shaped)
-            if fbs.values and not fbs.check(t):
-                fb = fbs.feedback(t)  # stale: tell the controller
-                if fb is not None:
-                    fb_pub.put(m.encode(fb))
-            if t >= next_status:
-                next_status = t + 100_000_000
-                status_seq += 1
-                e = receiver.errors
-                st = msgspec.structs.replace(
-                    core.status(t, status_seq), frames_tx=counts["frames_tx"], frames_rx=counts["frames_rx"],
-                    crc_errors=e.get("bad_crc", 0), counter_errors=e.get("counter", 0),
-                    frame_timeouts=fbs.timeouts, decode_errors=shell.errors.total)
-                st_pub.put(m.encode(st))
-                health = m.HEALTH_OK if core.state != m.MODE_SAFE_STOP else m.HEALTH_DEGRADED
-                shell.beat(t, health, note=f"{m.MODE_NAMES[core.state]} {core.arming.safe_stop_reason} {lat.text()}")
-
+        print(f"gateway: CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock", flush=True)
         shell.ready()
-        while not shell.stop.is_set():
-            sleep_until_ns(next_tick, shell.stop)
-            t = now_ns()
-            if t < next_tick:
-                continue  # stopped early
-            late_ms = (t - next_tick) * 1e-6
-            next_tick += period
-            if t - next_tick > 10 * period:
-                next_tick = t + period  # fell far behind: re-base the timer
-            with lock:
-                timer(now_ns(), late_ms)
-        return 0
+        shell.run_timers()
+        return 1 if shell.failed else 0
     finally:
         shell.stop.set()
-        with lock:  # no callback may write to a bus that is shutting down
+        with shell.lock:  # no callback may write to a bus that is shutting down
             if bus is not None:
                 bus.shutdown()
         if own:

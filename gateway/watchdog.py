@@ -1,7 +1,8 @@
 """Command watchdog on the caller's (simulated or real) clock.
 
-Trips when no fresh command arrived within `timeout_ns` (30 ms), or when a
-command's sequence number stalls (equal to the last) or goes back. A command
+Trips when no fresh command arrived for `timeout_ns` (30 ms: a command is fresh for less than
+that, so at the 100 Hz timer tick 30 ms after the last good command the gateway is already in
+SAFE_STOP), or when a command's sequence number stalls (equal to the last) or goes back. A command
 whose payload was rejected (NaN/inf) still advances the sequence check but does
 not count as fresh, so a controller that keeps sending garbage trips it too.
 After a trip the sequence baseline follows the newest number, so a restarted
@@ -25,8 +26,8 @@ class CommandWatchdog:
         self.last_fresh_ns: int | None = None
 
     def fresh(self, t_ns: int) -> bool:
-        """A good command arrived no longer than `timeout_ns` ago."""
-        return self.last_fresh_ns is not None and 0 <= t_ns - self.last_fresh_ns <= self.timeout_ns
+        """A good command arrived less than `timeout_ns` ago."""
+        return self.last_fresh_ns is not None and 0 <= t_ns - self.last_fresh_ns < self.timeout_ns
 
     def on_command(self, seq: int, t_ns: int, payload_ok: bool = True) -> str | None:
         """Register a command; returns a trip reason or None.

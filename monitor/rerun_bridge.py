@@ -1,9 +1,10 @@
 """Rerun bridge: logs driftgate's state, commands and controller debug to one Rerun entity tree.
 
-Used by `driftgate sim --rrd FILE` (in process, through the runner's `observer` hook, see
-`SimRecorder`) and by the monitor service (live, from `control/debug`, `ins/state`,
-`control/command`: `log_control_debug`, `log_ins_state`, `log_command`). Never in the control path:
-the bridge only reads what it is given.
+Used by the monitor service (live, from `control/debug`, `ins/state`, `control/command`,
+`vehicle/feedback`, `gateway/status`: `log_control_debug`, `log_ins_state`, `log_command`, ...)
+and by `driftgate sim --rrd FILE`, which feeds the same wire messages from the in-process chain
+through the same `MonitorCore` (monitor/service.py). It reads the wire and nothing else: it imports
+nothing from the controller. Never in the control path: the bridge only reads what it is given.
 
 Entity tree (DESIGN.md "Rerun"; constants in blueprint.py)::
 
@@ -53,7 +54,7 @@ import numpy as np
 import rerun as rr
 
 from driftgate.bus.messages import MODE_NAMES, ControlCommand, ControlDebug, GatewayStatus, InsState, VehicleFeedback
-from driftgate.controller.modes import Mode
+from driftgate.bus.messages import ControllerMode as Mode
 
 from . import blueprint as bp
 
@@ -501,79 +502,3 @@ class RerunBridge:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-# ----------------------------------------------------------------------------------------
-# Controller -> ControlDebug (what the controller service publishes on control/debug).
-# ----------------------------------------------------------------------------------------
-def control_debug_from_controller(ctrl: Any, t_ns: int, *, tangent_space: bool = True, seq: int = 0,
-                                  source_seq: int = 0) -> ControlDebug:
-    """A ControlDebug from a controller core after its `step()`.
-
-    Prediction: `ctrl.predictor.horizon` rows (x, y, psi, beta), `pred_t_s` absolute sim times.
-    Tangent space (DriftController in a drift mode only): demand, projected, status and, if
-    `tangent_space`, the boundary and fold (`ctrl.tangent_space()`, ~70 us: call it decimated).
-    Controllers without these attributes (GripController) give what they have.
-    """
-    from driftgate.controller.predictor import P_BETA, P_PSI, P_X, P_Y
-
-    mode = int(getattr(ctrl, "mode", 0))
-    kw: dict[str, Any] = {"t_ns": int(t_ns), "seq": seq, "source_seq": source_seq, "mode": mode}
-    pred = getattr(ctrl, "predictor", None)
-    if pred is not None:
-        h = pred.horizon
-        t0 = t_ns * 1e-9
-        kw.update(
-            pred_t_s=(t0 + pred.dt * np.arange(h.shape[0])).tolist(),
-            pred_x_m=h[:, P_X].tolist(), pred_y_m=h[:, P_Y].tolist(),
-            pred_psi_rad=h[:, P_PSI].tolist(), pred_beta_rad=h[:, P_BETA].tolist(),
-        )
-    m = getattr(ctrl, "last_match", None)
-    if m is not None:
-        kw.update(r_ref_radps=float(m.r_ref), beta_ref_rad=float(m.beta_ref), v_ref_mps=float(m.V_ref),
-                  e_lat_m=float(m.e), dphi_rad=float(m.dphi), s_m=float(m.s))
-    d = getattr(ctrl, "debug", None)
-    if d is not None and _drift_mode(mode):
-        kw.update(
-            ts_status=int(d.status), ts_demand=[float(d.demand[0]), float(d.demand[1])],
-            ts_projected=[float(d.projected[0]), float(d.projected[1])],
-            gamma_des_rad=float(d.gamma_des), omega_des_radps=float(d.omega_des), fxr_des_n=float(d.fxr_des),
-            r_syn_radps=float(d.r_syn), v_eq_mps=float(d.V_eq),
-        )
-        if tangent_space and hasattr(ctrl, "tangent_space"):
-            boundary, fold = ctrl.tangent_space()
-            kw.update(
-                ts_boundary_rdot_radps2=boundary[:, 0].tolist(), ts_boundary_phidot_radps=boundary[:, 1].tolist(),
-                ts_fold_rdot_radps2=fold[:, 0].tolist(), ts_fold_phidot_radps=fold[:, 1].tolist(),
-            )
-    return ControlDebug(**kw)
-
-
-class SimRecorder:
-    """The runner's `observer`: feeds a RerunBridge from the lockstep simulation.
-
-    Called as observer(k, t, plant, controller, cmd, match_result) once per controller step with
-    the plant state before that period's integration (the same instant as the log row)."""
-
-    def __init__(self, bridge: RerunBridge, reference: Mapping[str, np.ndarray] | None = None):
-        self.bridge = bridge
-        if reference is not None:
-            bridge.log_track(reference)
-
-    def __call__(self, k: int, t: float, plant: Any, controller: Any, cmd: ControlCommand, m: Any) -> None:
-        from driftgate.vehicle import two_track as tt
-
-        x = plant.x
-        vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
-        V = math.hypot(vx, vy)
-        state = {
-            "x": float(x[tt.S_X]), "y": float(x[tt.S_Y]), "psi": float(x[tt.S_PSI]),
-            "beta": math.atan2(vy, vx) if V > 0.5 else 0.0, "r": float(x[tt.S_R]), "V": V,
-            "delta": float(x[tt.S_DELTA]), "tau": float(x[tt.S_TAU]), "brake": float(x[tt.S_TB]),
-            "e_lat": float(m.e), "beta_ref": float(m.beta_ref), "r_ref": float(m.r_ref), "V_ref": float(m.V_ref),
-            "mode": int(cmd.mode),
-        }
-        debug = None
-        if self.bridge.due:
-            debug = control_debug_from_controller(controller, int(round(t * 1e9)), seq=k)
-        self.bridge.log_step(t, state, cmd, debug)

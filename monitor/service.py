@@ -4,7 +4,7 @@ Subscribes `ins/state`, `control/command`, `control/debug`, `vehicle/feedback` a
 `gateway/status` of one vehicle and streams them through the RerunBridge to the configured
 sinks: a gRPC server on a loopback address that a viewer connects to (`rerun --connect
 rerun+http://127.0.0.1:9876/proxy`), an existing viewer's URL, a spawned native viewer and/or
-an .rrd file. The reference path of the configured scenario is drawn as `world/track`.
+an .rrd file. The reference path of the configured mission is drawn as `world/track`.
 
 Never in the control path: it publishes nothing but its heartbeat. Zenoh callbacks only decode
 (malformed payloads counted and dropped, bus/service.py) and append to a bounded queue; when the
@@ -21,16 +21,18 @@ import threading
 import urllib.parse
 from typing import Any
 
+from driftgate.bus import keys
 from driftgate.bus import messages as m
 from driftgate.bus.service import ConfigFileError, ServiceConfig, Shell, check_config, now_ns, service_main
 
 SERVICE = "monitor"
-TOPICS = ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status")
+# what the monitor reads: the key table's entries it is a reader of
+TOPICS = tuple(s.name for s in keys.subscribed_by("monitor") if not s.is_family)
 
 
 class MonitorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
-    scenario: str = "figure8"  # reference path drawn as world/track ("" = none)
-    overrides: list[str] = []  # scenario overrides, as the controller's
+    mission: str = "figure8"  # its reference path is drawn as world/track ("" = none)
+    overrides: list[str] = []  # mission overrides, as the controller's
     grpc_addr: str = "127.0.0.1:9876"  # host a gRPC server here, or "rerun+http://HOST:PORT/proxy"; "" = none
     rrd_path: str = ""  # also write an .rrd recording ("" = none)
     spawn_viewer: bool = False  # start a native viewer on this machine (needs a screen)
@@ -41,8 +43,8 @@ class MonitorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=Tru
 
 
 def check_monitor_config(cfg: MonitorServiceConfig, where: str = "config") -> None:
+    from driftgate.mission.config import SettingsError, mission_with_overrides
     from driftgate.monitor.rerun_bridge import parse_grpc_addr
-    from driftgate.simulator.scenario import ScenarioError, apply_overrides, load_scenario
 
     check_config(cfg, where)
     if cfg.grpc_addr:
@@ -65,10 +67,10 @@ def check_monitor_config(cfg: MonitorServiceConfig, where: str = "config") -> No
         raise ConfigFileError(f"{where}: queue_size={cfg.queue_size}: expected 10..1000000")
     if not 0.01 <= cfg.flush_period_s <= 10.0:
         raise ConfigFileError(f"{where}: flush_period_s={cfg.flush_period_s}: expected 0.01..10")
-    if cfg.scenario:
+    if cfg.mission:
         try:
-            apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
-        except ScenarioError as exc:
+            mission_with_overrides(cfg.mission, list(cfg.overrides))
+        except SettingsError as exc:
             raise ConfigFileError(f"{where}: {exc}") from None
 
 
@@ -138,12 +140,12 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
         bridge = RerunBridge(f"{cfg.vehicle}-live", spawn=cfg.spawn_viewer, save_path=cfg.rrd_path or None,
                              grpc_addr=cfg.grpc_addr or None, decimation=cfg.decimation,
                              viewer_port=cfg.viewer_port)
-        if cfg.scenario:
-            from driftgate.simulator.scenario import apply_overrides, load_scenario
-            from driftgate.simulator.world import build_world
+        if cfg.mission:
+            from driftgate.mission.build import build_mission
+            from driftgate.mission.config import mission_with_overrides
 
-            world = build_world(apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides)))
-            bridge.log_track(world.traj.to_table())
+            mission = build_mission(mission_with_overrides(cfg.mission, list(cfg.overrides)))
+            bridge.log_track(mission.traj.to_table())
         core = MonitorCore(bridge)
         for name in TOPICS:
             shell.subscribe(name, make_cb(name))

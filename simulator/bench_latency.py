@@ -83,7 +83,7 @@ class LatencyProbe:
 
     # --- the up.main probe protocol -----------------------------------------------------------
     def attach(self, session, vehicle: str) -> None:
-        self.rt_offset_ns = realtime_offset_ns()
+        self.rt_offset_ns = 0  # the gateway stamps its frames with its injected clock: CLOCK_MONOTONIC here
         def rec(into):
             def cb(sample) -> None:
                 into.append((time.monotonic_ns(), sample.payload.to_bytes()))
@@ -352,7 +352,7 @@ def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int,
     probe = LatencyProbe()
     args = argparse.Namespace(sim=True, scenario=scenario, set=[], duration=float(duration_s), out=str(out),
                               endpoint=endpoint, ncom_port=int(ncom_port), startup_timeout=180.0,
-                              stop_on_complete=False, realtime=realtime)
+                              stop_on_complete=False, realtime=realtime, clock="wall")
     rc = up.main(args, probe=probe)
     if probe.t_active_ns is None:
         print("driftgate: bench latency: the gateway never became ACTIVE; nothing measured", file=sys.stderr)

@@ -1,16 +1,24 @@
-"""Lockstep simulation: plant at 1 kHz, controller at 100 Hz, deterministic for a seed.
+"""Lockstep simulation of the whole chain in one process, deterministic for a seed.
 
-Each controller period: the sensors sample the plant (INS + CAN feedback), the
-controller core computes a command from them, the plant integrates ten 1 ms
-ticks with it. Ground truth is matched to the reference by a separate path
-matcher (the controller has its own, on measured data) and logged once per
-10 ms. The run aborts on spin-out (DESIGN.md definition) and ends when the car
-has come to rest at the end of the manoeuvre or the time budget is spent.
+`driftgate sim` runs every core the services run, in their order (DESIGN.md "one chain"):
+
+    plant -> OxTS emulation (72 NCOM bytes) -> estimator core -> controller node -> gateway node
+    (filters, arming, watchdog) -> DBC frames -> ECU emulation (CRC/counter checks, driver
+    fallback) -> plant actuators;   ECU feedback frames -> gateway -> vehicle/feedback ->
+    estimator and controller;   gateway timer, estimator staleness, the operator's arming key.
+
+The car's side is `simulator/drive.py` (the same loop the simulator service runs); `Chain` is its
+port here: each delivery calls the in-car nodes directly, in the order the messages take between
+the processes, and returns when the cascade has run, which is what the simulated clock's lockstep
+protocol waits for in `up --sim`. So `up --sim --clock sim` and this runner produce the same log.
+
+The plant runs at 1 kHz, the controller at 100 Hz (one INS packet per period); the run aborts
+on spin-out (DESIGN.md definition) and ends when the car has come to rest at the end of the
+manoeuvre or the time budget is spent (simulator/truthlog.py).
 """
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -18,24 +26,25 @@ from typing import Callable
 import msgspec
 import numpy as np
 
+from driftgate.bus import messages as m
+from driftgate.bus.clock import PeriodicTimer
 from driftgate.controller.base import ControllerCore, make_controller
-from driftgate.controller.path_matching import PathMatcher
+from driftgate.controller.node import ControllerNode
+from driftgate.estimator.core import EstimatorConfig, EstimatorCore
+from driftgate.gateway.codec import Codec
+from driftgate.gateway.node import TIMER_PERIOD_NS, GatewayNode, GatewayNodeConfig
 from driftgate.vehicle import two_track as tt
 
-from .metrics import SPIN_BETA_RAD, SPIN_LATERAL_M, compute_metrics
-from .plant import Plant
+from . import operator as op
+from .car import DEFAULT_ORIGIN, SimCar
+from .drive import drive
+from .metrics import compute_metrics
 from .scenario import Scenario
-from .sensors import Sensors
+from .truthlog import LOG_BOOL_COLUMNS, LOG_FLOAT_COLUMNS, LOG_INT_COLUMNS, TruthLog, max_rows  # noqa: F401
 from .world import World, build_world, expected_duration_s
 
-LOG_FLOAT_COLUMNS = (
-    "t", "x", "y", "psi", "beta", "r", "V", "vx", "vy", "omega", "omega_meas",
-    "delta", "delta_cmd", "tau", "tau_cmd", "brake", "brake_cmd",
-    "s", "e_lat", "dphi", "beta_ref", "r_ref", "V_ref", "kappa_ref",
-    "ax", "ay", "mu_rear", "fz_rl", "fz_rr",
-)
-LOG_INT_COLUMNS = ("mode",)
-LOG_BOOL_COLUMNS = ("in_drift_phase", "path_done")
+ESTIMATOR_TICK_NS = 10_000_000  # the estimator service's staleness check
+PRE_ROLL_NS = 500_000_000  # a drift start: the hand-over runs this long before time 0
 
 
 class SimResult(msgspec.Struct):
@@ -46,6 +55,7 @@ class SimResult(msgspec.Struct):
     start_xy: tuple[float, float]
     equilibrium: dict | None
     plant_nfev: int
+    chain: dict[str, int] = {}
 
 
 def initial_plant_state(world: World) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -68,114 +78,137 @@ def initial_plant_state(world: World) -> tuple[np.ndarray, tuple[float, float, f
     return xs, (eq2.steer_rad, eq2.engine_torque_nm, 0.0)
 
 
+class Chain:
+    """The in-car nodes wired by direct calls: the lockstep `Port` of simulator/drive.py.
+
+    `observer(name, msg)` (optional) sees every wire message as the chain produces it (key suffix
+    and message: what a monitor on the bus would see), e.g. monitor.service.MonitorCore."""
+
+    def __init__(self, car: SimCar, estimator: EstimatorCore, controller: ControllerNode, gateway: GatewayNode,
+                 operator: op.OperatorScript, truth_log: TruthLog,
+                 observer: Callable[[str, msgspec.Struct], None] | None = None,
+                 progress: Callable[[float], None] | None = None):
+        self.car, self.est, self.ctrl, self.gw, self.op = car, estimator, controller, gateway, operator
+        self.log = truth_log
+        self.observer = observer
+        self.progress = progress
+        self.gw_timer = PeriodicTimer(TIMER_PERIOD_NS)
+        self.est_timer = PeriodicTimer(ESTIMATOR_TICK_NS)
+        self.op_timer = PeriodicTimer(op.PERIOD_NS, op.PHASE_NS)
+        self.events: list[str] = []
+
+    def _see(self, name: str, msg) -> None:
+        if self.observer is not None:
+            self.observer(name, msg)
+
+    # --- Port ----------------------------------------------------------------------------------
+    def instant(self, t: int) -> None:
+        """The clock's phase 1 at t: every timer due, in the services' order."""
+        if self.gw_timer.due(t):
+            out = self.gw.on_timer(t)
+            self._frames_to_car(out.frames, t)
+            if out.feedback is not None:
+                self._vehicle_feedback(out.feedback)
+            if out.status is not None:
+                self._see("gateway/status", out.status)
+            self._gateway_events()
+        if self.est_timer.due(t):
+            ins = self.est.tick(t)
+            if ins is not None:
+                self._ins_state(ins, t)
+        if self.op_timer.due(t):
+            arm = self.op.on_timer(t)
+            if arm is not None:
+                self.gw.on_operator(arm, t)
+                self._gateway_events()
+
+    def ncom(self, packet: bytes, t: int) -> None:
+        ins = self.est.on_ncom(packet, t)
+        if ins is not None:
+            self._ins_state(ins, t)
+
+    def feedback(self, frames: list[tuple[int, bytes]], t: int) -> None:
+        for fid, data in frames:
+            fb = self.gw.on_frame(fid, data, False, t)
+            if fb is not None:
+                self._vehicle_feedback(fb)
+
+    def truth(self, msg: m.SimTruth) -> None:
+        if self.log.add(msg) and self.progress is not None and self.log.n % 100 == 0:
+            self.progress(msg.t_ns * 1e-9)
+        self._see("sim/truth", msg)
+
+    def ecu_time(self, t: int) -> int:
+        return t
+
+    def advance(self, car: SimCar, n_ticks: int, t: int) -> None:
+        car.advance(n_ticks)
+
+    def done(self) -> bool:
+        return self.log.done
+
+    # --- the cascades ---------------------------------------------------------------------------
+    def _ins_state(self, ins: m.InsState, t: int) -> None:
+        self._see("ins/state", ins)
+        cmd, debug = self.ctrl.on_ins(ins)
+        self._see("control/command", cmd)
+        if debug is not None:
+            self._see("control/debug", debug)
+        self._frames_to_car(self.gw.on_command(cmd, t), t)
+        self._gateway_events()
+
+    def _vehicle_feedback(self, fb: m.VehicleFeedback) -> None:
+        self._see("vehicle/feedback", fb)
+        self.est.on_feedback(fb)
+        self.ctrl.on_feedback(fb)
+
+    def _frames_to_car(self, frames: list[tuple[int, bytes]], t: int) -> None:
+        for fid, data in frames:
+            self.car.on_frame(fid, data, False, t)
+
+    def _gateway_events(self) -> None:
+        if self.gw.events:
+            self.events.extend(self.gw.events)
+            self.gw.events.clear()
+
+
 def run(
     sc: Scenario,
     controller: ControllerCore | None = None,
     world: World | None = None,
     progress: Callable[[float, float], None] | None = None,
-    observer: Callable[..., None] | None = None,
+    observer: Callable[[str, msgspec.Struct], None] | None = None,
+    debug_every: int = 0,
 ) -> SimResult:
-    """Run one scenario. observer (optional, e.g. monitor.rerun_bridge.SimRecorder) is called once
-    per controller step as observer(k, t, plant, controller, cmd, match_result), after the log row
-    of step k is written and before the plant integrates the period; it must not modify them."""
+    """Run one scenario through the whole chain. `observer(name, msg)` sees every wire message
+    (see `Chain`); `debug_every` > 0 makes the controller produce control/debug as its service
+    does (for a Rerun recording). `controller` replaces the mission's controller core."""
     wall0 = time.perf_counter()
     world = world or build_world(sc)
     traj = world.traj
-    ctrl = controller or make_controller(sc, world)
-    rng = np.random.default_rng([sc.sim.seed, 0x5E75])
-    plant = Plant(world.vp_plant, sc.plant, world.fmap)
-    sensors = Sensors(sc.plant.sensors, rng)
-    x0, cmd0 = initial_plant_state(world)
-    plant.reset(x0, cmd0)
-    sensors.reset(float(plant.x[tt.S_W_R]))
-
-    dt = 1.0 / sc.sim.control_rate_hz
-    ticks = int(round(sc.sim.plant_rate_hz / sc.sim.control_rate_hz))
+    codec = Codec()
+    car = SimCar(world, codec=codec)
+    core = controller or make_controller(world.mission)
+    node = ControllerNode(core, debug_every=debug_every)
+    est = EstimatorCore(DEFAULT_ORIGIN, EstimatorConfig())
+    gw = GatewayNode(GatewayNodeConfig(), codec)
+    period_ns = int(round(1e9 / sc.sim.control_rate_hz))
     t_max = sc.sim.max_time_s if sc.sim.max_time_s > 0 else expected_duration_s(traj)
-    n_max = int(math.ceil(t_max / dt)) + 1
-    log = {k: np.zeros(n_max) for k in LOG_FLOAT_COLUMNS}
-    log.update({k: np.zeros(n_max, dtype=np.int16) for k in LOG_INT_COLUMNS})
-    log.update({k: np.zeros(n_max, dtype=bool) for k in LOG_BOOL_COLUMNS})
-
-    truth = PathMatcher(traj)
-    x = plant.x
-    truth.reset()
-    ins = sensors.ins(0.0, x, plant.aux)
-    fb = sensors.feedback(0.0, x)
-    ctrl.reset(ins, fb)
-    entered = False
-    rest_steps = 0
-    n = 0
-    for k in range(n_max):
-        t = k * dt
-        if k > 0:
-            ins = sensors.ins(t, x, plant.aux)
-            fb = sensors.feedback(t, x)
-        cmd = ctrl.step(ins, fb)
-        # truth and log at time t (state before this period's integration)
-        vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
-        V = math.hypot(vx, vy)
-        beta = math.atan2(vy, vx) if V > 0.5 else 0.0
-        m = truth.update(float(x[tt.S_X]), float(x[tt.S_Y]), float(x[tt.S_PSI]) + beta)
-        in_drift = bool(m.in_drift)
-        entered = entered or in_drift
-        row = log
-        row["t"][k] = t
-        row["x"][k] = x[tt.S_X]
-        row["y"][k] = x[tt.S_Y]
-        row["psi"][k] = x[tt.S_PSI]
-        row["beta"][k] = beta
-        row["r"][k] = x[tt.S_R]
-        row["V"][k] = V
-        row["vx"][k] = vx
-        row["vy"][k] = vy
-        row["omega"][k] = x[tt.S_W_R]
-        row["omega_meas"][k] = fb.wheel_speed_rear_radps
-        row["delta"][k] = x[tt.S_DELTA]
-        row["delta_cmd"][k] = cmd.steer_angle_rad
-        row["tau"][k] = x[tt.S_TAU]
-        row["tau_cmd"][k] = cmd.engine_torque_nm
-        row["brake"][k] = x[tt.S_TB]
-        row["brake_cmd"][k] = cmd.brake_torque_nm
-        row["s"][k] = m.s
-        row["e_lat"][k] = m.e
-        row["dphi"][k] = m.dphi
-        row["beta_ref"][k] = m.beta_ref
-        row["r_ref"][k] = m.r_ref
-        row["V_ref"][k] = m.V_ref
-        row["kappa_ref"][k] = m.kappa
-        row["ax"][k] = plant.aux[tt.A_AX]
-        row["ay"][k] = plant.aux[tt.A_AY]
-        row["mu_rear"][k] = 0.5 * (plant.mu[2] + plant.mu[3])
-        row["fz_rl"][k] = plant.aux[tt.A_FZ0 + 2]
-        row["fz_rr"][k] = plant.aux[tt.A_FZ0 + 3]
-        row["mode"][k] = cmd.mode
-        row["in_drift_phase"][k] = in_drift
-        row["path_done"][k] = m.progress_done
-        n = k + 1
-        if observer is not None:
-            observer(k, t, plant, ctrl, cmd, m)
-        if entered and (abs(beta) > SPIN_BETA_RAD or abs(m.e) > SPIN_LATERAL_M):
-            break  # spun out: abort
-        if m.progress_done and V < 0.1:
-            rest_steps += 1
-            if rest_steps >= 100:
-                break
-        else:
-            rest_steps = 0
-        if not all(math.isfinite(v) for v in (cmd.steer_angle_rad, cmd.engine_torque_nm, cmd.brake_torque_nm)):
-            raise FloatingPointError(f"controller produced a non-finite command at t={t:.2f} s")
-        plant.advance(cmd.steer_angle_rad, cmd.engine_torque_nm, cmd.brake_torque_nm, ticks)
-        x = plant.x
-        if not np.all(np.isfinite(x)):
-            raise FloatingPointError(f"plant state became non-finite at t={t:.2f} s")
-        if progress is not None and k % 100 == 0:
-            progress(t, t_max)
-
-    log = {key: col[:n] for key, col in log.items()}
+    truth_log = TruthLog(traj, max_rows(t_max, period_ns * 1e-9))
+    drift_start = sc.sim.start == "drift"
+    t0 = -PRE_ROLL_NS if drift_start else 0
+    arm_at = t0 + int(round(sc.sim.arm_at_s * 1e9)) if not drift_start else t0
+    chain = Chain(car, est, node, gw, op.OperatorScript(arm_at, name="sim"), truth_log, observer,
+                  progress=None if progress is None else (lambda t: progress(t, t_max)))
+    drive(car, chain, period_ns=period_ns, feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000, t0_ns=t0,
+          hold_until_ns=0)
+    log = truth_log.log()
     start_xy = (float(traj.x[0]), float(traj.y[0]))
     wall = time.perf_counter() - wall0
     metrics = compute_metrics(log, sc.track.beta_ref_rad, start_xy, wall_time_s=wall)
+    stats = {"gateway_watchdog_trips": gw.core.counters.watchdog_trips, "ecu_fallbacks": car.ecu.fallbacks,
+             "ecu_frames_rejected": car.ecu.frames_rejected, "estimator_published": est.stats.published,
+             "controller_resets": node.resets}
     return SimResult(
         scenario=sc,
         log=log,
@@ -183,7 +216,8 @@ def run(
         metrics=metrics,
         start_xy=start_xy,
         equilibrium=msgspec.to_builtins(world.equilibrium) if world.equilibrium is not None else None,
-        plant_nfev=plant.nfev,
+        plant_nfev=car.plant.nfev,
+        chain=stats,
     )
 
 

@@ -1,35 +1,40 @@
-"""`driftgate simulator --config FILE`: the car in real time.
+"""`driftgate simulator --config FILE`: the car, for the real processes.
 
-- Plant: the lockstep simulator's Plant (same scenario, same world via build_world), paced to the
-  wall clock in 1 ms ticks (`substep_ticks` per wake-up); this loop is the only place that reads
-  the clock. Falling behind by more than `max_lag_s` re-bases the clock (counted as an overrun).
-- ECU emulation (`EcuEmulation`, clock-free): command frames from the CAN bus (python-can,
-  `can.Bus(interface="zenoh", channel="vehicle")` in simulation), decoded with gateway/codec's
-  FrameReceiver (bad CRC / alive counter rejected). The set-points apply while the gateway's
-  DRIFT_MODE_CMD says ACTIVE or SAFE_STOP and every command frame is fresher than
-  `command_timeout_s` (50 ms); otherwise the "driver" takes over: engine torque 0, brake
-  `driver_brake_nm`, steering held where it is.
-- Every 10 ms, at the INS sample of the lockstep runner (same Sensors model: noise,
-  quantisation): an NCOM packet over UDP to `ncom_host:ncom_port` (127.0.0.1 unless
-  allow_non_loopback). `feedback_offset_ms` (5) later: feedback frames STEER_FB, ENGINE_FB,
-  WHEEL_SPEEDS, BRAKE_FB, VEHICLE_STATUS on the CAN bus (VEHICLE_STATUS last: it closes the cycle;
-  delayed rear wheel speed as in Sensors) and `sim/truth`. With offset 0 both are sampled with
-  the INS and the frames go out just before the packet (the lockstep runner's timing).
+The service runs the car's side of a drive (simulator/drive.py: the loop `driftgate sim` runs,
+with the same `SimCar`: plant, INS + OxTS emulation, drift-mode ECU) and moves the bytes as the
+car would: NCOM packets over UDP to `ncom_host:ncom_port` (127.0.0.1 unless allow_non_loopback),
+command and feedback frames on the CAN bus (python-can, `can.Bus(interface="zenoh",
+channel="vehicle")` in simulation), and the ground truth on `sim/truth`.
+
+How time passes is the clock's business (`[clock] mode`):
+
+- "sim" (the default of `up --sim`): the simulator is the time master. For each event it
+  publishes the simulated time on `sim/clock` (phase 0; phase 1 when a participant has a timer
+  due), delivers the event, and waits until every participant has handled everything sent so far
+  (bus/clock.py's `Conductor`: the chain has answered) before the plant integrates on. A
+  participant that died is no longer waited for; one that stays silent longer than `grace_s`
+  (wall clock) is reported and no longer waited for until it catches up, so simulated time
+  always runs and the watchdogs trip on it, exactly as on the car. Start-up: `hello` clock
+  messages until every participant in `participants` is linked.
+- "wall": the plant is paced to CLOCK_MONOTONIC in `substep_ticks` ticks per wake-up, the ECU
+  applies the newest frames at every wake-up; falling behind by more than `max_lag_s` re-bases
+  the pacing (counted as an overrun).
 """
 
 from __future__ import annotations
 
-import math
 import os
 import socket
 import sys
 import threading
+import time
 
 import can
 import msgspec
-import numpy as np
 
+from driftgate.bus import keys
 from driftgate.bus import messages as m
+from driftgate.bus import session as zs
 from driftgate.bus.service import (
     DEFAULT_ORIGIN_ALT_M,
     DEFAULT_ORIGIN_LAT_DEG,
@@ -38,17 +43,12 @@ from driftgate.bus.service import (
     ServiceConfig,
     Shell,
     check_config,
-    now_ns,
     service_main,
     sleep_until_ns,
 )
-from driftgate.bus import session as zs
-from driftgate.gateway.codec import Codec, FrameError, FrameReceiver, FrameSender
-from driftgate.vehicle import two_track as tt
 
 SERVICE = "simulator"
-COMMAND_FRAMES = ("DRIFT_MODE_CMD", "DRIFT_STEER_CMD", "DRIFT_TORQUE_CMD", "DRIFT_BRAKE_CMD")
-FEEDBACK_ORDER = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
+DEFAULT_PARTICIPANTS = ("gateway", "estimator", "controller")
 
 
 class SimulatorConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -60,18 +60,15 @@ class SimulatorConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw
     can_channel: str = "vehicle"
     command_timeout_s: float = 0.05
     driver_brake_nm: float = 1500.0
-    substep_ticks: int = 2  # plant ticks (1 ms) per wake-up (2: 500 wake-ups/s, half the CPU of 1)
-    # the ECU's 100 Hz feedback cycle (the five frames) and sim/truth run this many 1 ms ticks
-    # after the INS sample. On the car the two are not synchronised; 5 (half the period) keeps the
-    # feedback burst (five frames through the gateway) off the NCOM -> command path, which it
-    # otherwise shares two cores with (measured: end-to-end p50 2.6 -> 1.8 ms in the same hour).
-    # 0: sampled with the INS and sent just before it, the lockstep runner's timing.
-    feedback_offset_ms: int = 5
-    max_lag_s: float = 0.2
+    substep_ticks: int = 2  # wall clock: plant ticks (1 ms) per wake-up (2: 500 wake-ups/s)
+    max_lag_s: float = 0.2  # wall clock
     # niceness added to this process (0..19, no privileges needed). 0 by default: measured, a
     # niced simulator is starved instead of the gateway (it is the NCOM source: a 60 ms simulator
     # stall stops the whole chain and trips the watchdog just the same)
     nice: int = 0
+    participants: list[str] = msgspec.field(default_factory=lambda: list(DEFAULT_PARTICIPANTS))  # sim clock
+    grace_s: float = 0.25  # sim clock: wall-clock wait for a silent participant
+    startup_timeout_s: float = 180.0  # sim clock: every participant linked within this
     origin_lat_deg: float = DEFAULT_ORIGIN_LAT_DEG
     origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
@@ -93,96 +90,153 @@ def check_simulator_config(cfg: SimulatorConfig, where: str = "config") -> None:
         raise ConfigFileError(f"{where}: nice={cfg.nice}: expected 0..19")
     if not 1 <= cfg.substep_ticks <= 10:
         raise ConfigFileError(f"{where}: substep_ticks={cfg.substep_ticks}: expected 1..10")
-    if not 0 <= cfg.feedback_offset_ms <= 9:
-        raise ConfigFileError(f"{where}: feedback_offset_ms={cfg.feedback_offset_ms}: expected 0..9 (within the 10 ms cycle)")
+    if not 0.01 <= cfg.grace_s <= 10.0:
+        raise ConfigFileError(f"{where}: grace_s={cfg.grace_s}: expected 0.01..10")
+    for p in cfg.participants:
+        try:
+            keys.health_key(cfg.vehicle, p)
+        except ValueError as exc:
+            raise ConfigFileError(f"{where}: participants: {exc}") from None
     try:
-        apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
+        sc = apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
     except ScenarioError as exc:
         raise ConfigFileError(f"{where}: {exc}") from None
+    if sc.sim.start != "standstill":
+        raise ConfigFileError(f"{where}: sim.start must be 'standstill' (the emulated ECU hands over from rest)")
 
 
-def _clip(v: float, lo: float, hi: float) -> float:
-    return min(max(float(v), lo), hi)
+class _Port:
+    """What both clock modes share: how the car's bytes travel."""
 
+    def __init__(self, shell: Shell, car, udp: socket.socket, addr: tuple[str, int], bus, truth_pub, can_key: str):
+        self.shell, self.car, self.udp, self.addr, self.bus, self.truth_pub = shell, car, udp, addr, bus, truth_pub
+        self.can_key = can_key
+        self.send_errors = 0
+        self.t_last = 0
 
-class EcuEmulation:
-    """The car's drift-mode ECU as seen from the CAN bus (clock-free: times are passed in)."""
+    def ncom(self, packet: bytes, t: int) -> None:
+        from driftgate.bus.clock import NCOM_KEY
 
-    def __init__(self, codec: Codec, command_timeout_ns: int = 50_000_000, driver_brake_nm: float = 1500.0):
-        self.rx = FrameReceiver(codec)
-        self.timeout_ns = int(command_timeout_ns)
-        self.driver_brake_nm = float(driver_brake_nm)
-        self.values: dict[str, dict[str, float]] = {}
-        self.last_ns: dict[str, int] = {}
-        self.frames_ok = 0
-        self.frames_rejected = 0
-        self.mode = m.MODE_OFF  # applied: OFF = the driver / ESC
-        self.cmd_seq = 0
-        self._held_steer: float | None = None
-        self.fallbacks = 0
-
-    def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
         try:
-            name, values = self.rx.receive(arbitration_id, data, is_extended=is_extended)
-        except FrameError:
-            self.frames_rejected += 1
-            return False
-        if name not in COMMAND_FRAMES:
-            return False  # another node's feedback frame (or our own echoed)
-        self.values[name] = values
-        self.last_ns[name] = t_ns
-        self.frames_ok += 1
-        return True
+            self.udp.sendto(packet, self.addr)
+            self.shell.counts.publish(NCOM_KEY)
+        except OSError:
+            self.send_errors += 1
 
-    def fresh(self, t_ns: int) -> bool:
-        return all(n in self.last_ns and 0 <= t_ns - self.last_ns[n] <= self.timeout_ns for n in COMMAND_FRAMES)
+    def feedback(self, frames, t: int) -> None:
+        from driftgate.gateway.codec import send_frames
 
-    def apply(self, t_ns: int, steer_now_rad: float) -> tuple[float, float, float, int]:
-        """(steer, engine torque, brake, applied mode) for the plant at t_ns."""
-        mode = int(self.values["DRIFT_MODE_CMD"]["Mode"]) if "DRIFT_MODE_CMD" in self.values else m.MODE_OFF
-        if self.fresh(t_ns) and mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP):
-            self.mode = mode
-            self._held_steer = None
-            self.cmd_seq = int(self.values["DRIFT_MODE_CMD"]["CmdSeq"])
-            return (self.values["DRIFT_STEER_CMD"]["SteerAngleCmd"],
-                    self.values["DRIFT_TORQUE_CMD"]["EngineTorqueCmd"],
-                    self.values["DRIFT_BRAKE_CMD"]["BrakeTorqueCmd"], mode)
-        if self._held_steer is None:
-            self._held_steer = float(steer_now_rad)
-            if self.mode != m.MODE_OFF:
-                self.fallbacks += 1
-        self.mode = m.MODE_OFF
-        return self._held_steer, 0.0, self.driver_brake_nm, m.MODE_OFF
+        sent, failed = send_frames(self.bus, frames, self.shell.now())
+        self.shell.counts.publish(self.can_key, sent)
+        self.send_errors += failed
+
+    def truth(self, msg: m.SimTruth) -> None:
+        self.truth_pub.put(m.encode(msg))
+        self.t_last = msg.t_ns
+
+    def done(self) -> bool:
+        return self.shell.stop.is_set()
 
 
-def feedback_signals(x: np.ndarray, fb: m.VehicleFeedback, gear_ratio: float, ecu: EcuEmulation) -> dict[str, dict[str, float]]:
-    """Signal values of the five feedback frames from the plant state and the Sensors' feedback."""
-    ws = 204.75
-    driver = ecu.mode == m.MODE_OFF
-    return {
-        "STEER_FB": {"SteerAngle": _clip(fb.steer_angle_rad, -3.2768, 3.2767),
-                     "SteerRate": _clip(x[tt.S_DELTA_DOT], -32.768, 32.767), "SteerTorqueDriver": 0.0},
-        "ENGINE_FB": {"EngineTorque": _clip(fb.engine_torque_nm, -3276.8, 3276.7),
-                      "EngineSpeed": _clip(gear_ratio * x[tt.S_W_R], 0.0, 1310.7), "Gear": 2},
-        "WHEEL_SPEEDS": {"WheelSpeedFL": _clip(fb.wheel_speed_fl_radps, -ws, ws),
-                         "WheelSpeedFR": _clip(fb.wheel_speed_fr_radps, -ws, ws),
-                         "WheelSpeedRL": _clip(fb.wheel_speed_rear_radps, -ws, ws),
-                         "WheelSpeedRR": _clip(fb.wheel_speed_rear_radps, -ws, ws)},
-        "BRAKE_FB": {"BrakeTorque": _clip(fb.brake_torque_nm, 0.0, 6553.5),
-                     "BrakePressure": _clip(fb.brake_torque_nm * 2000.0, 0.0, 6553500.0),  # assumed 2 kPa/Nm
-                     "DriverBraking": int(driver)},
-        "VEHICLE_STATUS": {"DriftMode": ecu.mode, "DriverOverride": 0, "EscState": int(driver),
-                           "CommandsAccepted": int(not driver), "CmdSeqEcho": ecu.cmd_seq % 65536},
-    }
+class SimClockPort(_Port):
+    """The time master: simulated time moves on once the chain has answered (bus/clock.py)."""
+
+    def __init__(self, *a, conductor, clock_pub, **kw):
+        super().__init__(*a, **kw)
+        self.cond = conductor
+        self.clock_pub = clock_pub
+        self.step = 0
+        self.logged = 0
+
+    def _wait(self) -> None:
+        self.cond.wait_quiescent(self.step, self.shell.stop)
+        log = self.cond.log
+        while self.logged < len(log):
+            print(f"simulator: {log[self.logged]}", flush=True)
+            self.logged += 1
+
+    def instant(self, t: int) -> None:
+        sh = self.shell
+        self.step += 1
+        with sh.lock:
+            sh.clock.set(t, self.step)
+        self.clock_pub.put(m.encode(m.SimClock(t_ns=t, step=self.step, phase=0)))  # counted by the publisher
+        self._wait()
+        if self.cond.timers_due(t):
+            self.clock_pub.put(m.encode(m.SimClock(t_ns=t, step=self.step, phase=1)))
+            self._wait()
+
+    def ncom(self, packet: bytes, t: int) -> None:
+        super().ncom(packet, t)
+        self._wait()
+
+    def feedback(self, frames, t: int) -> None:
+        super().feedback(frames, t)
+        self._wait()
+
+    def ecu_time(self, t: int) -> int:
+        return t
+
+    def advance(self, car, n_ticks: int, t: int) -> None:
+        with self.shell.lock:
+            car.advance(n_ticks)
+
+
+class WallClockPort(_Port):
+    """Real time: the plant paced to CLOCK_MONOTONIC, the ECU applying the newest frames at every
+    wake-up (`substep` ticks)."""
+
+    def __init__(self, *a, substep: int, max_lag_ns: int, **kw):
+        super().__init__(*a, **kw)
+        self.substep = substep
+        self.max_lag_ns = max_lag_ns
+        self.wall0: int | None = None
+        self.t0 = 0
+        self.overruns = 0
+        self.late_logged = 0
+
+    def _pace(self, t: int) -> None:
+        sh = self.shell
+        if self.wall0 is None:
+            self.wall0, self.t0 = sh.now(), t
+        target = self.wall0 + (t - self.t0)
+        lag = sh.now() - target
+        if lag > 10_000_000 and self.late_logged < 50:
+            self.late_logged += 1
+            print(f"simulator: {lag * 1e-6:.1f} ms behind real time at t={t * 1e-9:.3f} s", flush=True)
+        if lag > self.max_lag_ns:
+            self.overruns += 1
+            sh.deadline_misses = self.overruns
+            self.wall0 += lag  # re-base: the plant cannot catch up, keep real time from here
+            return
+        sleep_until_ns(target, sh.stop)
+
+    def instant(self, t: int) -> None:
+        self._pace(t)
+
+    def ecu_time(self, t: int) -> int:
+        return self.shell.now()
+
+    def advance(self, car, n_ticks: int, t: int) -> None:
+        sh = self.shell
+        done = 0
+        while done < n_ticks and not sh.stop.is_set():
+            n = min(self.substep, n_ticks - done)
+            with sh.lock:
+                car.apply(sh.now())
+                car.advance(n)
+            done += n
+            if done < n_ticks:
+                self._pace(t + done * 1_000_000)
 
 
 def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
+    from driftgate.bus.clock import CLOCK_KEY, Conductor
     from driftgate.estimator.frames import GeodeticOrigin
-    from driftgate.simulator.ncom_emulator import NcomEmulator
-    from driftgate.simulator.plant import Plant
-    from driftgate.simulator.runner import initial_plant_state
+    from driftgate.gateway.codec import Codec
+    from driftgate.simulator.car import SimCar
+    from driftgate.simulator.drive import drive
     from driftgate.simulator.scenario import apply_overrides, load_scenario
-    from driftgate.simulator.sensors import Sensors
     from driftgate.simulator.world import build_world
 
     if cfg.nice:
@@ -192,29 +246,26 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
             pass
     sc = apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
     world = build_world(sc)
-    plant = Plant(world.vp_plant, sc.plant, world.fmap)
-    sensors = Sensors(sc.plant.sensors, np.random.default_rng([sc.sim.seed, 0x5E75]))
-    x0, cmd0 = initial_plant_state(world)
-    plant.reset(x0, cmd0)
-    sensors.reset(float(plant.x[tt.S_W_R]))
-    plant.advance(float(x0[tt.S_DELTA]), 0.0, 0.0, 0)  # compile / load the numba cache before going live
-    emu = NcomEmulator(GeodeticOrigin(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m))
-    gear = world.vp_plant.drivetrain.drift_gear_ratio
-    codec = Codec()
-    sender = FrameSender(codec)
-    ecu = EcuEmulation(codec, int(cfg.command_timeout_s * 1e9), cfg.driver_brake_nm)
-    lock = threading.Lock()
+    car = SimCar(world, codec=Codec(), origin=GeodeticOrigin(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m),
+                 command_timeout_ns=int(cfg.command_timeout_s * 1e9), driver_brake_nm=cfg.driver_brake_nm)
+    car.plant.advance(*car.set_points, 0)  # compile / load the numba cache before going live
 
     own = shell is None
-    shell = shell or Shell(SERVICE, cfg)
+    shell = shell or Shell(SERVICE, cfg, role="master")
+    simulated = cfg.clock.mode == "sim"
     bus = None
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    can_key = f"can/{cfg.can_channel}"
     try:
         if cfg.can_interface == "zenoh":
-            bus = can.Bus(interface="zenoh", channel=cfg.can_channel, vehicle=cfg.vehicle, session=shell.session)
+            bus = can.Bus(interface="zenoh", channel=cfg.can_channel, vehicle=cfg.vehicle, session=shell.session,
+                          preserve_timestamps=True)  # frames carry the injected clock
         else:
             bus = can.Bus(interface=cfg.can_interface, channel=cfg.can_channel)
         truth_pub = shell.publisher("sim/truth")
+        cond = Conductor(tuple(cfg.participants), name=SERVICE, grace_s=cfg.grace_s, own=shell.counts) \
+            if simulated else None
+        can_in = shell.input(can_key)
 
         def can_rx() -> None:
             while not shell.stop.is_set():
@@ -224,97 +275,93 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
                     return
                 if msg is None:
                     continue
-                with lock:
-                    ecu.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, now_ns())
+                with can_in as t:
+                    car.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, t)
+                if cond is not None:
+                    cond.notify()
 
-        rx_thread = threading.Thread(target=can_rx, name="ecu-can-rx", daemon=True)
-        rx_thread.start()
+        threading.Thread(target=can_rx, name="ecu-can-rx", daemon=True).start()
+        common = dict(can_key=can_key)
+        args = (shell, car, udp, (cfg.ncom_host, cfg.ncom_port), bus, truth_pub)
+        if simulated:
+            clock_pub = shell.publisher(CLOCK_KEY)
 
-        tick_ns = 1_000_000
-        per_sample = int(round(sc.sim.plant_rate_hz / sc.sim.control_rate_hz))  # 10 ticks
-        k = 0
-        seq = 0
-        overruns = 0
-        late_logged = 0
-        send_errors = 0
-        shell.ready()
-        t0 = now_ns()
-        print(f"simulator: scenario {sc.name}, NCOM -> udp {cfg.ncom_host}:{cfg.ncom_port}, "
-              f"CAN {cfg.can_interface}/{cfg.can_channel}", flush=True)
-        fb_phase = cfg.feedback_offset_ms % per_sample
-
-        def send_feedback(t_s: float, x: np.ndarray) -> int:
-            """The ECU's five feedback frames from the plant now; returns how many failed."""
-            frames = feedback_signals(x, sensors.feedback(t_s, x), gear, ecu).items()
-            return sender.send(bus, frames)[1]
-
-        def publish_truth(t_ns: int, x: np.ndarray, seq: int) -> None:
-            vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
-            V = math.hypot(vx, vy)
-            truth_pub.put(m.encode(m.SimTruth(
-                t_ns=t_ns, seq=seq, x_m=float(x[tt.S_X]), y_m=float(x[tt.S_Y]), psi_rad=float(x[tt.S_PSI]),
-                vx_mps=vx, vy_mps=vy, yaw_rate_radps=float(x[tt.S_R]), speed_mps=V,
-                beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=float(x[tt.S_W_R]),
-                steer_angle_rad=float(x[tt.S_DELTA]), engine_torque_nm=float(x[tt.S_TAU]),
-                brake_torque_nm=float(x[tt.S_TB]), mu=float(0.5 * (plant.mu[2] + plant.mu[3])),
-                ecu_mode=ecu.mode)))
-
-        woke_ns = now_ns()  # diagnosis of a late loop: was it our work or the wake-up?
-        overshoot_ns = 0
-        while not shell.stop.is_set():
-            x = plant.x
-            phase = k % per_sample
-            if phase == 0:
-                t_s = k * 1e-3
-                ins = sensors.ins(t_s, x, plant.aux)
-                if fb_phase == 0:
-                    send_errors += send_feedback(t_s, x)  # the cycle before the NCOM packet
-                pkt = emu.packet(k * tick_ns, ins.x_m, ins.y_m, ins.psi_rad, ins.vx_mps, ins.vy_mps,
-                                 ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2)
+            def on_ack(sample) -> None:
                 try:
-                    udp.sendto(pkt, (cfg.ncom_host, cfg.ncom_port))
-                except OSError:
-                    send_errors += 1
-            if phase == fb_phase:
-                if fb_phase != 0:
-                    send_errors += send_feedback(k * 1e-3, x)
-                seq += 1
-                publish_truth(k * tick_ns, x, seq)
-                shell.beat(now_ns(), note=f"t={k * 1e-3:.2f}s overruns={overruns} ecu={m.MODE_NAMES[ecu.mode]} "
-                                          f"rejected={ecu.frames_rejected}")
-            n = min(cfg.substep_ticks - (k % cfg.substep_ticks), per_sample - phase)  # wake at each event
-            if phase < fb_phase:
-                n = min(n, fb_phase - phase)
-            with lock:
-                steer, tau, brake, _mode = ecu.apply(now_ns(), float(x[tt.S_DELTA]))
-            plant.advance(steer, tau, brake, n)
-            if not np.all(np.isfinite(plant.x)):
-                print("simulator: plant state became non-finite; stopping", file=sys.stderr, flush=True)
-                return 1
-            k += n
-            target = t0 + k * tick_ns
-            lag = now_ns() - target
-            if lag > 20_000_000 and late_logged < 50:
-                late_logged += 1
-                print(f"simulator: {lag * 1e-6:.1f} ms behind real time at t={k * 1e-3:.3f} s (monotonic "
-                      f"{now_ns() * 1e-9:.3f} s; this step's work {(now_ns() - woke_ns) * 1e-6:.1f} ms, the last "
-                      f"wake-up {overshoot_ns * 1e-6:.1f} ms late)", flush=True)
-            if lag > cfg.max_lag_s * 1e9:
-                overruns += 1
-                shell.deadline_misses = overruns
-                t0 += lag  # re-base: the plant cannot catch up, keep real time from here
-                continue
-            sleep_until_ns(target, shell.stop)
-            woke_ns = now_ns()
-            overshoot_ns = woke_ns - target
-        return 0
+                    cond.on_ack(m.decode(sample.payload.to_bytes(), m.ClockAck))
+                except m.MessageError:
+                    shell.errors.count("decode/sim/ack")
+
+            def on_token(sample) -> None:
+                import zenoh
+
+                name = str(sample.key_expr).rsplit("/", 1)[-1]
+                cond.on_liveliness(name, sample.kind != zenoh.SampleKind.DELETE)
+
+            shell._entities.append(shell.session.declare_subscriber(keys.wildcard(cfg.vehicle, "sim/ack/*"), on_ack))
+            shell._entities.append(shell.session.liveliness().declare_subscriber(
+                keys.wildcard(cfg.vehicle, "health/*"), on_token, history=True))
+            port = SimClockPort(*args, conductor=cond, clock_pub=clock_pub, **common)
+        else:
+            port = WallClockPort(*args, substep=cfg.substep_ticks, max_lag_ns=int(cfg.max_lag_s * 1e9), **common)
+        shell.ready()
+        print(f"simulator: scenario {sc.name}, NCOM -> udp {cfg.ncom_host}:{cfg.ncom_port}, "
+              f"CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock", flush=True)
+        if simulated and not _start(cfg, shell, cond, clock_pub):
+            return 1
+        hb = {"n": 0}
+
+        class _Beating:  # the heartbeat rides on the port's instants (either clock)
+            def __getattr__(self, name):
+                return getattr(port, name)
+
+            def instant(self, t: int) -> None:
+                port.instant(t)
+                hb["n"] += 1
+                shell.beat(shell.now(), note=lambda: _note(port, car, cond))
+
+        drive(car, _Beating(), period_ns=int(round(1e9 / sc.sim.control_rate_hz)),
+              feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000)
+        return 1 if shell.failed else 0
+    except FloatingPointError as exc:
+        print(f"simulator: {exc}; stopping", file=sys.stderr, flush=True)
+        return 1
     finally:
         shell.stop.set()
-        if bus is not None:
-            bus.shutdown()
+        with shell.lock:
+            if bus is not None:
+                bus.shutdown()
         udp.close()
         if own:
             shell.close()
+
+
+def _note(port, car, cond) -> str:
+    t = port.t_last * 1e-9
+    extra = f" grace_expiries={cond.grace_expiries} dead={cond.dead()}" if cond is not None else \
+        f" overruns={getattr(port, 'overruns', 0)}"
+    return (f"t={t:.2f}s ecu={m.MODE_NAMES[car.ecu.mode]} rejected={car.ecu.frames_rejected} "
+            f"send_errors={port.send_errors}{extra}")
+
+
+def _start(cfg: SimulatorConfig, shell: Shell, cond, clock_pub) -> bool:
+    """Announce the time master until every participant is linked (their subscriptions known on
+    every link that will carry data); False on the start-up timeout or a stop."""
+    deadline = time.monotonic() + cfg.startup_timeout_s
+    hello = m.encode(m.SimClock(t_ns=0, step=0, hello=True, participants=list(cfg.participants)))
+    while not shell.stop.is_set():
+        clock_pub._pub.put(hello)  # not counted: hellos are the protocol's, not data
+        linked = set(cond.linked())
+        if linked >= set(cfg.participants):
+            print(f"simulator: participants linked: {', '.join(cfg.participants)}; simulated time starts", flush=True)
+            return True
+        if time.monotonic() > deadline:
+            missing = sorted(set(cfg.participants) - linked)
+            print(f"simulator: start-up timeout: not linked after {cfg.startup_timeout_s:.0f} s: {missing}",
+                  file=sys.stderr, flush=True)
+            return False
+        shell.stop.wait(0.05)
+    return False
 
 
 def main(config_path: str) -> int:

@@ -1,26 +1,36 @@
 """`driftgate up --sim`: the whole system as real processes on this machine, over Zenoh.
 
-The supervisor (this process) starts the Zenoh router as its own process (bus/router.py: mode
-"router", listening on the one 127.0.0.1 endpoint, no Python callbacks, so routing never waits for
-a GIL; the supervisor and any outside tool connect to it as clients), writes one config per
-service into OUT/ — the services are Zenoh peers linked to each other directly and to the router
-(`mesh_sections`), and, unless --no-realtime, the estimator -> controller -> gateway path runs
-SCHED_FIFO on a CPU of its own (`realtime_sections`) — and starts
+The supervisor (this process) starts the Zenoh router with its relay as its own process
+(bus/router.py: the router for clients on the printed endpoint, Zenoh's default transport; a
+low-latency peer in the services' mesh), writes one config per service into OUT/ (the services
+are Zenoh peers linked to each other and to the relay, `mesh_sections`; unless --no-realtime the
+estimator -> controller -> gateway path runs SCHED_FIFO on a CPU of its own, `realtime_sections`)
+and the controller's mission (OUT/mission.toml: the scenario's mission, no plant), and starts
 
     gateway, estimator, controller, simulator      (`python -m driftgate <svc> --config OUT/<svc>.toml`)
 
-each its own OS process (stdout/stderr in OUT/<svc>.log). Once every service's heartbeat is seen
-it arms the gateway (operator/arm ARM, then ACTIVATE once ARMED, then holds ACTIVATE at 10 Hz —
-the operator key is a held key), records `sim/truth` from the first sample the emulated ECU
-applies ACTIVE, matches it against the reference with its own PathMatcher (as the lockstep runner
-does), and stops after `--duration` seconds of activation, when the scenario completes (path done
-and at rest for 1 s) or on a spin-out. It writes OUT/metrics.json (same keys as `driftgate sim`,
-from simulator/metrics.compute_metrics) and OUT/log.parquet (the truth log), then terminates the
-children (SIGTERM, wait, SIGKILL stragglers) — also on Ctrl-C and SIGTERM; children additionally
-die with the supervisor (PR_SET_PDEATHSIG), so no orphan is left even if it is killed.
+each its own OS process (stdout/stderr in OUT/<svc>.log).
 
-External Zenoh clients (a trackside laptop, a test) join through the printed endpoint, e.g.
-`zenoh.open(make_config("client", connect="tcp/127.0.0.1:PORT"))`, and subscribe `drift/amg/**`.
+Clocks (`--clock`):
+
+- `sim` (default): the plant's simulated time. The simulator is the time master and the
+  supervisor one more participant of the lockstep protocol (bus/clock.py), as the operator: it
+  runs the same arming script as `driftgate sim` (simulator/operator.py) on the simulated clock
+  and records `sim/truth`. Same scenario and seed: the same log.parquet as `driftgate sim`.
+- `wall`: real time (live demos, `bench latency`). The supervisor is a client of the router; it
+  arms once the control loop runs steadily, as an operator waits for green lights.
+
+It records `sim/truth` into the log (simulator/truthlog.py: the same rows as `driftgate sim`) and
+stops when the run ends (completed, spun out, the time budget or `--duration` of simulated time),
+on Ctrl-C / SIGTERM, or when the simulator (the time master) dies. When any other service dies,
+the plant, the ECU emulation and the remaining services keep running until the car has been at
+rest for a second (or the duration ends), so what the car does after the safe stop is on record.
+It then writes OUT/metrics.json, OUT/log.parquet and OUT/run.json (the end's reason, every
+service's exit status), terminates the children (SIGTERM, wait, SIGKILL stragglers; they also die
+with the supervisor, PR_SET_PDEATHSIG) and exits non-zero naming any service that died.
+
+External Zenoh clients (a trackside laptop, a test) join the printed endpoint with Zenoh's default
+configuration and subscribe `drift/amg/**`.
 """
 
 from __future__ import annotations
@@ -34,19 +44,18 @@ import subprocess
 import sys
 import threading
 import time
-from collections import deque
 from pathlib import Path
-
-import numpy as np
 
 from driftgate.bus import keys
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
-from driftgate.bus.service import ENV_PARENT_PID, RealtimeSection, ZenohSection, write_config
+from driftgate.bus.service import ENV_PARENT_PID, ClockSection, RealtimeSection, ZenohSection, write_config
 
 SERVICES = ("gateway", "estimator", "controller", "simulator")
-SETTLE_S = 1.5  # commands without a gap over SETTLE_MAX_GAP_S for this long before arming
+OPERATOR = "operator"  # the supervisor's name on the bus (the arming key's owner)
+SETTLE_S = 1.5  # wall clock: commands without a gap over SETTLE_MAX_GAP_S for this long before arming
 SETTLE_MAX_GAP_S = 0.02
+REST_AFTER_FAULT_S = 1.0  # a service died: stop once the car has been at rest this long
 EXIT_USAGE = 2
 
 
@@ -56,18 +65,18 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def mesh_sections(router: str, peer_endpoints: dict[str, str]) -> dict[str, ZenohSection]:
-    """The services' Zenoh sections: peers in a full mesh, each also connected to the router.
+def mesh_sections(relay: str, peer_endpoints: dict[str, str]) -> dict[str, ZenohSection]:
+    """The mesh members' Zenoh sections: low-latency peers in a full mesh, each also linked to the
+    router's relay.
 
-    Every service listens on its own endpoint and connects to the router and to each service
-    before it in `peer_endpoints` (one link per pair; a peer not up yet is retried). So the
-    latency path (estimator -> controller -> gateway -> the emulated ECU) is one direct hop per
-    stage, not two through the router process; the router serves clients (the supervisor, the
-    monitor, a trackside laptop) and is the only endpoint they need. Zenoh's routers do not
-    forward between peers here (no gossip), hence every pair of services has its link."""
+    Every member listens on its own endpoint and connects to the relay and to each member before
+    it in `peer_endpoints` (one link per pair; a peer not up yet is retried). So the latency path
+    (estimator -> controller -> gateway -> the emulated ECU) is one direct hop per stage; the relay
+    re-publishes everything for the router's clients (the monitor, a trackside laptop, any stock
+    Zenoh tool), whose default transport cannot share a link with the mesh's (bus/router.py)."""
     names = list(peer_endpoints)
     return {name: ZenohSection(mode="peer", listen=[peer_endpoints[name]],
-                               connect=[router] + [peer_endpoints[n] for n in names[:i]])
+                               connect=[relay] + [peer_endpoints[n] for n in names[:i]], lowlatency=True)
             for i, name in enumerate(names)}
 
 
@@ -85,8 +94,7 @@ def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSectio
     stage at a time, so one CPU serves it) gets the last CPU to itself and the simulator the
     others: the plant, the supervisor and the router then neither queue in front of the path
     nor evict its caches (measured on the 2-core machine, 20 s runs: end-to-end p50 1.55 ms with
-    the normal scheduler, 1.02-1.24 with SCHED_FIFO, 0.90 with SCHED_FIFO and this split; 60 s,
-    `bench latency --baseline`: 0.83 against 1.29 ms)."""
+    the normal scheduler, 1.02-1.24 with SCHED_FIFO, 0.90 with SCHED_FIFO and this split)."""
     cpus = sorted(os.sched_getaffinity(0) if cpus is None else cpus)
     path = [cpus[-1]] if len(cpus) >= 2 else []
     rest = cpus[:-1] if len(cpus) >= 2 else []
@@ -94,31 +102,33 @@ def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSectio
             for name, prio in SCHED_PRIORITY.items()}
 
 
-def service_configs(endpoint: str, ncom_port: int, scenario: str, overrides: list[str], vehicle: str = keys.DEFAULT_VEHICLE,
-                    peer_endpoints: dict[str, str] | None = None, realtime: dict[str, RealtimeSection] | None = None):
-    """One config per service. With `peer_endpoints` (service -> its listen endpoint) the
-    services form the peer mesh of `mesh_sections`; without, each is a client of the router.
-    `realtime`: service -> [realtime] section (default: normal scheduling)."""
+def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[str], mission_file: str,
+                    vehicle: str = keys.DEFAULT_VEHICLE, peer_endpoints: dict[str, str] | None = None,
+                    realtime: dict[str, RealtimeSection] | None = None, clock: str = "sim",
+                    participants: list[str] | None = None):
+    """One config per service: mesh peers (`mesh_sections`; `peer_endpoints`: service -> its
+    listen endpoint, the supervisor's too in sim-clock mode), `realtime`: service -> [realtime]
+    section (default: normal scheduling); `clock`: every service's clock mode."""
     from driftgate.controller.service import ControllerServiceConfig
     from driftgate.estimator.service import EstimatorServiceConfig
     from driftgate.gateway.service import GatewayServiceConfig
-    from driftgate.simulator.service import SimulatorConfig
+    from driftgate.simulator.service import DEFAULT_PARTICIPANTS, SimulatorConfig
 
-    if peer_endpoints:
-        z = mesh_sections(endpoint, peer_endpoints)
-    else:
-        z = dict.fromkeys(SERVICES, ZenohSection(mode="client", connect=[endpoint]))
+    peers = peer_endpoints or {n: zs.loopback_endpoint(zs.free_tcp_port()) for n in SERVICES}
+    z = mesh_sections(relay, peers)
     rt = realtime or dict.fromkeys(SERVICES, RealtimeSection())
+    ck = ClockSection(mode=clock)
     return {
-        "gateway": GatewayServiceConfig(vehicle=vehicle, zenoh=z["gateway"], realtime=rt["gateway"],
+        "gateway": GatewayServiceConfig(vehicle=vehicle, zenoh=z["gateway"], realtime=rt["gateway"], clock=ck,
                                         can_interface="zenoh", can_channel="vehicle"),
-        "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z["estimator"], realtime=rt["estimator"],
+        "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z["estimator"], realtime=rt["estimator"], clock=ck,
                                             ncom_port=ncom_port),
         "controller": ControllerServiceConfig(vehicle=vehicle, zenoh=z["controller"], realtime=rt["controller"],
-                                              scenario=scenario, overrides=list(overrides)),
-        "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z["simulator"], realtime=rt["simulator"], scenario=scenario,
-                                     overrides=list(overrides), ncom_port=ncom_port, can_interface="zenoh",
-                                     can_channel="vehicle"),
+                                              clock=ck, mission=mission_file),
+        "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z["simulator"], realtime=rt["simulator"], clock=ck,
+                                     scenario=scenario, overrides=list(overrides), ncom_port=ncom_port,
+                                     can_interface="zenoh", can_channel="vehicle",
+                                     participants=list(participants or DEFAULT_PARTICIPANTS)),
     }
 
 
@@ -148,8 +158,9 @@ class Children:
         self.procs[name] = p
         return p
 
-    def dead(self) -> list[tuple[str, int]]:
-        return [(n, p.returncode) for n, p in self.procs.items() if p.poll() is not None]
+    def dead(self, among: tuple[str, ...] | None = None) -> list[tuple[str, int]]:
+        return [(n, p.returncode) for n, p in self.procs.items()
+                if (among is None or n in among) and p.poll() is not None]
 
     def stop(self, grace_s: float = 10.0, skip: tuple[str, ...] = ()) -> dict[str, int | None]:
         """Stop every child not in `skip` (all at once: SIGTERM, wait, SIGKILL what is left)."""
@@ -189,82 +200,6 @@ def _wait_listening(endpoint: str, proc: subprocess.Popen, timeout_s: float) -> 
     return False
 
 
-class TruthRecorder:
-    """sim/truth -> the lockstep runner's log columns (truth matched against the reference)."""
-
-    COLS = ("t", "x", "y", "psi", "beta", "r", "V", "omega", "delta", "tau", "brake", "s", "e_lat",
-            "dphi", "beta_ref", "r_ref", "V_ref", "mu_rear")
-
-    def __init__(self, traj):
-        from driftgate.controller.path_matching import PathMatcher
-
-        self.matcher = PathMatcher(traj)
-        self.matcher.reset()
-        self.rows: dict[str, list] = {k: [] for k in self.COLS + ("ecu_mode", "in_drift_phase", "path_done")}
-        self.t0_ns: int | None = None
-        self.entered = False
-        self.spun_out = False
-        self.rest_steps = 0
-        self.last_t_ns = -1
-        self.dropped = 0
-
-    def add(self, tr: m.SimTruth) -> None:
-        from driftgate.simulator.metrics import SPIN_BETA_RAD, SPIN_LATERAL_M
-
-        if self.t0_ns is None:
-            if tr.ecu_mode != m.MODE_ACTIVE:
-                return
-            self.t0_ns = tr.t_ns
-        if tr.t_ns <= self.last_t_ns:
-            self.dropped += 1
-            return
-        self.last_t_ns = tr.t_ns
-        mt = self.matcher.update(tr.x_m, tr.y_m, tr.psi_rad + tr.beta_rad)
-        in_drift = bool(mt.in_drift)
-        self.entered = self.entered or in_drift
-        r = self.rows
-        vals = (
-            (tr.t_ns - self.t0_ns) * 1e-9, tr.x_m, tr.y_m, tr.psi_rad, tr.beta_rad, tr.yaw_rate_radps, tr.speed_mps,
-            tr.omega_rear_radps, tr.steer_angle_rad, tr.engine_torque_nm, tr.brake_torque_nm, mt.s, mt.e, mt.dphi,
-            mt.beta_ref, mt.r_ref, mt.V_ref, tr.mu,
-        )
-        for k, v in zip(self.COLS, vals):
-            r[k].append(float(v))
-        r["ecu_mode"].append(int(tr.ecu_mode))
-        r["in_drift_phase"].append(in_drift)
-        r["path_done"].append(bool(mt.progress_done))
-        if self.entered and (abs(tr.beta_rad) > SPIN_BETA_RAD or abs(mt.e) > SPIN_LATERAL_M):
-            self.spun_out = True
-        if mt.progress_done and tr.speed_mps < 0.1:
-            self.rest_steps += 1
-        else:
-            self.rest_steps = 0
-
-    @property
-    def completed(self) -> bool:
-        return self.rest_steps >= 100
-
-    @property
-    def n(self) -> int:
-        return len(self.rows["t"])
-
-    def log(self) -> dict[str, np.ndarray]:
-        out = {k: np.asarray(v, dtype=float) for k, v in self.rows.items() if k not in ("ecu_mode", "in_drift_phase", "path_done")}
-        out["ecu_mode"] = np.asarray(self.rows["ecu_mode"], dtype=np.int16)
-        out["in_drift_phase"] = np.asarray(self.rows["in_drift_phase"], dtype=bool)
-        out["path_done"] = np.asarray(self.rows["path_done"], dtype=bool)
-        return out
-
-
-def _mode_name(mode: int) -> str:
-    from driftgate.controller.modes import Mode
-
-    try:
-        return Mode(mode).name
-    except ValueError:
-        return str(mode)
-
-
 def link_args_error(endpoint: str | None, ncom_port: int | None) -> str | None:
     """What is wrong with --endpoint / --ncom-port (None: nothing; unset values are fine)."""
     if endpoint is not None:
@@ -285,11 +220,57 @@ def _say(msg: str) -> None:
     print(f"up: {msg}", flush=True)
 
 
+class _Supervision:
+    """What the supervisor's callbacks collect (under its shell's lock)."""
+
+    def __init__(self, truth_log) -> None:
+        self.log = truth_log
+        self.status: m.GatewayStatus | None = None
+        self.heartbeats: dict[str, m.Heartbeat] = {}
+        self.seen_hb: dict[str, float] = {}
+        self.first_truth: float | None = None
+        self.cmd_last = -math.inf
+        self.cmd_steady_since = math.inf
+        self.truth_seen = 0
+        self.truth_gaps = 0
+        self._truth_seq = 0
+        self.rest_since_t: float | None = None  # simulated time since the car is at rest
+
+    def on_truth(self, tr: m.SimTruth, _t: int) -> None:
+        if self.first_truth is None:
+            self.first_truth = time.monotonic()
+        if self._truth_seq and tr.seq != self._truth_seq + 1:
+            self.truth_gaps += 1
+        self._truth_seq = tr.seq
+        self.truth_seen += 1
+        self.log.add(tr)
+        t = tr.t_ns * 1e-9
+        if tr.speed_mps < 0.1:
+            self.rest_since_t = t if self.rest_since_t is None else self.rest_since_t
+        else:
+            self.rest_since_t = None
+        self.last_truth = tr
+
+    def on_status(self, st: m.GatewayStatus, _t: int) -> None:
+        self.status = st
+
+    def on_health(self, hb: m.Heartbeat, _t: int) -> None:
+        self.heartbeats[hb.service] = hb
+        self.seen_hb[hb.service] = time.monotonic()
+
+    def on_command(self, _cmd: m.ControlCommand, _t: int) -> None:
+        t = time.monotonic()
+        if t - self.cmd_last > SETTLE_MAX_GAP_S:
+            self.cmd_steady_since = t
+        self.cmd_last = t
+
+
 def main(args, probe=None) -> int:
-    """`probe` (optional, e.g. simulator/bench_latency.LatencyProbe): `attach(session,
-    vehicle)` once the supervisor's session to the router is open, `on_active()` when the gateway is ACTIVE, `detach()` before
-    the services stop, `finish(heartbeats, gateway_status)` after. `args.stop_on_complete`
-    (default True) = False keeps driving (the controller's stop mode) for the whole --duration."""
+    """`probe` (optional, e.g. simulator/bench_latency.LatencyProbe; wall clock): `attach(session,
+    vehicle)` once the supervisor's session is open, `on_active()` when the gateway is ACTIVE,
+    `detach()` before the services stop, `finish(heartbeats, gateway_status)` after.
+    `args.stop_on_complete` (default True) = False keeps driving (the controller's stop mode) for
+    the whole --duration."""
     from driftgate.simulator.scenario import ScenarioError, apply_overrides, load_scenario
 
     if not args.sim:
@@ -306,13 +287,22 @@ def main(args, probe=None) -> int:
         print("driftgate: error: up --sim: sim.start must be 'standstill' (the emulated ECU hands over from rest)",
               file=sys.stderr)
         return EXIT_USAGE
+    clock = getattr(args, "clock", "sim") or "sim"
+    if clock not in ("sim", "wall"):
+        print(f"driftgate: error: up: --clock {clock}: expected sim or wall", file=sys.stderr)
+        return EXIT_USAGE
+    if probe is not None and clock != "wall":
+        print("driftgate: error: up: latency probes need --clock wall", file=sys.stderr)
+        return EXIT_USAGE
     err = link_args_error(args.endpoint, args.ncom_port)
     if err is None and args.duration < 0:
         err = f"--duration {args.duration}: expected seconds >= 0"
     if err is not None:
         print(f"driftgate: error: up: {err}", file=sys.stderr)
         return EXIT_USAGE
+    simulated = clock == "sim"
     endpoint = args.endpoint or zs.loopback_endpoint(zs.free_tcp_port())
+    relay_ep = zs.loopback_endpoint(zs.free_tcp_port())
     ncom_port = args.ncom_port or free_udp_port()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -326,209 +316,97 @@ def main(args, probe=None) -> int:
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     children = Children()
-    sess = None  # the supervisor's client session
+    shell = None
     rc = 0
     wall0 = time.perf_counter()
-    rec = None
+    sup = None
+    dead_services: list[tuple[str, int]] = []
+    from driftgate.bus.service import Shell, ServiceConfig, freeze_heap
+    from driftgate.simulator.operator import PERIOD_NS, PHASE_NS, OperatorScript
+    from driftgate.simulator.truthlog import TruthLog, max_rows
+    from driftgate.simulator.world import build_world, expected_duration_s
+
     try:
-        rp = children.start_cmd("router", [sys.executable, "-m", "driftgate.bus.router", "--listen", endpoint],
-                                out / "router.log")
+        rp = children.start_cmd("router", [sys.executable, "-m", "driftgate.bus.router", "--listen", endpoint,
+                                           "--mesh", relay_ep], out / "router.log")
         _say(f"started router pid {rp.pid}")
-        if not _wait_listening(endpoint, rp, args.startup_timeout):
+        if not _wait_listening(endpoint, rp, args.startup_timeout) or not _wait_listening(relay_ep, rp, 10.0):
             reason["why"] = f"the Zenoh router did not come up on {endpoint} (see {out / 'router.log'})"
             raise _StartupFailed(reason["why"])
-        sess = zs.open_session("client", connect=[endpoint])
-        _say(f"Zenoh router on {endpoint} — external clients join with mode client/peer, connect={endpoint}, "
-             f"keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
-        peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in SERVICES}
-        rt = realtime_sections() if getattr(args, "realtime", True) else None
-        cfgs = service_configs(endpoint, ncom_port, args.scenario, overrides, peer_endpoints=peers, realtime=rt)
+        _say(f"Zenoh router on {endpoint} — outside clients join it with Zenoh's default configuration "
+             f"(mode client, connect={endpoint}), keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
+        names = list(SERVICES) + ([OPERATOR] if simulated else [])
+        peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in names}
+        # real-time scheduling serves the wall clock; on the simulated clock it buys nothing and would
+        # starve the router, its relay and the observers of CPU
+        rt = realtime_sections() if getattr(args, "realtime", True) and not simulated else None
+        mission_file = out / "mission.toml"
+        write_config(sc.mission(), mission_file)
+        participants = ["gateway", "estimator", "controller", OPERATOR]
+        cfgs = service_configs(relay_ep, ncom_port, args.scenario, overrides, str(mission_file), peer_endpoints=peers,
+                               realtime=rt, clock=clock, participants=participants)
         if rt is not None:
             _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}" for n, r in rt.items())
                  + " (--no-realtime: the normal scheduler)")
         for name in SERVICES:
             write_config(cfgs[name], out / f"{name}.toml")
 
-        truth_q: deque = deque()
-        seen: dict[str, float] = {}
-        gw: dict[str, m.GatewayStatus | None] = {"st": None}
+        world = build_world(sc)  # the reference for matching the truth
+        t_max = sc.sim.max_time_s if sc.sim.max_time_s > 0 else expected_duration_s(world.traj)
+        if args.duration > 0:
+            t_max = min(t_max, args.duration) if sc.sim.max_time_s > 0 else args.duration
+        period_s = 1.0 / sc.sim.control_rate_hz
+        sup = _Supervision(TruthLog(world.traj, max_rows(t_max, period_s)))
+        start_xy = (float(world.traj.x[0]), float(world.traj.y[0]))
 
-        def on_truth(sample) -> None:
-            try:
-                truth_q.append(m.decode(sample.payload.to_bytes(), m.SimTruth))
-            except m.MessageError:
-                pass
+        if simulated:
+            zsec = mesh_sections(relay_ep, peers)[OPERATOR]
+        else:
+            zsec = ZenohSection(mode="client", connect=[endpoint], lowlatency=False)
+        shell = Shell(OPERATOR, ServiceConfig(zenoh=zsec, clock=ClockSection(mode=clock)), install_signals=False)
+        shell.subscribe("sim/truth", sup.on_truth)
+        shell.subscribe("gateway/status", sup.on_status)
+        for name in SERVICES:
+            shell.subscribe(f"health/{name}", sup.on_health)
+        arm_pub = shell.publisher("operator/arm")
+        script = OperatorScript(int(round(sc.sim.arm_at_s * 1e9)), name="up")
+        if simulated:
+            def operator_tick(t: int) -> None:
+                msg = script.on_timer(t)
+                if msg is not None:
+                    arm_pub.put(m.encode(msg))
 
-        notes: dict[str, m.Heartbeat] = {}
-        ctrl_mode = {"mode": None, "changes": []}
-
-        def on_health(sample) -> None:
-            try:
-                hb = m.decode(sample.payload.to_bytes(), m.Heartbeat)
-                seen[hb.service] = time.monotonic()
-                notes[hb.service] = hb
-            except m.MessageError:
-                pass
-
-        cadence = {"last": -math.inf, "steady_since": math.inf}
-
-        def on_command(sample) -> None:
-            try:
-                cmd = m.decode(sample.payload.to_bytes(), m.ControlCommand)
-            except m.MessageError:
-                return
-            t = time.monotonic()
-            if t - cadence["last"] > SETTLE_MAX_GAP_S:
-                cadence["steady_since"] = t
-            cadence["last"] = t
-            if cmd.mode != ctrl_mode["mode"]:
-                ctrl_mode["mode"] = cmd.mode
-                ctrl_mode["changes"].append((t, cmd.mode))
-
-        def on_status(sample) -> None:
-            try:
-                gw["st"] = m.decode(sample.payload.to_bytes(), m.GatewayStatus)
-            except m.MessageError:
-                pass
-
-        v = keys.DEFAULT_VEHICLE
-        subs = [sess.declare_subscriber(keys.key(v, "sim/truth"), on_truth),
-                sess.declare_subscriber(keys.wildcard(v, "health/*"), on_health),
-                sess.declare_subscriber(keys.key(v, "gateway/status"), on_status),
-                sess.declare_subscriber(keys.key(v, "control/command"), on_command)]
-        arm_pub = sess.declare_publisher(keys.key(v, "operator/arm"))
+            shell.every(PERIOD_NS, operator_tick, PHASE_NS)
+        else:
+            cmd_sub = shell.session.declare_subscriber(
+                keys.key(keys.DEFAULT_VEHICLE, "control/command"),
+                lambda s: sup.on_command(None, 0))
         if probe is not None:
-            probe.attach(sess, v)
+            probe.attach(shell.session, keys.DEFAULT_VEHICLE)
 
         for name in SERVICES:
             p = children.start(name, out / f"{name}.toml", out / f"{name}.log")
             _say(f"started {name} pid {p.pid}")
-
-        # the world for matching the truth (built while the services start)
-        from driftgate.simulator.world import build_world, expected_duration_s
-
-        world = build_world(sc)
-        rec = TruthRecorder(world.traj)
-        from driftgate.bus.service import freeze_heap
-
         freeze_heap()  # as the services do: no full collection over the start-up heap while driving
-        start_xy = (float(world.traj.x[0]), float(world.traj.y[0]))
-        max_s = args.duration if args.duration > 0 else expected_duration_s(world.traj)
+        shell.ready()
 
-        deadline = time.monotonic() + args.startup_timeout
-        while not stop.is_set() and not all(s in seen for s in SERVICES):
-            if children.dead():
-                reason["why"] = f"service exited during start-up: {children.dead()}"
-                rc = 1
-                stop.set()
-                break
-            if time.monotonic() > deadline:
-                reason["why"] = f"start-up timeout; heartbeats seen from {sorted(seen)}"
-                rc = 1
-                stop.set()
-                break
-            stop.wait(0.1)
-        if not stop.is_set():
-            _say(f"all services up after {time.perf_counter() - wall0:.1f} s")
-        # Arm only once the loop runs steadily — as an operator waits for green lights: the
-        # controller's commands (one per ins/state, i.e. per simulated NCOM packet) for
-        # SETTLE_S without a gap over SETTLE_MAX_GAP_S. Right after start-up the services still
-        # load code and the 2 cores are oversubscribed; arming into that tripped the 30 ms watchdog
-        # within the first second (measured: a 70 ms simulator stall 0.4 s after its start).
-        settle_deadline = time.monotonic() + args.startup_timeout
-        while not stop.is_set() and time.monotonic() - cadence["steady_since"] < SETTLE_S:
-            if time.monotonic() > settle_deadline:
-                reason["why"] = (f"the control loop did not run steadily for {SETTLE_S:.1f} s within "
-                                 f"{args.startup_timeout:.0f} s (commands with gaps over {SETTLE_MAX_GAP_S * 1e3:.0f} ms)")
-                rc = 1
-                stop.set()
-                break
-            stop.wait(0.05)
-        if not stop.is_set():
-            _say(f"control loop steady for {SETTLE_S:.1f} s after {time.perf_counter() - wall0:.1f} s; arming")
-
-        # arm: ARM until ARMED, then hold ACTIVATE (10 Hz)
-        arm_seq = 0
-        request = m.MODE_ARMED
-        t_active: float | None = None
-        next_arm = 0.0
-        arm_deadline = time.monotonic() + 30.0
-        last_report = time.monotonic()
-        last_state = None
-        n_mode_changes = 0
-        while not stop.is_set():
-            now = time.monotonic()
-            st = gw["st"]
-            if st is not None and st.state != last_state:
-                last_state = st.state
-                _say(f"gateway {m.MODE_NAMES[st.state]}"
-                     + (f" ({st.safe_stop_reason}; watchdog trips {st.watchdog_trips}, rejected {st.commands_rejected}, "
-                        f"frame timeouts {st.frame_timeouts}, crc {st.crc_errors}, counter {st.counter_errors})"
-                        if st.state == m.MODE_SAFE_STOP else ""))
-            changes = ctrl_mode["changes"]
-            while n_mode_changes < len(changes):
-                _say(f"controller mode {_mode_name(changes[n_mode_changes][1])}")
-                n_mode_changes += 1
-            if request == m.MODE_ARMED and st is not None and st.state == m.MODE_ARMED:
-                request = m.MODE_ACTIVE
-            if now >= next_arm:
-                arm_seq += 1
-                arm_pub.put(m.encode(m.OperatorArm(t_ns=time.monotonic_ns(), request=request, operator="up", seq=arm_seq)))
-                next_arm = now + 0.1
-            if t_active is None and st is not None and st.state == m.MODE_ACTIVE:
-                t_active = now
-                _say("gateway ACTIVE: driving the scenario")
-                if probe is not None:
-                    probe.on_active()
-            if t_active is None and now > arm_deadline:
-                reason["why"] = f"the gateway did not become ACTIVE (status {st})"
-                rc = 1
-                break
-            if (t_active is not None and st is not None and st.state == m.MODE_SAFE_STOP
-                    and rec.n and rec.rows["V"][-1] < 0.1 and rec.rows["t"][-1] > 1.0):
-                reason["why"] = f"gateway SAFE_STOP ({st.safe_stop_reason}), car at rest"
-                break
-            while truth_q:
-                rec.add(truth_q.popleft())
-            if rec.spun_out:
-                reason["why"] = "spun out"
-                break
-            if rec.completed and getattr(args, "stop_on_complete", True):
-                reason["why"] = "scenario completed"
-                break
-            if t_active is not None and rec.n and rec.rows["t"][-1] >= max_s:
-                reason["why"] = f"duration {max_s:.1f} s reached"
-                break
-            if t_active is not None and now - t_active > max_s + 30.0:
-                reason["why"] = "no truth progress"
-                rc = 1
-                break
-            dead = children.dead()
-            if dead:
-                reason["why"] = f"service exited: {dead}"
-                rc = 1
-                break
-            if now - last_report > 5.0 and rec.n:
-                last_report = now
-                r = rec.rows
-                _say(f"t={r['t'][-1]:5.1f} s  V={r['V'][-1]:5.2f} m/s  beta={r['beta'][-1]:+.2f} rad  "
-                     f"e={r['e_lat'][-1]:+.2f} m  gateway={m.MODE_NAMES.get(st.state, '?') if st else '?'}")
-            stop.wait(0.02)
+        if simulated:
+            rc = _drive_simulated(args, stop, reason, children, shell, sup, dead_services)
+        else:
+            rc = _drive_wall(args, stop, reason, children, shell, sup, arm_pub, probe, dead_services, t_max)
         if reason["why"] in ("SIGINT", "SIGTERM"):
             rc = 130 if reason["why"] == "SIGINT" else 143
         _say(f"stopping: {reason['why']}")
+        with shell.lock:
+            hbs = dict(sup.heartbeats)
+            st = sup.status
         for name in SERVICES:
-            hb = notes.get(name)
+            hb = hbs.get(name)
             if hb is not None:
                 _say(f"  {name:10s} deadline misses {hb.deadline_misses}, decode errors {hb.decode_errors}: {hb.note}")
         if probe is not None:
             probe.detach()
-            probe.finish(dict(notes), gw["st"])
-        for s in subs:
-            s.undeclare()
-        arm_pub.undeclare()
-        while truth_q:
-            rec.add(truth_q.popleft())
+            probe.finish(hbs, st)
     except _StartupFailed as exc:
         print(f"driftgate: error: up: {exc}", file=sys.stderr)
         rc = 1
@@ -536,20 +414,25 @@ def main(args, probe=None) -> int:
         codes = children.stop(skip=("router",))
         if codes:
             _say(f"services stopped: {codes}")
-        if sess is not None:
-            sess.close()
+        if shell is not None:
+            shell.stop.set()
+            with shell.lock:
+                shell.close()
         children.stop()  # the router, last
         for s, h in old.items():
             signal.signal(s, h)
-    if rec is None or rec.n == 0:
-        print("driftgate: up: no truth recorded after activation; no metrics written", file=sys.stderr)
+    if sup is None or sup.log.n == 0:
+        print("driftgate: up: no truth recorded; no metrics written", file=sys.stderr)
         return rc or 1
     from driftgate.simulator.metrics import compute_metrics
 
-    log = rec.log()
+    log = sup.log.log()
     metrics = compute_metrics(log, sc.track.beta_ref_rad, start_xy, wall_time_s=time.perf_counter() - wall0)
-    metrics["spun_out"] = bool(metrics["spun_out"] or rec.spun_out)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    run_info = {"reason": reason["why"], "clock": clock, "exit_status": rc,
+                "dead_services": {n: c for n, c in dead_services}, "services_exit": codes,
+                "truth_rows": sup.log.n, "truth_received": sup.truth_seen, "truth_seq_gaps": sup.truth_gaps}
+    (out / "run.json").write_text(json.dumps(run_info, indent=2) + "\n")
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -557,8 +440,157 @@ def main(args, probe=None) -> int:
         pq.write_table(pa.table(log), out / "log.parquet")
     except Exception as exc:  # the metrics are what the contract asks for
         print(f"up: log.parquet not written: {exc}", file=sys.stderr)
-    _say(f"recorded {rec.n} truth samples ({log['t'][-1]:.1f} s); wrote {out / 'metrics.json'}")
+    _say(f"recorded {sup.log.n} truth rows ({log['t'][-1]:.1f} s simulated); wrote {out / 'metrics.json'}")
     for key in ("max_lateral_error_m", "max_sideslip_rad", "max_heading_error_rad", "spun_out", "completed"):
         val = metrics[key]
         _say(f"  {key:24s} {val:.3f}" if isinstance(val, float) and not math.isnan(val) else f"  {key:24s} {val}")
+    if dead_services:
+        names = ", ".join(f"{n} (exit status {c})" for n, c in dead_services)
+        print(f"driftgate: up: service died: {names}", file=sys.stderr)
     return rc
+
+
+def _progress(sup: _Supervision, shell) -> str:
+    with shell.lock:
+        r = sup.log.last
+        st = sup.status
+    if not r:
+        return "no truth yet"
+    return (f"t={r['t']:5.1f} s  V={r['V']:5.2f} m/s  beta={r['beta']:+.2f} rad  e={r['e_lat']:+.2f} m  "
+            f"gateway={m.MODE_NAMES.get(st.state, '?') if st else '?'}")
+
+
+def _watch_state(sup: _Supervision, shell, seen: dict) -> None:
+    """Print the gateway's and the controller's state changes."""
+    with shell.lock:
+        st = sup.status
+        tr = getattr(sup, "last_truth", None)
+    if st is not None and st.state != seen.get("gw"):
+        seen["gw"] = st.state
+        _say(f"gateway {m.MODE_NAMES[st.state]}"
+             + (f" ({st.safe_stop_reason}; watchdog trips {st.watchdog_trips}, rejected {st.commands_rejected}, "
+                f"frame timeouts {st.frame_timeouts}, crc {st.crc_errors}, counter {st.counter_errors})"
+                if st.state == m.MODE_SAFE_STOP else ""))
+        if st.state == m.MODE_ACTIVE:
+            _say("gateway ACTIVE: driving the scenario")
+    if tr is not None and tr.controller_mode != seen.get("mode"):
+        seen["mode"] = tr.controller_mode
+        _say(f"controller mode {m.controller_mode_name(tr.controller_mode)}")
+
+
+def _end_check(args, sup: _Supervision, shell, children: Children, dead_services, reason) -> bool:
+    """Common end conditions; True to stop."""
+    dead = children.dead(SERVICES)
+    for n, c in dead:
+        if n not in [d[0] for d in dead_services]:
+            dead_services.append((n, c))
+            _say(f"service {n} exited with status {c}: the others keep running until the car is at rest")
+    with shell.lock:
+        done, why = sup.log.done, sup.log.reason
+        rest = sup.rest_since_t
+        last_t = sup.log.last.get("t", 0.0) if sup.log.n else 0.0
+    if any(n == "simulator" for n, _ in dead_services):
+        reason["why"] = "the simulator (the car and its clock) exited"
+        return True
+    if done and (why != "scenario completed" or getattr(args, "stop_on_complete", True)):
+        reason["why"] = why if not dead_services else f"{why} after {', '.join(n for n, _ in dead_services)} died"
+        return True
+    if dead_services and rest is not None and last_t - rest >= REST_AFTER_FAULT_S and last_t > 1.0:
+        reason["why"] = f"{', '.join(n for n, _ in dead_services)} died; the car is at rest"
+        return True
+    return False
+
+
+def _drive_simulated(args, stop, reason, children, shell, sup, dead_services) -> int:
+    deadline = time.monotonic() + args.startup_timeout
+    seen: dict = {}
+    last_report = time.monotonic()
+    while not stop.is_set():
+        if _end_check(args, sup, shell, children, dead_services, reason):
+            break
+        if sup.first_truth is None:
+            if dead_services:
+                reason["why"] = f"service exited during start-up: {dead_services}"
+                return 1
+            if time.monotonic() > deadline:
+                reason["why"] = f"start-up timeout: no simulated time after {args.startup_timeout:.0f} s"
+                return 1
+        _watch_state(sup, shell, seen)
+        if time.monotonic() - last_report > 5.0 and sup.log.n:
+            last_report = time.monotonic()
+            _say(_progress(sup, shell))
+        stop.wait(0.02)
+    _watch_state(sup, shell, seen)
+    return 1 if dead_services else 0
+
+
+def _drive_wall(args, stop, reason, children, shell, sup, arm_pub, probe, dead_services, t_max) -> int:
+    deadline = time.monotonic() + args.startup_timeout
+    seen: dict = {}
+    while not stop.is_set() and not all(s in sup.seen_hb for s in SERVICES):
+        if children.dead(SERVICES):
+            reason["why"] = f"service exited during start-up: {children.dead(SERVICES)}"
+            dead_services.extend(children.dead(SERVICES))
+            return 1
+        if time.monotonic() > deadline:
+            reason["why"] = f"start-up timeout; heartbeats seen from {sorted(sup.seen_hb)}"
+            return 1
+        stop.wait(0.1)
+    if stop.is_set():
+        return 0
+    _say("all services up")
+    # Arm only once the loop runs steadily — as an operator waits for green lights: commands for
+    # SETTLE_S without a gap over SETTLE_MAX_GAP_S. Right after start-up the services still load
+    # code and the 2 cores are oversubscribed.
+    settle_deadline = time.monotonic() + args.startup_timeout
+    while not stop.is_set() and time.monotonic() - sup.cmd_steady_since < SETTLE_S:
+        if time.monotonic() > settle_deadline:
+            reason["why"] = (f"the control loop did not run steadily for {SETTLE_S:.1f} s within "
+                             f"{args.startup_timeout:.0f} s (commands with gaps over {SETTLE_MAX_GAP_S * 1e3:.0f} ms)")
+            return 1
+        stop.wait(0.05)
+    if stop.is_set():
+        return 0
+    _say(f"control loop steady for {SETTLE_S:.1f} s; arming")
+    arm_seq = 0
+    request = m.MODE_ARMED
+    t_active = None
+    next_arm = 0.0
+    arm_deadline = time.monotonic() + 30.0
+    last_report = time.monotonic()
+    while not stop.is_set():
+        now = time.monotonic()
+        with shell.lock:
+            st = sup.status
+        if request == m.MODE_ARMED and st is not None and st.state == m.MODE_ARMED:
+            request = m.MODE_ACTIVE
+        if now >= next_arm:
+            arm_seq += 1
+            with shell.lock:
+                arm_pub.put(m.encode(m.OperatorArm(t_ns=shell.now(), request=request, operator="up", seq=arm_seq)))
+            next_arm = now + 0.1
+        if t_active is None and st is not None and st.state == m.MODE_ACTIVE:
+            t_active = now
+            if probe is not None:
+                probe.on_active()
+        _watch_state(sup, shell, seen)
+        if t_active is None and now > arm_deadline:
+            reason["why"] = f"the gateway did not become ACTIVE (status {st})"
+            return 1
+        if _end_check(args, sup, shell, children, dead_services, reason):
+            break
+        if t_active is not None and st is not None and st.state == m.MODE_SAFE_STOP:
+            with shell.lock:
+                rest = sup.rest_since_t
+                last_t = sup.log.last.get("t", 0.0) if sup.log.n else 0.0
+            if rest is not None and last_t - rest >= REST_AFTER_FAULT_S:
+                reason["why"] = f"gateway SAFE_STOP ({st.safe_stop_reason}), car at rest"
+                break
+        if t_active is not None and now - t_active > t_max + 30.0:
+            reason["why"] = "no truth progress"
+            return 1
+        if now - last_report > 5.0 and sup.log.n:
+            last_report = now
+            _say(_progress(sup, shell))
+        stop.wait(0.02)
+    return 1 if dead_services else 0

@@ -25,7 +25,7 @@ SEND_BEFORE_SEEN = MS // 2  # the gateway stamps a frame half a millisecond befo
 
 
 def _mode_frame(sender: FrameSender, cmd_seq: int, t_seen: int) -> tuple[int, bytes]:
-    fid, data = sender.encode("DRIFT_MODE_CMD", {"Mode": m.MODE_ACTIVE, "CmdSeq": cmd_seq % 65536})
+    fid, data = sender.encode("DRIFT_MODE_CMD", {"Mode": m.MODE_ACTIVE, "CtrlMode": 3, "CmdSeq": cmd_seq % 65536})
     sent_wall = t_seen - SEND_BEFORE_SEEN + OFFSET
     return t_seen, m.encode(m.CanFrame(t_ns=sent_wall, arbitration_id=fid, data=data, dlc=len(data), sender=1))
 

@@ -30,9 +30,15 @@ SAMPLES: list[msgspec.Struct] = [
     m.Heartbeat(t_ns=6, service="gateway", seq=8, status=m.HEALTH_DEGRADED, pid=1234, decode_errors=1,
                 deadline_misses=2, note="x"),
     m.SimTruth(t_ns=7, seq=1, x_m=1.0, y_m=2.0, psi_rad=0.1, vx_mps=10.0, vy_mps=-5.0, yaw_rate_radps=0.5,
-               speed_mps=11.2, beta_rad=-0.46, omega_rear_radps=50.0, steer_angle_rad=-0.3,
-               engine_torque_nm=300.0, brake_torque_nm=10.0, mu=0.9, ecu_mode=2),
+               speed_mps=11.2, beta_rad=-0.46, omega_rear_radps=50.0, omega_rear_meas_radps=49.5, steer_angle_rad=-0.3,
+               engine_torque_nm=300.0, brake_torque_nm=10.0, steer_cmd_rad=-0.31, engine_torque_cmd_nm=320.0,
+               brake_cmd_nm=0.0, ax_mps2=0.2, ay_mps2=-7.5, fz_rl_n=5000.0, fz_rr_n=6500.0, mu=0.9, ecu_mode=2,
+               gateway_mode=2, controller_mode=3),
     m.OperatorArm(t_ns=8, request=m.MODE_ACTIVE, operator="trackside", seq=2),
+    m.SimClock(t_ns=5_000_000, step=2, phase=1),
+    m.SimClock(step=0, hello=True, participants=["gateway", "operator"]),
+    m.ClockAck(t_ns=5_000_000, service="gateway", seq=9, step=2, ready=True, linked=True,
+               consumed={"sim/clock": 4, "control/command": 1}, published={"can/vehicle": 4}, next_timer_ns=10_000_000),
     m.CanFrame(t_ns=9, arbitration_id=0x1ABCDEF0, data=b"\x01\x02\x03", is_extended=True, dlc=3, sender=42),
     m.CanFrame(t_ns=10, arbitration_id=0x7FF, data=b"", dlc=4, is_remote=True),
     m.CanFrame(t_ns=11, arbitration_id=0x123, data=bytes(64), dlc=64, is_fd=True),
@@ -170,7 +176,7 @@ def test_key_table_consistency():
     names = [s.name for s in keys._TABLE]
     assert len(names) == len(set(names))
     assert set(names) == {"ins/state", "vehicle/feedback", "control/command", "control/debug", "gateway/status",
-                          "health/*", "sim/truth", "can/*", "operator/arm"}
+                          "health/*", "sim/truth", "sim/clock", "sim/ack/*", "can/*", "operator/arm"}
     publishers = set(keys.SERVICES) | {"*", "operator"}
     for s in keys._TABLE:
         assert issubclass(s.type, m._Msg) and "v" in s.type.__struct_fields__, s.name
@@ -181,7 +187,10 @@ def test_key_table_consistency():
         assert s.name.count("*") <= 1 and (not s.is_family or s.name.endswith("/*"))
     for svc in ("gateway", "estimator", "controller", "simulator"):
         assert any(s.name == "health/*" for s in keys.published_by(svc))
-    assert [s.name for s in keys.published_by("estimator")] == ["ins/state", "health/*"]
+    assert [s.name for s in keys.published_by("estimator")] == ["ins/state", "health/*", "sim/ack/*"]
+    assert {s.name for s in keys.published_by("simulator")} == {"health/*", "sim/truth", "sim/clock", "sim/ack/*", "can/*"}
+    for s in keys._TABLE:  # readers are services or the tools the table names
+        assert set(s.subscribers) <= set(keys.SERVICES) | {"operator"}, s.name
 
 
 def test_key_helpers():

@@ -42,29 +42,65 @@ def test_config_dict_defaults_and_scouting_off():
     assert both["connect"]["endpoints"] == ["tcp/127.0.0.1:3"] and both["connect"]["timeout_ms"] == 500
     assert both["connect"]["retry"]["period_init_ms"] == 100  # a peer keeps retrying a peer not up yet
     assert "retry" not in zs.config_dict("client")["connect"]
-    assert peer["transport"] == {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
-    assert "transport" not in zs.config_dict("peer", lowlatency=False)
+    # Zenoh's default transport (what the router and its clients speak), with deeper tx queues;
+    # the low-latency one for the services' mesh
+    assert peer["transport"]["link"]["tx"]["queue"]["size"]["data"] == zs.TX_QUEUE_BATCHES
+    assert zs.config_dict("peer", lowlatency=True)["transport"] == {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
 
 
-def test_lowlatency_and_default_transport_sessions_talk():
-    """A router with the low-latency transport serves a client without it, and the reverse (an
-    outside tool need not know our transport settings)."""
-    for router_ll, client_ll in ((True, False), (False, True)):
-        ep = zs.loopback_endpoint(zs.free_tcp_port())
-        r = zs.open_session("router", listen=[ep], lowlatency=router_ll)
-        a = zs.open_session("client", connect=[ep], lowlatency=client_ll)
-        b = zs.open_session("client", connect=[ep], lowlatency=router_ll)
-        got: list[bytes] = []
-        try:
-            b.declare_subscriber("t/ll", lambda smp: got.append(smp.payload.to_bytes()))
-            deadline = time.monotonic() + 5.0
-            while not got and time.monotonic() < deadline:
-                a.put("t/ll", b"x")
-                time.sleep(0.05)
-            assert got and got[0] == b"x", (router_ll, client_ll)
-        finally:
-            for s in (a, b, r):
-                s.close()
+def test_a_default_client_of_the_router_gets_everything_the_mesh_publishes_through_the_relay():
+    """The services' mesh uses the low-latency transport, the router Zenoh's default one; a client
+    with Zenoh's stock configuration gets every message a mesh peer publishes (a burst of nine
+    frames per 10 ms, as the CAN bus has), through the router's relay, and what it publishes reaches
+    the mesh only for the operator's keys."""
+    import json
+
+    import zenoh
+
+    from driftgate.bus.router import Relay
+
+    rep, mep, pep = (zs.loopback_endpoint(zs.free_tcp_port()) for _ in range(3))
+    router = zs.open_session("router", listen=[rep])
+    mesh = zs.open_session("peer", listen=[mep], lowlatency=True)
+    relay = Relay(mesh, router)
+    pub_s = zs.open_session("peer", listen=[pep], connect=[mep], lowlatency=True)
+    cfg = zenoh.Config()  # Zenoh's defaults, as a stock tool has them
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([rep]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    client = zenoh.open(cfg)
+    got: list[int] = []
+    inside: list[str] = []
+    try:
+        client.declare_subscriber("drift/amg/can/vehicle", lambda smp: got.append(int(smp.payload.to_bytes())))
+        pub_s.declare_subscriber("drift/amg/**", lambda smp: inside.append(str(smp.key_expr)))
+        pub = pub_s.declare_publisher("drift/amg/can/vehicle", express=True)
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:  # wait until the route exists end to end
+            pub.put(b"-1")
+            time.sleep(0.02)
+        got.clear()
+        for i in range(900):
+            pub.put(str(i).encode())
+            if i % 9 == 8:
+                time.sleep(0.01)
+        deadline = time.monotonic() + 10.0
+        while len(got) < 900 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert [g for g in got if g >= 0] == list(range(900))
+        for key in ("drift/amg/control/command", "drift/amg/operator/arm"):
+            client.put(key, b"x")
+        deadline = time.monotonic() + 5.0
+        while "drift/amg/operator/arm" not in inside and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.2)
+        assert "drift/amg/operator/arm" in inside and "drift/amg/control/command" not in inside
+    finally:
+        for sess in (client, pub_s):
+            sess.close()
+        relay.close()
+        mesh.close()
+        router.close()
 
 
 def test_config_dict_rejections():

@@ -45,7 +45,8 @@ def test_crc_reference_values():
 # (frame, values, counter, expected bytes 1..7 built by hand from the DBC scaling)
 HAND = [
     # Mode 2 (ACTIVE) in byte 2, CmdSeq 0x1234 LE in bytes 4-5
-    ("DRIFT_MODE_CMD", {"Mode": 2, "CmdSeq": 0x1234}, 5, bytes([0x05, 0x02, 0x00, 0x34, 0x12, 0x00, 0x00])),
+    # Mode in byte 2, CtrlMode in byte 3's low nibble, CmdSeq in bytes 4-5
+    ("DRIFT_MODE_CMD", {"Mode": 2, "CtrlMode": 3, "CmdSeq": 0x1234}, 5, bytes([0x05, 0x02, 0x03, 0x34, 0x12, 0x00, 0x00])),
     # -0.5 rad / 1e-4 = -5000 = 0xEC78; CmdSeq 258 = 0x0102
     ("DRIFT_STEER_CMD", {"SteerAngleCmd": -0.5, "CmdSeq": 258}, 3, bytes([0x03]) + le16(-5000) + le16(258) + bytes(2)),
     # 450.5 Nm / 0.1 = 4505 = 0x1199
@@ -259,7 +260,8 @@ def test_encode_rejections():
 
     assert reason(lambda: C.encode_command("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": 7000.0, "CmdSeq": 1}, 0)) == C.OUT_OF_RANGE
     assert reason(lambda: C.encode_command("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": -1.0, "CmdSeq": 1}, 0)) == C.OUT_OF_RANGE
-    assert reason(lambda: C.encode_command("DRIFT_MODE_CMD", {"Mode": 4, "CmdSeq": 1}, 0)) == C.OUT_OF_RANGE
+    assert reason(lambda: C.encode_command("DRIFT_MODE_CMD", {"Mode": 4, "CtrlMode": 0, "CmdSeq": 1}, 0)) == C.OUT_OF_RANGE
+    assert reason(lambda: C.encode_command("DRIFT_MODE_CMD", {"Mode": 1, "CtrlMode": 16, "CmdSeq": 1}, 0)) == C.OUT_OF_RANGE
     assert reason(lambda: C.encode_command("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": 1.0}, 0)) == C.BAD_SIGNALS
     assert reason(lambda: C.encode_command("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": 1.0, "CmdSeq": 1, "X": 0}, 0)) == C.BAD_SIGNALS
     assert reason(lambda: C.encode_command("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": "1", "CmdSeq": 1}, 0)) == C.BAD_SIGNALS
@@ -317,11 +319,11 @@ def test_sender_counter_wraps_and_skips_failed_encodes():
     sender = C.FrameSender(CODEC)
     counters = []
     for _ in range(17):
-        _, d = sender.encode("DRIFT_MODE_CMD", {"Mode": 1, "CmdSeq": 0})
+        _, d = sender.encode("DRIFT_MODE_CMD", {"Mode": 1, "CtrlMode": 0, "CmdSeq": 0})
         counters.append(d[1] & 0x0F)
     assert counters == list(range(16)) + [0]
     with pytest.raises(C.FrameError):
-        sender.encode("DRIFT_MODE_CMD", {"Mode": math.nan, "CmdSeq": 0})
+        sender.encode("DRIFT_MODE_CMD", {"Mode": math.nan, "CtrlMode": 0, "CmdSeq": 0})
     assert sender.counters["DRIFT_MODE_CMD"] == 1
 
 
@@ -330,18 +332,79 @@ def test_dbc_loads_with_plain_cantools():
     assert len(db.messages) == 9
 
 
-def test_sender_send_puts_frames_on_a_bus_in_order_and_counts_failures():
+def test_send_frames_puts_frames_on_a_bus_in_order_and_skips_refused_ones():
     import can
 
     sender, rx = C.FrameSender(CODEC), C.FrameReceiver(CODEC)
     channel = f"codec-send-{id(sender)}"
+    frames = [sender.encode("DRIFT_STEER_CMD", {"SteerAngleCmd": 0.1, "CmdSeq": 7}),
+              sender.encode("DRIFT_MODE_CMD", {"Mode": 2, "CtrlMode": 3, "CmdSeq": 7})]
+    with pytest.raises(C.FrameError):  # NaN: not encoded, the counter does not advance
+        sender.encode("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": float("nan"), "CmdSeq": 7})
+    assert sender.counters["DRIFT_BRAKE_CMD"] == 0
+
+    class Refusing:
+        def __init__(self, bus):
+            self.bus, self.n = bus, 0
+
+        def send(self, msg):
+            self.n += 1
+            if self.n == 2:
+                raise can.CanOperationError("bus off")
+            self.bus.send(msg)
+
     with can.Bus(interface="virtual", channel=channel) as tx, can.Bus(interface="virtual", channel=channel) as bus_rx:
-        frames = [("DRIFT_STEER_CMD", {"SteerAngleCmd": 0.1, "CmdSeq": 7}),
-                  ("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": float("nan"), "CmdSeq": 7}),  # NaN: not sent
-                  ("DRIFT_MODE_CMD", {"Mode": 2, "CmdSeq": 7})]
-        assert sender.send(tx, frames) == (2, 1)
+        assert C.send_frames(tx, frames) == (2, 0)
         got = [bus_rx.recv(1.0) for _ in range(2)]
+        assert C.send_frames(Refusing(tx), frames + frames[:1]) == (2, 1)
+        more = [bus_rx.recv(1.0) for _ in range(2)]
         assert bus_rx.recv(0.05) is None
     names = [rx.receive(g.arbitration_id, bytes(g.data))[0] for g in got]
     assert names == ["DRIFT_STEER_CMD", "DRIFT_MODE_CMD"]
-    assert sender.counters["DRIFT_BRAKE_CMD"] == 0  # the failed frame did not advance its counter
+    assert [g.arbitration_id for g in more] == [frames[0][0], frames[0][0]]
+
+
+# ----------------------------------------------------------------------------- compiled codec
+_ROUND = st.sampled_from(sorted(m.name for m in CODEC.db.messages))
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=_ROUND, data=st.data(), counter=st.integers(0, 15))
+def test_compiled_codec_is_byte_identical_to_cantools(name, data, counter):
+    """The codec packs frames itself (layouts compiled from cantools' database): for any signal
+    values in range, the bytes equal cantools' own encode (with the CRC written into its byte),
+    and decoding gives cantools' values, of the same types."""
+    msg = CODEC.message(name)
+    values = {}
+    for sig in msg.signals:
+        if sig.name in ("Crc", "AliveCounter"):
+            continue
+        if sig.scale == 1 and sig.offset == 0:
+            values[sig.name] = data.draw(st.integers(int(sig.minimum), int(sig.maximum)), label=sig.name)
+        else:
+            values[sig.name] = data.draw(st.floats(sig.minimum, sig.maximum, allow_nan=False), label=sig.name)
+    ours = CODEC.encode_frame(name, values, counter)
+    ref = bytearray(msg.encode({**values, "AliveCounter": counter, "Crc": 0}, scaling=True, padding=False, strict=True))
+    ref[0] = C.crc8_j1850(bytes([msg.frame_id & 0xFF]) + bytes(ref[1:]))
+    assert ours == bytes(ref)
+    _, got = CODEC.decode_frame(msg.frame_id, ours)
+    want = msg.decode(ours, decode_choices=False, scaling=True)
+    assert got == dict(want) and all(type(got[k]) is type(want[k]) for k in want)
+
+
+@settings(max_examples=300, deadline=None)
+@given(name=_ROUND, raw=st.binary(min_size=8, max_size=8))
+def test_compiled_decoder_agrees_with_cantools_on_any_bytes(name, raw):
+    """Any 8 bytes with a good CRC: our decoder returns cantools' values or rejects the frame as
+    out of range, exactly when a cantools value lies outside the DBC range."""
+    msg = CODEC.message(name)
+    data = bytes([C.crc8_j1850(bytes([msg.frame_id & 0xFF]) + raw[1:])]) + raw[1:]
+    want = msg.decode(data, decode_choices=False, scaling=True)
+    outside = any((s.minimum is not None and want[s.name] < s.minimum - 0.5 * abs(s.scale)) or
+                  (s.maximum is not None and want[s.name] > s.maximum + 0.5 * abs(s.scale)) for s in msg.signals)
+    if outside:
+        with pytest.raises(C.FrameError) as ei:
+            CODEC.decode_frame(msg.frame_id, data)
+        assert ei.value.reason == C.OUT_OF_RANGE
+    else:
+        assert CODEC.decode_frame(msg.frame_id, data) == (name, dict(want))

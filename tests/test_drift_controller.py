@@ -10,7 +10,7 @@ import pytest
 from driftgate.bus.messages import InsState, VehicleFeedback
 from driftgate.controller.base import make_controller
 from driftgate.controller.friction_estimator import RearFrictionEstimator
-from driftgate.controller.modes import Mode
+from driftgate.bus.messages import ControllerMode as Mode
 from driftgate.simulator.runner import run
 from driftgate.simulator.scenario import apply_overrides, load_scenario
 from driftgate.simulator.world import build_world
@@ -31,7 +31,7 @@ def _ins(t, x, y, psi, V=0.0, beta=0.0, r=0.0, **kw):
 
 def test_standstill_launch_and_stale_input_abort(world):
     sc, w = world
-    c = make_controller(sc, w)
+    c = make_controller(w.mission)
     x0, y0, psi0 = w.traj.start_pose
     fb = VehicleFeedback()
     c.reset(_ins(0.0, x0, y0, psi0), fb)
@@ -48,7 +48,7 @@ def test_standstill_launch_and_stale_input_abort(world):
 
 def test_a_gap_in_the_ins_stream_aborts(world):
     sc, w = world
-    c = make_controller(sc, w)
+    c = make_controller(w.mission)
     x0, y0, psi0 = w.traj.start_pose
     fb = VehicleFeedback()
     c.reset(_ins(0.0, x0, y0, psi0), fb)
@@ -58,7 +58,7 @@ def test_a_gap_in_the_ins_stream_aborts(world):
 
 def test_spin_out_aborts_the_drift(world):
     sc, w = world
-    c = make_controller(sc, w)
+    c = make_controller(w.mission)
     # place the car on circle 1, in the drift phase, with an unrecoverable sideslip
     i = int(next(k for k in range(w.traj.n) if w.traj.segment[k] == "circle_ccw"))
     x, y, psi = float(w.traj.x[i]), float(w.traj.y[i]), float(w.traj.psi_path[i])
@@ -148,8 +148,8 @@ def test_ablation_switches_reach_the_controller(world):
     sc, w = world
     sc2 = apply_overrides(sc, ["controller.predictor=false", "controller.brake=false", "controller.dw_constraint=false",
                                "controller.horizon_s=0.1"])
-    c = make_controller(sc2, w)
+    c = make_controller(build_world(sc2).mission)
     assert c.predictor.enabled is False and c.use_brake is False and c.dw_constraint is False
     assert c.predictor.horizon_s == pytest.approx(0.1)
-    c0 = make_controller(msgspec.structs.replace(sc), w)
+    c0 = make_controller(build_world(msgspec.structs.replace(sc)).mission)
     assert c0.predictor.enabled and c0.use_brake and c0.dw_constraint

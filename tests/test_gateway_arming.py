@@ -102,8 +102,8 @@ def test_core_activation_refused_without_fresh_commands():
     g.on_operator(OperatorArm(request=ARMED), 0)
     assert not g.on_operator(OperatorArm(request=ACTIVE), 0)  # never a command
     g.on_command(ControlCommand(seq=1), 0)
-    assert not g.on_operator(OperatorArm(request=ACTIVE), 31 * MS)  # too old
-    assert g.on_operator(OperatorArm(request=ACTIVE), 30 * MS)
+    assert not g.on_operator(OperatorArm(request=ACTIVE), 30 * MS)  # 30 ms old: too old
+    assert g.on_operator(OperatorArm(request=ACTIVE), 29 * MS)
 
 
 def test_core_activation_starts_steering_from_measured_angle():

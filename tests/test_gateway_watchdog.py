@@ -14,12 +14,12 @@ from driftgate.gateway.watchdog import TRIP_SEQ_BACK, TRIP_SEQ_STALL, TRIP_TIMEO
 MS = 1_000_000
 
 
-def test_watchdog_timer_29ms_ok_31ms_trips():
+def test_watchdog_timer_29ms_ok_30ms_trips():
     w = CommandWatchdog(30 * MS)
     assert w.on_command(1, 100 * MS) is None
     assert w.check(129 * MS) is None
-    assert w.check(130 * MS) is None
-    assert w.check(131 * MS) == TRIP_TIMEOUT
+    assert w.check(130 * MS - 1) is None
+    assert w.check(130 * MS) == TRIP_TIMEOUT  # 30 ms of silence: the 100 Hz tick at +30 ms stops the car
 
 
 def test_watchdog_late_command_trips():
@@ -54,7 +54,7 @@ def _active(cfg: GatewayConfig | None = None) -> GatewayCore:
     return g
 
 
-@pytest.mark.parametrize("gap_ms,trips", [(29, False), (30, False), (31, True)])
+@pytest.mark.parametrize("gap_ms,trips", [(20, False), (29, False), (30, True), (31, True)])
 def test_core_watchdog_timing_on_simulated_clock(gap_ms, trips):
     g = _active()
     g.on_command(ControlCommand(seq=2, engine_torque_nm=300.0), 10 * MS)

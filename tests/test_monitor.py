@@ -19,7 +19,7 @@ import pytest
 rr = pytest.importorskip("rerun")
 
 from driftgate.bus.messages import ControlCommand, ControlDebug  # noqa: E402
-from driftgate.controller.modes import Mode  # noqa: E402
+from driftgate.bus.messages import ControllerMode as Mode  # noqa: E402
 from driftgate.monitor import blueprint as bp  # noqa: E402
 from driftgate.monitor.rerun_bridge import (  # noqa: E402
     RerunBridge,
@@ -185,18 +185,29 @@ def test_car_outline_and_nan_split():
     assert [len(s) for s in strips] == [2, 3]
 
 
-def test_runner_observer_is_optional_and_sees_every_step():
+def test_runner_observer_is_optional_and_sees_every_wire_message():
+    """`driftgate sim`'s observer sees the chain's wire messages as a monitor on the bus would:
+    one ins/state, control/command and sim/truth per period, a vehicle/feedback per ECU cycle,
+    the gateway's status at 10 Hz; observing changes nothing."""
+    from collections import Counter
+
     from driftgate.simulator.runner import run
     from driftgate.simulator.scenario import apply_overrides, load_scenario
 
     sc = apply_overrides(load_scenario("figure8"), ["sim.max_time_s=2"])
-    calls = []
-    res_obs = run(sc, observer=lambda k, t, plant, ctrl, cmd, m: calls.append((k, t, int(cmd.mode), m.s)))
+    seen: list[tuple[str, object]] = []
+    res_obs = run(sc, observer=lambda name, msg: seen.append((name, msg)))
     res = run(sc)
     n = len(res.log["t"])
-    assert [c[0] for c in calls] == list(range(n))
-    assert np.allclose([c[1] for c in calls], res.log["t"])
-    assert np.array_equal([c[2] for c in calls], res.log["mode"])
+    counts = Counter(name for name, _ in seen)
+    assert counts["sim/truth"] == n and counts["ins/state"] == n and counts["control/command"] == n
+    # the run ends on the truth of its last period, before that period's feedback cycle
+    assert counts["vehicle/feedback"] == n - 1 and counts["gateway/status"] == len(range(0, n, 10))
+    truth = [msg for name, msg in seen if name == "sim/truth"]
+    assert np.allclose([tr.t_ns * 1e-9 for tr in truth], res.log["t"])
+    assert np.array_equal([tr.controller_mode for tr in truth], res.log["mode"])
+    cmds = [msg for name, msg in seen if name == "control/command"]
+    assert [c.seq for c in cmds] == list(range(1, n + 1))
     for key in res.log:
         assert np.array_equal(res.log[key], res_obs.log[key]), key
 

@@ -18,7 +18,7 @@ from driftgate.bus import keys  # noqa: E402
 from driftgate.bus import messages as m  # noqa: E402
 from driftgate.bus import session as zs  # noqa: E402
 from driftgate.bus.service import ConfigFileError, ZenohSection, load_config, write_config  # noqa: E402
-from driftgate.controller.modes import Mode  # noqa: E402
+from driftgate.bus.messages import ControllerMode as Mode  # noqa: E402
 from driftgate.monitor.service import MonitorCore, MonitorServiceConfig, check_monitor_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +39,7 @@ def test_deploy_example_loads_and_round_trips(tmp_path):
     ("grpc_addr", "rerun+http://192.168.1.20:9876/proxy", "not a loopback"),
     ("decimation", 0, "decimation=0"),
     ("queue_size", 1, "queue_size=1"),
-    ("scenario", "nosuch", "nosuch"),
+    ("mission", "nosuch", "nosuch"),
     ("overrides", ["plant.mu=wet"], "plant.mu"),
 ])
 def test_bad_values_are_one_line_errors(field, value, match):

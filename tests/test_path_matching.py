@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from driftgate.controller import trajectory as T
+from driftgate.mission import trajectory as T
 from driftgate.controller.path_matching import (
     MatchResult, PathMatcher, interp_column, match, match_global, wrap_angle,
 )

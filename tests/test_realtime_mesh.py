@@ -39,12 +39,12 @@ def test_layout_gives_the_path_its_own_cpu():
     assert all(r.cpus == [] for r in one.values()) and one["gateway"].sched_priority == 30
 
 
-def test_mesh_links_every_pair_and_the_router():
-    router = "tcp/127.0.0.1:7000"
+def test_mesh_links_every_pair_and_the_relay():
+    relay = "tcp/127.0.0.1:7000"
     peers = {n: f"tcp/127.0.0.1:{7001 + i}" for i, n in enumerate(SERVICES)}
-    z = mesh_sections(router, peers)
-    for n in SERVICES:
-        assert z[n].mode == "peer" and z[n].listen == [peers[n]] and z[n].connect[0] == router
+    z = mesh_sections(relay, peers)
+    for n in SERVICES:  # low-latency peers, each linked to the router's relay
+        assert z[n].mode == "peer" and z[n].listen == [peers[n]] and z[n].connect[0] == relay and z[n].lowlatency
     for a in SERVICES:
         for b in SERVICES:
             if a != b:  # exactly one of the two connects to the other
@@ -95,7 +95,7 @@ def test_controller_service_stops_with_status_1_when_its_core_raises(monkeypatch
         def step(self, ins, fb):
             raise RuntimeError("core bug")
 
-    monkeypatch.setattr("driftgate.controller.base.make_controller", lambda sc, world: Broken())
+    monkeypatch.setattr("driftgate.controller.base.make_controller", lambda mission: Broken())
     ep = zs.loopback_endpoint(zs.free_tcp_port())
     cfg = cs.ControllerServiceConfig(zenoh=ZenohSection(mode="peer", listen=[ep], connect=[]), warm_up=False)
     shell = Shell("controller", cfg, install_signals=False)

@@ -15,8 +15,10 @@ from driftgate.bus.service import ConfigFileError, ZenohSection, load_config, to
 from driftgate.controller.service import ControllerServiceConfig, check_controller_config
 from driftgate.estimator.service import EstimatorServiceConfig, check_estimator_config
 from driftgate.gateway.codec import Codec, FrameReceiver, FrameSender
-from driftgate.gateway.service import FeedbackAssembler, GatewayServiceConfig, check_gateway_config, command_frames
-from driftgate.simulator.service import EcuEmulation, SimulatorConfig, check_simulator_config
+from driftgate.gateway.node import FeedbackAssembler, command_frames
+from driftgate.gateway.service import GatewayServiceConfig, check_gateway_config
+from driftgate.simulator.car import EcuEmulation
+from driftgate.simulator.service import SimulatorConfig, check_simulator_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SERVICES = {
@@ -32,11 +34,13 @@ def test_deploy_examples_load(name):
     typ, check = SERVICES[name]
     cfg = load_config(ROOT / "deploy" / f"{name}.toml", typ)
     check(cfg)
-    assert cfg.vehicle == "amg" and cfg.zenoh.connect[0] == "tcp/127.0.0.1:7447"  # everyone reaches the router
-    if name in PATH:  # the latency path: peers linked directly, SCHED_FIFO above the stage feeding them
-        assert cfg.zenoh.mode == "peer" and cfg.zenoh.listen and cfg.realtime.sched_priority == PATH[name]
+    assert cfg.vehicle == "amg" and cfg.clock.mode == "wall"
+    # the mesh members reach the router's relay (7449) with the low-latency transport
+    assert cfg.zenoh.mode == "peer" and cfg.zenoh.connect[0] == "tcp/127.0.0.1:7449" and cfg.zenoh.lowlatency
+    if name in PATH:  # the latency path: SCHED_FIFO above the stage feeding it
+        assert cfg.zenoh.listen and cfg.realtime.sched_priority == PATH[name]
     else:
-        assert cfg.zenoh.mode == "client" and cfg.realtime.sched_priority == 0
+        assert cfg.realtime.sched_priority == 0
 
 
 PATH = {"estimator": 28, "controller": 29, "gateway": 30}
@@ -107,10 +111,13 @@ def test_invalid_toml_and_missing_file(tmp_path):
         load_config(tmp_path / "missing.toml", GatewayServiceConfig)
 
 
-def test_bad_scenario_override_is_a_config_error():
-    cfg = ControllerServiceConfig(overrides=["plant.nope=1"])
-    with pytest.raises(ConfigFileError, match="plant.nope"):
+def test_bad_mission_override_is_a_config_error():
+    cfg = ControllerServiceConfig(overrides=["track.nope=1"])
+    with pytest.raises(ConfigFileError, match="track.nope"):
         check_controller_config(cfg)
+    # the controller is given a mission: no plant key exists for it
+    with pytest.raises(ConfigFileError, match=r"plant\.mu"):
+        check_controller_config(ControllerServiceConfig(overrides=["plant.mu=0.9"]))
     with pytest.raises(ConfigFileError, match="ncom_host"):
         check_simulator_config(SimulatorConfig(ncom_host="10.1.2.3"))
 
@@ -152,7 +159,7 @@ def _frames(codec, sender, mode, steer=0.1, torque=200.0, brake=0.0, seq=1):
 
     s = S()
     s.seq, s.mode, s.steer_angle_rad, s.engine_torque_nm, s.brake_torque_nm = seq, mode, steer, torque, brake
-    s.source_seq = seq
+    s.source_seq, s.controller_mode = seq, 3
     return [sender.encode(n, v) for n, v in command_frames(s)]
 
 

@@ -1,16 +1,22 @@
 """`driftgate up --sim`: real processes over Zenoh on 127.0.0.1 (integration).
 
-Free ports, generous timeouts, no timing assertions; every process is stopped by pid in a finally
-block (the supervisor, and any service pid it printed that is still alive)."""
+Every run is on the simulated clock (the default) except the one wall-clock smoke test: the
+watchdogs trip on simulated time there, so a loaded machine cannot trip them and no test repeats a
+run. Free ports; every process a test starts is stopped by pid in a finally block (the supervisor,
+any service pid it printed that is still alive, the observers)."""
 
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from _procs import alive, pids_in, stop_all  # tests/_procs.py
@@ -18,6 +24,8 @@ from driftgate.bus import session as zs
 from driftgate.simulator.metrics import METRIC_KEYS
 
 pytestmark = pytest.mark.integration
+HERE = Path(__file__).resolve().parent
+
 
 def _port_free(port: int) -> bool:
     """Nothing listens on `port` any more (TIME_WAIT entries of closed connections are the kernel's,
@@ -34,70 +42,113 @@ def _port_free(port: int) -> bool:
     return True
 
 
-WATCHDOG_TRIP = "SAFE_STOP (watchdog_"
-ATTEMPTS = 5  # measured on this VM: 2-3 in 8 runs trip on a 30-95 ms stall of the whole machine (steal)
-
-
-def _run_until_no_watchdog_trip(tmp_path, *extra: str, timeout_s: float):
-    """Run `up --sim` to its end, again (fresh folder) when the gateway's 30 ms command watchdog
-    tripped — a scheduling stall of this shared 2-core machine, after which the run is a safe stop,
-    not a drift — at most ATTEMPTS times. Every attempt's processes are checked gone and stopped by
-    pid. Returns (rc, text, pids, folder, port) of the last attempt."""
-    for attempt in range(ATTEMPTS):
-        d = tmp_path / f"attempt{attempt}"
-        d.mkdir()
-        proc, port, _ = _start(d, *extra)
-        pids: list[int] = []
-        try:
-            rc = proc.wait(timeout=timeout_s)
-            pids = _pids(d)
-            text = (d / "up.txt").read_text(errors="replace")
-        finally:
-            stop_all(proc, pids or _pids(d))
-        if WATCHDOG_TRIP not in text:
-            break
-    return rc, text, pids, d, port
-
-
-def _start(tmp_path, *extra: str) -> tuple[subprocess.Popen, int, str]:
-    port = zs.free_tcp_port()
+def _start(tmp_path, *extra: str, port: int | None = None) -> tuple[subprocess.Popen, int, Path]:
+    port = port or zs.free_tcp_port()
     out = tmp_path / "up"
     cmd = [sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out),
            "--endpoint", f"tcp/127.0.0.1:{port}", *extra]
     log = open(tmp_path / "up.txt", "wb")
     proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     log.close()
-    return proc, port, str(out)
+    return proc, port, out
+
+
+def _text(tmp_path) -> str:
+    return (tmp_path / "up.txt").read_text(errors="replace")
 
 
 def _pids(tmp_path) -> list[int]:
-    return pids_in((tmp_path / "up.txt").read_text(errors="replace"))
+    return pids_in(_text(tmp_path))
 
 
 def _wait_for(tmp_path, proc, pattern: str, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
-        if pattern in (tmp_path / "up.txt").read_text(errors="replace"):
+        if pattern in _text(tmp_path):
             return True
-        time.sleep(0.5)
+        time.sleep(0.2)
     return False
 
 
-def test_up_sim_drives_a_drift_and_cleans_up(tmp_path):
-    rc, text, pids, d, port = _run_until_no_watchdog_trip(tmp_path, "--duration", "25", timeout_s=400)
-    assert WATCHDOG_TRIP not in text, f"the watchdog tripped in {ATTEMPTS} runs in a row:\n{text}"
+def _observer(endpoint: str, out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, str(HERE / "observer_client.py"), endpoint, str(out)],
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _stop_observer(p: subprocess.Popen) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        p.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(timeout=10)
+
+
+def _assert_saw_everything(res: dict, from_start: bool, what: str) -> None:
+    """At least 99.9 % of the sequence numbers of ins/state, control/command and vehicle/feedback
+    (from the first one it saw; from 1 when it joined before the services) and of the CAN frames."""
+    for key, r in res["seq"].items():
+        assert r["received"] > 100, (what, key, r)
+        if from_start:
+            assert r["first"] == 1, (what, key, r)
+        span = r["last"] - r["first"] + 1
+        assert r["received"] >= 0.999 * span, (what, key, r)
+    assert len(res["can"]) == 9, (what, res["can"])  # four command frames, five feedback frames
+    for fid, r in res["can"].items():
+        assert r["received"] >= 0.999 * (r["received"] + r["missed"]), (what, fid, r)
+
+
+def _observer_result(path: Path) -> dict:
+    return json.loads(path.read_text())
+
+
+@pytest.mark.slow
+def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(tmp_path):
+    """The process replay (issue 8): on the simulated clock `up --sim` and `driftgate sim` produce the
+    same log.parquet, every column within 1e-9, and the same metrics, for the whole figure-eight.
+    Meanwhile a client of the router with Zenoh's default configuration, joined before the services
+    started, and another joined mid-drift, receive every message. The run ends without a safe stop
+    and everything it started is gone afterwards."""
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    port = zs.free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    early = _observer(endpoint, tmp_path / "early.json")  # before the router even listens
+    late = None
+    proc, port, out = _start(tmp_path, port=port)
+    pids: list[int] = []
+    try:
+        assert _wait_for(tmp_path, proc, "controller mode DRIFT", 600), _text(tmp_path)
+        late = _observer(endpoint, tmp_path / "late.json")
+        rc = proc.wait(timeout=900)
+        pids = _pids(tmp_path)
+    finally:
+        stop_all(proc, pids or _pids(tmp_path))
+        _stop_observer(early)
+        if late is not None:
+            _stop_observer(late)
+    text = _text(tmp_path)
     assert rc == 0, text
+    assert "SAFE_STOP" not in text and "grace" not in (out / "simulator.log").read_text(), text
     assert len(pids) == 5, text  # router + 4 services
-    metrics = json.loads((d / "up" / "metrics.json").read_text())
-    assert set(METRIC_KEYS) <= set(metrics), text
-    assert metrics["spun_out"] is False, text
-    assert metrics["sim_time_s"] > 5.0, text
-    assert "gateway ACTIVE" in text and "controller mode DRIFT" in text, text
-    # generated configs are what the services were started with
-    for name in ("gateway", "estimator", "controller", "simulator"):
-        assert (d / "up" / f"{name}.toml").exists()
-    # nothing left behind: every process gone (the up run exited 0: it stopped them itself), the
-    # router's port no longer listening
+    a = pq.read_table(ref / "log.parquet").to_pydict()
+    b = pq.read_table(out / "log.parquet").to_pydict()
+    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > 4000
+    for col in a:
+        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
+                                   err_msg=col)
+    ma, mb = json.loads((ref / "metrics.json").read_text()), json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(mb)
+    for k in METRIC_KEYS:
+        if k != "wall_time_s":
+            assert ma[k] == pytest.approx(mb[k], abs=1e-9), k
+    assert mb["completed"] and not mb["spun_out"]
+    _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
+    _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-drift")
+    # nothing left behind: every process gone, the router's port no longer listening
     deadline = time.monotonic() + 20
     while any(alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -109,7 +160,7 @@ def test_up_sim_sigterm_stops_everything(tmp_path):
     proc, port, _ = _start(tmp_path, "--duration", "120")
     pids: list[int] = []
     try:
-        assert _wait_for(tmp_path, proc, "driving the scenario", 300), (tmp_path / "up.txt").read_text()
+        assert _wait_for(tmp_path, proc, "driving the scenario", 300), _text(tmp_path)
         pids = _pids(tmp_path)
         assert len(pids) == 5  # router + 4 services
         proc.send_signal(signal.SIGTERM)
@@ -125,19 +176,123 @@ def test_up_sim_sigterm_stops_everything(tmp_path):
 
 
 @pytest.mark.slow
-def test_up_sim_matches_lockstep_within_half_a_metre(tmp_path):
-    """The whole figure-eight in real time over Zenoh vs the lockstep `driftgate sim`: the maximum
-    lateral error over the drift phase agrees within 0.5 m (issue 4). A run in which the gateway's
-    30 ms command watchdog tripped (a scheduling stall of the loaded machine: a safe stop, not a
-    drift to compare) is repeated, ATTEMPTS times at most."""
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
-    lock = json.loads((ref / "metrics.json").read_text())
-    rc, text, _pids_, d, _port = _run_until_no_watchdog_trip(tmp_path, timeout_s=600)
-    assert WATCHDOG_TRIP not in text, f"the watchdog tripped in {ATTEMPTS} runs in a row:\n{text}"
+def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_time(tmp_path):
+    """`kill -9` of the controller mid-drift: the gateway's watchdog sends SAFE_STOP frames within
+    30 ms of simulated time after the last command, never an ACTIVE frame again; the plant and the
+    other services keep running until the car is at rest; `up` exits non-zero naming the
+    controller and writes the metrics and the reason."""
+    import zenoh
+
+    from driftgate.bus import messages as m
+    from driftgate.gateway.codec import Codec
+
+    codec = Codec()
+    mode_id = codec.frame_id("DRIFT_MODE_CMD")
+    port = zs.free_tcp_port()
+    frames: list[tuple[int, int]] = []  # (t_ns, Mode) of every DRIFT_MODE_CMD
+    cmds: list[int] = []  # t_ns of every control/command
+
+    def on_frame(sample) -> None:
+        f = m.decode(sample.payload.to_bytes(), m.CanFrame)
+        if f.arbitration_id == mode_id:
+            frames.append((f.t_ns, int(codec.decode_frame(f.arbitration_id, f.data)[1]["Mode"])))
+
+    def on_cmd(sample) -> None:
+        cmds.append(m.decode(sample.payload.to_bytes(), m.ControlCommand).t_ns)
+
+    proc, port, out = _start(tmp_path, port=port)
+    pids: list[int] = []
+    session = None
+    try:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        deadline = time.monotonic() + 60
+        while session is None and time.monotonic() < deadline:
+            try:
+                session = zenoh.open(cfg)
+            except Exception:
+                time.sleep(0.1)
+        assert session is not None
+        session.declare_subscriber("drift/amg/can/vehicle", on_frame)
+        session.declare_subscriber("drift/amg/control/command", on_cmd)
+        assert _wait_for(tmp_path, proc, "controller mode DRIFT\n", 600), _text(tmp_path)
+        time.sleep(1.0)  # well into the drift
+        pid = int(re.search(r"started controller pid (\d+)", _text(tmp_path)).group(1))
+        import os
+
+        os.kill(pid, signal.SIGKILL)
+        rc = proc.wait(timeout=600)
+        pids = _pids(tmp_path)
+        time.sleep(0.5)
+    finally:
+        stop_all(proc, pids or _pids(tmp_path))
+        if session is not None:
+            session.close()
+    text = _text(tmp_path)
+    assert rc != 0 and "controller" in text.split("service died:")[-1], text
+    run = json.loads((out / "run.json").read_text())
+    assert "controller" in run["dead_services"] and "at rest" in run["reason"], run
+    log = pq.read_table(out / "log.parquet").to_pydict()
+    assert abs(log["V"][-1]) < 0.1 and max(log["V"]) > 10.0  # it was drifting, it is at rest
+    assert log["ecu_mode"][-1] == m.MODE_SAFE_STOP
+    last_cmd = max(cmds)
+    stops = [t for t, mode in frames if mode == m.MODE_SAFE_STOP]
+    assert stops, frames[-5:]
+    assert min(stops) - last_cmd <= 30_000_000, (min(stops) - last_cmd) * 1e-6
+    assert not [t for t, mode in frames if mode == m.MODE_ACTIVE and t > min(stops)]
+    assert "watchdog_timeout" in (out / "gateway.log").read_text()
+
+
+@pytest.mark.slow
+def test_observers_see_everything_on_the_wall_clock(tmp_path):
+    """The same observers in real time: joined before the services, and mid-run."""
+    port = zs.free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    early = _observer(endpoint, tmp_path / "early.json")
+    late = None
+    proc, port, out = _start(tmp_path, "--clock", "wall", "--duration", "16", port=port)
+    pids: list[int] = []
+    try:
+        assert _wait_for(tmp_path, proc, "driving the scenario", 300), _text(tmp_path)
+        time.sleep(3.0)
+        late = _observer(endpoint, tmp_path / "late.json")
+        rc = proc.wait(timeout=300)
+        pids = _pids(tmp_path)
+    finally:
+        stop_all(proc, pids or _pids(tmp_path))
+        _stop_observer(early)
+        if late is not None:
+            _stop_observer(late)
+    assert rc == 0, _text(tmp_path)
+    _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
+    _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-run")
+
+
+def test_wall_clock_smoke_run_completes_or_trips_on_a_measured_stall(tmp_path):
+    """The one wall-clock run of the suite: it drives for real time beside a machine-stall probe
+    and is right either way: it runs to its end without a safe stop, or every watchdog trip
+    coincides with a stretch in which a CPU of this machine stood still (the probe's measure)."""
+    from driftgate.simulator.stallprobe import StallProbes, coincides
+
+    probes = StallProbes(tmp_path / "probe").start()
+    proc, port, out = _start(tmp_path, "--clock", "wall", "--duration", "12")
+    pids: list[int] = []
+    try:
+        rc = proc.wait(timeout=400)
+        pids = _pids(tmp_path)
+    finally:
+        stop_all(proc, pids or _pids(tmp_path))
+        probes.stop()
+    text = _text(tmp_path)
     assert rc == 0, text
-    up = json.loads((d / "up" / "metrics.json").read_text())
-    assert up["spun_out"] is False and up["completed"] is True, text
-    assert abs(up["max_lateral_error_m"] - lock["max_lateral_error_m"]) <= 0.5, (up, lock)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(METRIC_KEYS) <= set(metrics)
+    trips = [float(t) for t in re.findall(r"SAFE_STOP \(watchdog_\w+\) on \w+ at t=([0-9.]+) s",
+                                           (out / "gateway.log").read_text())]
+    stalls = probes.stalls()
+    for t in trips:
+        assert coincides(int(t * 1e9), stalls), (t, stalls[-10:])
+    if not trips:
+        assert "gateway ACTIVE" in text and not metrics["spun_out"], text

@@ -9,7 +9,7 @@ import msgspec
 import numpy as np
 import pytest
 
-from driftgate.controller import trajectory as T
+from driftgate.mission import trajectory as T
 from driftgate.controller.path_matching import MatchResult, PathMatcher
 from driftgate.controller.stanley import StanleyController, StanleyGains
 from driftgate.vehicle.params import load_params

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.special import fresnel
 
-from driftgate.controller import trajectory as T
+from driftgate.mission import trajectory as T
 
 R8, D8, B8 = 22.0, 45.0, 0.6
 

@@ -51,21 +51,21 @@ def cmd_sim(args) -> int:
         return _fail(str(exc))
     out = Path(args.out)
     bridge = None
-    observer = None
     if args.rrd:
         import uuid
 
-        from driftgate.monitor.rerun_bridge import RerunBridge, SimRecorder
+        from driftgate.monitor.rerun_bridge import RerunBridge
+        from driftgate.monitor.service import MonitorCore
+        from driftgate.simulator.world import build_world
 
         bridge = RerunBridge(f"sim-{sc.name}-seed{sc.sim.seed}-{uuid.uuid4().hex[:8]}", save_path=args.rrd,
                              scalar_batch=100)
         bridge.rec.send_recording_name(f"driftgate sim {sc.name}")
-        from driftgate.simulator.world import build_world
-
         world = build_world(sc)
-        observer = SimRecorder(bridge, world.traj.to_table())
+        bridge.log_track(world.traj.to_table())
+        monitor = MonitorCore(bridge)  # what the live monitor draws, from the same wire messages
         try:
-            res = run(sc, world=world, observer=observer)
+            res = run(sc, world=world, observer=monitor.on_message, debug_every=5)
         finally:
             bridge.close()  # the .rrd is complete when this returns
     else:
@@ -282,11 +282,15 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_args(sp)
     sp.add_argument("--sim", action="store_true", help="simulation: the simulator service plays the car (required for now)")
     sp.add_argument("--duration", type=float, default=0.0,
-                    help="seconds after activation (default: until the scenario completes, capped at its expected duration)")
+                    help="simulated seconds to drive (default: until the scenario completes, capped at its expected "
+                         "duration)")
     sp.add_argument("--out", default="out/up", help="output folder: configs, service logs, metrics.json (default out/up)")
     sp.add_argument("--endpoint", default=None, help="Zenoh router endpoint to listen on (default: a free tcp/127.0.0.1 port)")
     sp.add_argument("--ncom-port", type=int, default=0, help="UDP port of the NCOM stream (default: a free port)")
-    sp.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for every service's heartbeat")
+    sp.add_argument("--clock", choices=["sim", "wall"], default="sim",
+                    help="sim (default): the plant's simulated time, in lockstep with the services (the same log as "
+                         "`driftgate sim`); wall: real time (live demos, `bench latency`)")
+    sp.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for every service to be up")
     sp.add_argument("--no-realtime", dest="realtime", action="store_false",
                     help="run every service on the normal scheduler (default: SCHED_FIFO and a CPU of its own for "
                          "the estimator -> controller -> gateway path, where permitted)")

@@ -1,0 +1,264 @@
+"""The injected clock, timers on it, and the simulated clock's lockstep protocol.
+
+Every service reads one clock (`Clock.now_ns()`): CLOCK_MONOTONIC on the car (`MonotonicClock`),
+the plant's simulated time in `driftgate up --sim --clock sim` (`SimClock`, set by the
+simulator's `sim/clock` messages). Timers (`PeriodicTimer`) fire on that clock's grid, so the
+gateway's 30 ms watchdog trips after 30 ms of simulated time in simulation, exactly as on the car.
+
+The lockstep protocol (`--clock sim`): the simulator is the time master. Before it moves time on
+it waits until the chain has answered, i.e. until every message sent so far has been handled:
+
+- Every participant (the services on the control path and the operator) counts, per key, the
+  messages it has consumed (every sample received, valid or not, after its callback returned)
+  and published, and after each callback publishes a `ClockAck` with both tables on
+  `sim/ack/<service>` (`Participant`).
+- The time master (`Conductor`) holds the newest ack of each participant and its own counts, and
+  calls the system quiescent when, for every live participant S and every key X that S reads,
+  S's consumed count equals the sum of what the others published on X.
+
+Why that suffices: each pair of processes is linked by one ordered stream (TCP, one Zenoh
+transport; UDP on loopback for NCOM), a participant publishes only inside a callback on a counted
+input (timers run inside the clock's callback), and its ack follows the callback. If every
+pair's counts balance, every message published before its publisher's ack has been consumed
+before its consumer's ack, and by induction from the time master's own (exact) counts, every
+message ever caused has been consumed and its callback has returned: nothing is in flight.
+
+A participant that died (its liveliness token is gone) is no longer waited for; one that stays
+silent longer than the wall-clock grace is reported and waited for no more until it has caught
+up, so a hung service still lets simulated time run (and the others' watchdogs trip on it).
+
+Each instant has two phases: phase 0 sets every participant's clock; phase 1, sent only when a
+participant's ack says a timer of its is due, runs the timers. So no timer's output reaches a
+participant whose clock still reads the previous instant.
+
+Start-up: participants send `ready` acks once their subscriptions are declared, and `linked`
+ones once they have seen every participant's ready ack (their links carry data both ways); the
+time master announces itself with uncounted `hello` clock messages until every participant is
+linked, then starts time.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from driftgate.bus import messages as m
+
+NCOM_KEY = "ncom"  # the NCOM datagrams (UDP), counted like a key
+CLOCK_KEY = "sim/clock"
+
+
+class Clock(Protocol):
+    def now_ns(self) -> int: ...
+
+
+class MonotonicClock:
+    """CLOCK_MONOTONIC: one clock for every process on the machine (the car)."""
+
+    simulated = False
+
+    @staticmethod
+    def now_ns() -> int:
+        return time.monotonic_ns()
+
+
+class SimClock:
+    """Simulated time: the last `sim/clock` time received (0 before the first)."""
+
+    simulated = True
+
+    def __init__(self) -> None:
+        self.t_ns = 0
+        self.step = 0
+
+    def now_ns(self) -> int:
+        return self.t_ns
+
+    def set(self, t_ns: int, step: int) -> None:
+        if t_ns > self.t_ns or step > self.step:
+            self.t_ns = max(int(t_ns), self.t_ns)
+            self.step = max(int(step), self.step)
+
+
+class PeriodicTimer:
+    """Fires on the grid k * period_ns + phase_ns of whatever clock the caller reads.
+
+    `due(t_ns)` is True once per grid point reached (the first call fires at the first grid point
+    at or after it); after a jump over several periods it fires once and moves to the next grid
+    point after t_ns (a late timer does not fire in a burst)."""
+
+    def __init__(self, period_ns: int, phase_ns: int = 0):
+        if period_ns <= 0:
+            raise ValueError("timer period must be positive")
+        self.period_ns = int(period_ns)
+        self.phase_ns = int(phase_ns) % self.period_ns
+        self.next_ns: int | None = None
+
+    def _grid_after(self, t_ns: int, inclusive: bool) -> int:
+        k, r = divmod(t_ns - self.phase_ns, self.period_ns)
+        if r == 0 and inclusive:
+            return t_ns
+        return (k + 1) * self.period_ns + self.phase_ns
+
+    def due(self, t_ns: int) -> bool:
+        if self.next_ns is None:
+            self.next_ns = self._grid_after(t_ns, inclusive=True)
+        if t_ns < self.next_ns:
+            return False
+        self.next_ns = self._grid_after(t_ns, inclusive=False)
+        return True
+
+    def next_due(self, t_ns: int) -> int:
+        return self._grid_after(t_ns, inclusive=True) if self.next_ns is None else self.next_ns
+
+
+# ---------------------------------------------------------------------------------------------
+# Counting (participants) and quiescence (the time master)
+# ---------------------------------------------------------------------------------------------
+class Counts:
+    """Per-key consumed / published counters of one participant."""
+
+    def __init__(self) -> None:
+        self.consumed: dict[str, int] = {}
+        self.published: dict[str, int] = {}
+
+    def reads(self, key: str) -> None:
+        self.consumed.setdefault(key, 0)
+
+    def consume(self, key: str, n: int = 1) -> None:
+        self.consumed[key] = self.consumed.get(key, 0) + n
+
+    def publish(self, key: str, n: int = 1) -> None:
+        self.published[key] = self.published.get(key, 0) + n
+
+
+@dataclass
+class _PeerState:
+    ack: m.ClockAck | None = None
+    alive: bool = True
+    lagging: bool = False  # silent past the grace: not waited for until it has caught up
+
+
+@dataclass
+class Conductor:
+    """The time master's view: the newest ack of every participant, its own counts, and whether
+    everything sent so far has been handled (see the module docstring). Thread-safe: acks and
+    liveliness arrive on Zenoh threads; `wait_quiescent` runs in the master's loop."""
+
+    participants: tuple[str, ...]
+    name: str = "simulator"
+    grace_s: float = 0.25
+    own: Counts = field(default_factory=Counts)
+    peers: dict[str, _PeerState] = field(default_factory=dict)
+    grace_expiries: int = 0
+    log: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.cv = threading.Condition()
+        for p in self.participants:
+            self.peers.setdefault(p, _PeerState())
+
+    # --- inputs (any thread) ---------------------------------------------------------------------
+    def on_ack(self, ack: m.ClockAck) -> None:
+        with self.cv:
+            st = self.peers.get(ack.service)
+            if st is None:
+                return
+            if st.ack is None or ack.seq > st.ack.seq:
+                st.ack = ack
+            self.cv.notify_all()
+
+    def on_liveliness(self, service: str, alive: bool) -> None:
+        with self.cv:
+            st = self.peers.get(service)
+            if st is not None and st.ack is not None:  # only a participant that was there can die
+                if st.alive and not alive:
+                    self.log.append(f"{service} is gone (liveliness): not waited for any more")
+                st.alive = alive
+            self.cv.notify_all()
+
+    def notify(self) -> None:
+        """Own counts changed (the master's own consumers, e.g. its ECU, handled a frame)."""
+        with self.cv:
+            self.cv.notify_all()
+
+    # --- queries ---------------------------------------------------------------------------------
+    def linked(self) -> list[str]:
+        with self.cv:
+            return [p for p, st in self.peers.items() if st.ack is not None and st.ack.linked]
+
+    def dead(self) -> list[str]:
+        with self.cv:
+            return [p for p, st in self.peers.items() if not st.alive]
+
+    def timers_due(self, t_ns: int) -> bool:
+        """Whether a live participant has a timer on the control path due at or before t_ns."""
+        with self.cv:
+            return any(st.alive and st.ack is not None and st.ack.next_timer_ns <= t_ns for st in self.peers.values())
+
+    def _published_total(self, key: str) -> tuple[int, bool]:
+        """Sum published on `key` by everyone, and whether a dead publisher is among them."""
+        total = self.own.published.get(key, 0)
+        uncertain = False
+        for st in self.peers.values():
+            if st.ack is not None:
+                n = st.ack.published.get(key, 0)
+                total += n
+                uncertain = uncertain or (n and not st.alive)
+        return total, uncertain
+
+    def blockers(self, step: int) -> list[tuple[str, str, int, int]]:
+        """(participant, key, consumed, expected) for everything not yet handled (caller holds cv)."""
+        out = []
+        tables = [(self.name, self.own.consumed, self.own.published, True)]
+        for p, st in self.peers.items():
+            if not st.alive or st.lagging:
+                continue
+            if st.ack is None:
+                out.append((p, "(no ack)", 0, 1))
+                continue
+            if st.ack.step < step:
+                out.append((p, CLOCK_KEY + " step", st.ack.step, step))
+            tables.append((p, st.ack.consumed, st.ack.published, False))
+        for who, consumed, published, _own in tables:
+            for key, n in consumed.items():
+                total, uncertain = self._published_total(key)
+                expected = total - published.get(key, 0)
+                if n != expected and not (uncertain and n >= expected):
+                    out.append((who, key, n, expected))
+        return out
+
+    def wait_quiescent(self, step: int, stop: threading.Event | None = None) -> bool:
+        """Block until everything sent so far is handled (True), or a participant stayed silent
+        past the grace (False: it is reported and marked lagging), or `stop` is set."""
+        deadline = time.monotonic() + self.grace_s
+        with self.cv:
+            while True:
+                self._recover_lagging(step)
+                b = self.blockers(step)
+                if not b:
+                    return True
+                if stop is not None and stop.is_set():
+                    return False
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.grace_expiries += 1
+                    late = sorted({who for who, *_ in b if who != self.name})
+                    self.log.append(f"step {step}: no answer within {self.grace_s * 1e3:.0f} ms from "
+                                    f"{', '.join(late) or self.name} ({b[:3]}); moving on without waiting for them")
+                    for who in late:
+                        self.peers[who].lagging = True
+                    return False
+                self.cv.wait(min(left, 0.05))
+
+    def _recover_lagging(self, step: int) -> None:
+        for p, st in self.peers.items():
+            if st.lagging and st.alive and st.ack is not None:
+                st.lagging = False
+                mine = [b for b in self.blockers(step) if b[0] == p]
+                if mine:
+                    st.lagging = True
+                else:
+                    self.log.append(f"{p} caught up at step {step}")

@@ -1,0 +1,212 @@
+"""The car in simulation, as the in-car software sees it from its wires (pure, clock-free).
+
+`SimCar` is the plant (simulator/plant.py) with what surrounds it on the real car:
+
+- the INS: the sensor model (simulator/sensors.py: noise, quantisation) sampled at the INS rate
+  and encoded by the OxTS emulation into real 72-byte NCOM packets (simulator/ncom_emulator.py);
+- the drift-mode ECU on the CAN bus (`EcuEmulation`): it decodes the gateway's command frames
+  with the DBC (CRC and alive counter checked, a bad frame rejected) and applies the set-points
+  while DRIFT_MODE_CMD says ACTIVE or SAFE_STOP and every command frame is fresher than its
+  timeout; otherwise the driver takes over (engine torque 0, brake `driver_brake_nm`, steering
+  held where it is);
+- the ECU's feedback cycle: STEER_FB, ENGINE_FB, WHEEL_SPEEDS, BRAKE_FB and VEHICLE_STATUS
+  (last: it closes the cycle), with the rear wheel speed delayed as on the vehicle CAN;
+- the ground truth of one control period (`truth`): the state at the INS sample and the
+  set-points the ECU applies from then on.
+
+The lockstep simulator (simulator/runner.py) and the simulator service (simulator/service.py)
+drive the same object; only how time passes and how the bytes travel differ.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from driftgate.bus import messages as m
+from driftgate.estimator.frames import GeodeticOrigin
+from driftgate.gateway.codec import Codec, FrameError, FrameReceiver, FrameSender
+from driftgate.vehicle import two_track as tt
+
+from .ncom_emulator import NcomEmulator
+from .plant import Plant
+from .sensors import Sensors
+
+COMMAND_FRAMES = ("DRIFT_MODE_CMD", "DRIFT_STEER_CMD", "DRIFT_TORQUE_CMD", "DRIFT_BRAKE_CMD")
+FEEDBACK_ORDER = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
+# Track-frame origin shared by the OxTS emulation and the estimator (any fixed point will do for
+# the simulation; on the car the estimator's config gives the real one).
+DEFAULT_ORIGIN = GeodeticOrigin(48.1351, 11.5820, 520.0)
+
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    return min(max(float(v), lo), hi)
+
+
+class EcuEmulation:
+    """The car's drift-mode ECU as seen from the CAN bus (clock-free: times are passed in)."""
+
+    def __init__(self, codec: Codec, command_timeout_ns: int = 50_000_000, driver_brake_nm: float = 1500.0):
+        self.rx = FrameReceiver(codec)
+        self.timeout_ns = int(command_timeout_ns)
+        self.driver_brake_nm = float(driver_brake_nm)
+        self.values: dict[str, dict[str, float]] = {}
+        self.last_ns: dict[str, int] = {}
+        self.frames_ok = 0
+        self.frames_rejected = 0
+        self.mode = m.MODE_OFF  # applied: OFF = the driver / ESC
+        self.cmd_seq = 0
+        self._held_steer: float | None = None
+        self.fallbacks = 0
+
+    def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
+        try:
+            name, values = self.rx.receive(arbitration_id, data, is_extended=is_extended)
+        except FrameError:
+            self.frames_rejected += 1
+            return False
+        if name not in COMMAND_FRAMES:
+            return False  # another node's feedback frame (or our own echoed)
+        self.values[name] = values
+        self.last_ns[name] = t_ns
+        self.frames_ok += 1
+        return True
+
+    def fresh(self, t_ns: int) -> bool:
+        return all(n in self.last_ns and 0 <= t_ns - self.last_ns[n] <= self.timeout_ns for n in COMMAND_FRAMES)
+
+    @property
+    def requested_mode(self) -> int:
+        return int(self.values["DRIFT_MODE_CMD"]["Mode"]) if "DRIFT_MODE_CMD" in self.values else m.MODE_OFF
+
+    @property
+    def controller_mode(self) -> int:
+        return int(self.values["DRIFT_MODE_CMD"]["CtrlMode"]) if "DRIFT_MODE_CMD" in self.values else 0
+
+    def apply(self, t_ns: int, steer_now_rad: float) -> tuple[float, float, float, int]:
+        """(steer, engine torque, brake, applied mode) for the plant at t_ns."""
+        mode = self.requested_mode
+        if self.fresh(t_ns) and mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP):
+            self.mode = mode
+            self._held_steer = None
+            self.cmd_seq = int(self.values["DRIFT_MODE_CMD"]["CmdSeq"])
+            return (self.values["DRIFT_STEER_CMD"]["SteerAngleCmd"],
+                    self.values["DRIFT_TORQUE_CMD"]["EngineTorqueCmd"],
+                    self.values["DRIFT_BRAKE_CMD"]["BrakeTorqueCmd"], mode)
+        if self._held_steer is None:
+            self._held_steer = float(steer_now_rad)
+            if self.mode != m.MODE_OFF:
+                self.fallbacks += 1
+        self.mode = m.MODE_OFF
+        return self._held_steer, 0.0, self.driver_brake_nm, m.MODE_OFF
+
+
+def feedback_signals(x: np.ndarray, fb: m.VehicleFeedback, gear_ratio: float, ecu: EcuEmulation) -> dict[str, dict[str, float]]:
+    """Signal values of the five feedback frames from the plant state and the sensors' feedback."""
+    ws = 204.75
+    driver = ecu.mode == m.MODE_OFF
+    return {
+        "STEER_FB": {"SteerAngle": _clip(fb.steer_angle_rad, -3.2768, 3.2767),
+                     "SteerRate": _clip(x[tt.S_DELTA_DOT], -32.768, 32.767), "SteerTorqueDriver": 0.0},
+        "ENGINE_FB": {"EngineTorque": _clip(fb.engine_torque_nm, -3276.8, 3276.7),
+                      "EngineSpeed": _clip(gear_ratio * x[tt.S_W_R], 0.0, 1310.7), "Gear": 2},
+        "WHEEL_SPEEDS": {"WheelSpeedFL": _clip(fb.wheel_speed_fl_radps, -ws, ws),
+                         "WheelSpeedFR": _clip(fb.wheel_speed_fr_radps, -ws, ws),
+                         "WheelSpeedRL": _clip(fb.wheel_speed_rear_radps, -ws, ws),
+                         "WheelSpeedRR": _clip(fb.wheel_speed_rear_radps, -ws, ws)},
+        "BRAKE_FB": {"BrakeTorque": _clip(fb.brake_torque_nm, 0.0, 6553.5),
+                     "BrakePressure": _clip(fb.brake_torque_nm * 2000.0, 0.0, 6553500.0),  # assumed 2 kPa/Nm
+                     "DriverBraking": int(driver)},
+        "VEHICLE_STATUS": {"DriftMode": ecu.mode, "DriverOverride": 0, "EscState": int(driver),
+                           "CommandsAccepted": int(not driver), "CmdSeqEcho": ecu.cmd_seq % 65536},
+    }
+
+
+class SimCar:
+    """Plant + INS + ECU of one scenario's world (simulator/world.py)."""
+
+    def __init__(self, world, *, codec: Codec | None = None, origin: GeodeticOrigin = DEFAULT_ORIGIN,
+                 command_timeout_ns: int = 50_000_000, driver_brake_nm: float = 1500.0):
+        from .runner import initial_plant_state
+
+        sc = world.scenario
+        self.plant = Plant(world.vp_plant, sc.plant, world.fmap)
+        self.sensors = Sensors(sc.plant.sensors, np.random.default_rng([sc.sim.seed, 0x5E75]))
+        x0, cmd0 = initial_plant_state(world)
+        self.plant.reset(x0, cmd0)
+        self.sensors.reset(float(self.plant.x[tt.S_W_R]))
+        self.ncom = NcomEmulator(origin)
+        self.codec = codec or Codec()
+        self.sender = FrameSender(self.codec)
+        self.ecu = EcuEmulation(self.codec, command_timeout_ns, driver_brake_nm)
+        self.gear = world.vp_plant.drivetrain.drift_gear_ratio
+        self.set_points = (float(x0[tt.S_DELTA]), 0.0, float(driver_brake_nm))
+        self.wheel_meas = 0.0  # rear wheel speed of the last feedback cycle
+        self.encode_errors = 0
+        self.truth_seq = 0
+        self.nfev_ticks = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.plant.x
+
+    # --- the INS --------------------------------------------------------------------------------
+    def ncom_packet(self, t_ns: int) -> bytes:
+        """The INS sample at t_ns as the 72 NCOM bytes the RT3000 would send."""
+        p = self.plant
+        ins = self.sensors.ins(t_ns * 1e-9, p.x, p.aux)
+        return self.ncom.packet(t_ns, ins.x_m, ins.y_m, ins.psi_rad, ins.vx_mps, ins.vy_mps,
+                                ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2)
+
+    # --- the ECU --------------------------------------------------------------------------------
+    def feedback_frames(self, t_ns: int) -> list[tuple[int, bytes]]:
+        """The ECU's feedback cycle at t_ns: five encoded frames, VEHICLE_STATUS last."""
+        x = self.plant.x
+        fb = self.sensors.feedback(t_ns * 1e-9, x)
+        self.wheel_meas = fb.wheel_speed_rear_radps
+        sig = feedback_signals(x, fb, self.gear, self.ecu)
+        frames = []
+        for name in FEEDBACK_ORDER:
+            try:
+                frames.append(self.sender.encode(name, sig[name]))
+            except FrameError:
+                self.encode_errors += 1
+        return frames
+
+    def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
+        return self.ecu.on_frame(arbitration_id, data, is_extended, t_ns)
+
+    def apply(self, t_ns: int) -> tuple[float, float, float]:
+        """The ECU decides what the actuators get from t_ns on (held until the next call)."""
+        steer, tau, brake, _mode = self.ecu.apply(t_ns, float(self.plant.x[tt.S_DELTA]))
+        self.set_points = (float(steer), float(tau), float(brake))
+        return self.set_points
+
+    # --- the plant ------------------------------------------------------------------------------
+    def advance(self, n_ticks: int) -> None:
+        steer, tau, brake = self.set_points
+        self.plant.advance(steer, tau, brake, n_ticks)
+
+    def finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.plant.x)))
+
+    def truth(self, t_ns: int) -> m.SimTruth:
+        """Ground truth of the control period starting at t_ns (call after `apply`)."""
+        p = self.plant
+        x, aux = p.x, p.aux
+        vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
+        V = math.hypot(vx, vy)
+        steer, tau, brake = self.set_points
+        ecu = self.ecu
+        self.truth_seq += 1
+        return m.SimTruth(
+            t_ns=int(t_ns), seq=self.truth_seq, x_m=float(x[tt.S_X]), y_m=float(x[tt.S_Y]),
+            psi_rad=float(x[tt.S_PSI]), vx_mps=vx, vy_mps=vy, yaw_rate_radps=float(x[tt.S_R]), speed_mps=V,
+            beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=float(x[tt.S_W_R]),
+            omega_rear_meas_radps=float(self.wheel_meas), steer_angle_rad=float(x[tt.S_DELTA]),
+            engine_torque_nm=float(x[tt.S_TAU]), brake_torque_nm=float(x[tt.S_TB]), steer_cmd_rad=steer,
+            engine_torque_cmd_nm=tau, brake_cmd_nm=brake, ax_mps2=float(aux[tt.A_AX]), ay_mps2=float(aux[tt.A_AY]),
+            fz_rl_n=float(aux[tt.A_FZ0 + 2]), fz_rr_n=float(aux[tt.A_FZ0 + 3]),
+            mu=float(0.5 * (p.mu[2] + p.mu[3])), ecu_mode=int(ecu.mode), gateway_mode=int(ecu.requested_mode),
+            controller_mode=int(ecu.controller_mode))
