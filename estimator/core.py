@@ -158,13 +158,15 @@ class EstimatorCore:
         if self._gps_minutes is not None:
             self.gps_time_s = self._gps_minutes * 60.0 + time_ms * 1e-3
 
-    def _wheel_join(self, t_ns: int) -> dict:
+    def _wheel_tuple(self, t_ns: int) -> tuple[float, bool, float]:
         if self._wheel_t_ns is None:
-            return {"wheel_speed_rear_radps": 0.0, "wheel_speed_valid": False, "wheel_speed_age_s": 0.0}
+            return 0.0, False, 0.0
         age_ns = t_ns - self._wheel_t_ns
-        return {"wheel_speed_rear_radps": self._wheel,
-                "wheel_speed_valid": 0 <= age_ns <= self.cfg.feedback_stale_after_ns,
-                "wheel_speed_age_s": age_ns * 1e-9}
+        return self._wheel, 0 <= age_ns <= self.cfg.feedback_stale_after_ns, age_ns * 1e-9
+
+    def _wheel_join(self, t_ns: int) -> dict:
+        w, ok, age = self._wheel_tuple(t_ns)
+        return {"wheel_speed_rear_radps": w, "wheel_speed_valid": ok, "wheel_speed_age_s": age}
 
     def _age_s(self, t_ns: int) -> float:
         return max(t_ns - min(self._a_t_ns, self._b_t_ns), 0) * 1e-9
@@ -183,6 +185,7 @@ class EstimatorCore:
         vx, vy = frames.enu_to_body(ve, vn, iso.psi_rad)
         speed, beta = frames.speed_and_sideslip(vx, vy, self.cfg.min_speed_for_beta_mps)
         nav = a.nav_status
+        w, w_ok, w_age = self._wheel_tuple(t_ns)
         self._seq += 1
         self.stats.published += 1
         self._last = InsState(
@@ -201,10 +204,11 @@ class EstimatorCore:
             valid=nav == NAV_LOCKED and not self._stale(t_ns),
             age_s=self._age_s(t_ns),
             seq=self._seq,
-            **self._wheel_join(t_ns),
+            wheel_speed_rear_radps=w, wheel_speed_valid=w_ok, wheel_speed_age_s=w_age,
         )
         return self._last
 
 
 def _finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
+    # NaN and inf propagate through a sum (inf - inf is NaN); the fields are far below overflow
+    return math.isfinite(sum(values))

@@ -89,6 +89,7 @@ INT24_INVALID = -0x800000
 _INVALID24 = b"\x00\x00\x80"
 
 _H = struct.Struct("<H")
+_SYNC = bytes((NCOM_SYNC,))
 _LLA = struct.Struct("<ddf")  # lat, lon, alt at byte 23
 _CH0 = struct.Struct("<IBBBB")  # status channel 0: GPS minutes, sats, pos/vel/att modes
 
@@ -150,8 +151,13 @@ def _put24(buf: bytearray, off: int, value: float, lsb: float, name: str) -> Non
     buf[off : off + 3] = raw.to_bytes(3, "little", signed=True)
 
 
+_I32 = struct.Struct("<i")
+
+
 def _get24(buf: bytes | bytearray | memoryview, off: int, lsb: float) -> float:
-    raw = int.from_bytes(buf[off : off + 3], "little", signed=True)
+    # the signed 32-bit word that ends with the field, shifted down one byte: the field's int24
+    # with its sign (every int24 field here has a byte before it)
+    raw = _I32.unpack_from(buf, off - 1)[0] >> 8
     return math.nan if raw == INT24_INVALID else raw * lsb
 
 
@@ -178,35 +184,50 @@ def encode_ncom(p: NcomPacket) -> bytes:
     Raises ValueError for a value that does not fit its field (that is a bug in
     the producer, not a wire fault).
     """
-    if not 0 <= p.time_ms <= 0xFFFF:
-        raise ValueError(f"NCOM time_ms={p.time_ms} outside uint16")
-    if not 0 <= p.nav_status <= 0xFF or not 0 <= p.channel <= 0xFF:
-        raise ValueError("NCOM nav_status / channel outside uint8")
     if len(p.status) != 8:
         raise ValueError("NCOM status channel data must be 8 bytes")
-    b = bytearray(NCOM_LENGTH)
-    b[I_SYNC] = NCOM_SYNC
-    _H.pack_into(b, I_TIME, p.time_ms)
-    _put24(b, I_ACC + 0, p.acc_x_mps2, ACC_LSB_MPS2, "acc_x")
-    _put24(b, I_ACC + 3, p.acc_y_mps2, ACC_LSB_MPS2, "acc_y")
-    _put24(b, I_ACC + 6, p.acc_z_mps2, ACC_LSB_MPS2, "acc_z")
-    _put24(b, I_RATE + 0, p.rate_x_radps, RATE_LSB_RADPS, "rate_x")
-    _put24(b, I_RATE + 3, p.rate_y_radps, RATE_LSB_RADPS, "rate_y")
-    _put24(b, I_RATE + 6, p.rate_z_radps, RATE_LSB_RADPS, "rate_z")
-    b[I_NAV] = p.nav_status
-    b[I_CHK1] = checksum(b, I_CHK1)
-    _LLA.pack_into(b, I_LAT, p.lat_rad, p.lon_rad, p.alt_m)
-    _put24(b, I_VEL + 0, p.vel_n_mps, VEL_LSB_MPS, "vel_n")
-    _put24(b, I_VEL + 3, p.vel_e_mps, VEL_LSB_MPS, "vel_e")
-    _put24(b, I_VEL + 6, p.vel_d_mps, VEL_LSB_MPS, "vel_d")
-    _put24(b, I_ANG + 0, p.heading_rad, ANGLE_LSB_RAD, "heading")
-    _put24(b, I_ANG + 3, p.pitch_rad, ANGLE_LSB_RAD, "pitch")
-    _put24(b, I_ANG + 6, p.roll_rad, ANGLE_LSB_RAD, "roll")
-    b[I_CHK2] = checksum(b, I_CHK2)
-    b[I_CHAN] = p.channel
-    b[I_STATUS : I_STATUS + 8] = p.status
-    b[I_CHK3] = checksum(b, I_CHK3)
-    return bytes(b)
+    return encode_ncom_fields(p.time_ms, p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps,
+                              p.rate_z_radps, p.nav_status, p.lat_rad, p.lon_rad, p.alt_m, p.vel_n_mps, p.vel_e_mps,
+                              p.vel_d_mps, p.heading_rad, p.pitch_rad, p.roll_rad, p.channel, p.status)
+
+
+_FIELDS24 = (("acc_x", ACC_LSB_MPS2), ("acc_y", ACC_LSB_MPS2), ("acc_z", ACC_LSB_MPS2),
+             ("rate_x", RATE_LSB_RADPS), ("rate_y", RATE_LSB_RADPS), ("rate_z", RATE_LSB_RADPS),
+             ("vel_n", VEL_LSB_MPS), ("vel_e", VEL_LSB_MPS), ("vel_d", VEL_LSB_MPS),
+             ("heading", ANGLE_LSB_RAD), ("pitch", ANGLE_LSB_RAD), ("roll", ANGLE_LSB_RAD))
+
+
+def _i24(value: float, lsb: float, k: int) -> bytes:
+    if value != value:  # NaN: OxTS's "invalid" marker
+        return _INVALID24
+    raw = round(value / lsb)
+    if not -INT24_MAX <= raw <= INT24_MAX:
+        raise ValueError(f"NCOM {_FIELDS24[k][0]}={value!r} outside the int24 range of LSB {lsb}")
+    return raw.to_bytes(3, "little", signed=True)
+
+
+def encode_ncom_fields(time_ms: int, acc_x: float, acc_y: float, acc_z: float, rate_x: float, rate_y: float,
+                       rate_z: float, nav_status: int, lat_rad: float, lon_rad: float, alt_m: float, vel_n: float,
+                       vel_e: float, vel_d: float, heading: float, pitch: float, roll: float, channel: int,
+                       status: bytes) -> bytes:
+    """`encode_ncom` without the NcomPacket (the emulator's per-packet path): the same bytes."""
+    if not 0 <= time_ms <= 0xFFFF:
+        raise ValueError(f"NCOM time_ms={time_ms} outside uint16")
+    if not 0 <= nav_status <= 0xFF or not 0 <= channel <= 0xFF:
+        raise ValueError("NCOM nav_status / channel outside uint8")
+    a = ACC_LSB_MPS2
+    w = RATE_LSB_RADPS
+    batch_a = b"".join((_H.pack(time_ms), _i24(acc_x, a, 0), _i24(acc_y, a, 1), _i24(acc_z, a, 2),
+                        _i24(rate_x, w, 3), _i24(rate_y, w, 4), _i24(rate_z, w, 5), bytes((nav_status,))))
+    c1 = sum(batch_a) & 0xFF
+    v = VEL_LSB_MPS
+    g = ANGLE_LSB_RAD
+    batch_b = b"".join((_LLA.pack(lat_rad, lon_rad, alt_m), _i24(vel_n, v, 6), _i24(vel_e, v, 7),
+                        _i24(vel_d, v, 8), _i24(heading, g, 9), _i24(pitch, g, 10), _i24(roll, g, 11)))
+    c2 = (2 * c1 + sum(batch_b)) & 0xFF  # checksum 2 covers bytes 1..60: batch A, checksum 1, batch B
+    batch_s = bytes((channel,)) + status
+    c3 = (2 * c2 + sum(batch_s)) & 0xFF
+    return b"".join((_SYNC, batch_a, bytes((c1,)), batch_b, bytes((c2,)), batch_s, bytes((c3,))))
 
 
 _NAN = math.nan

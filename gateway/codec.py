@@ -29,7 +29,6 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-import can
 import cantools
 
 # dbc/vehicle.dbc: beside the package in the repository (driftgate/dbc links to it), package data
@@ -138,9 +137,10 @@ class _Signal:
     """One signal's layout, compiled from cantools (little-endian integer signals)."""
 
     __slots__ = ("name", "shift", "length", "mask", "signed", "to_raw", "scale", "offset", "lo", "hi",
-                 "raw_lo", "raw_hi", "choices")
+                 "raw_lo", "raw_hi", "choices", "dec_lo", "dec_hi", "sign_bit", "span")
 
     def __init__(self, sig) -> None:
+        inf = math.inf
         self.name = sig.name
         self.shift = sig.start
         self.length = sig.length
@@ -150,15 +150,21 @@ class _Signal:
         self.to_raw = conv.numeric_scaled_to_raw  # cantools' own rounding
         self.scale, self.offset = conv.scale, conv.offset
         tol = abs(conv.scale) * 1e-6  # cantools' strict range check tolerance
-        self.lo = None if sig.minimum is None else sig.minimum - tol
-        self.hi = None if sig.maximum is None else sig.maximum + tol
+        self.lo = -inf if sig.minimum is None else sig.minimum - tol
+        self.hi = inf if sig.maximum is None else sig.maximum + tol
+        half = 0.5 * abs(conv.scale)  # decoding: the range plus half an LSB
+        self.dec_lo = -inf if sig.minimum is None else sig.minimum - half
+        self.dec_hi = inf if sig.maximum is None else sig.maximum + half
         self.raw_lo = -(1 << (sig.length - 1)) if self.signed else 0
         self.raw_hi = (1 << (sig.length - 1)) - 1 if self.signed else self.mask
+        self.sign_bit = (1 << (sig.length - 1)) if self.signed else 0
+        self.span = 1 << sig.length
         self.choices = frozenset(conv.choices) if conv.choices else frozenset()
 
 
 class _Layout:
-    __slots__ = ("msg", "name", "frame_id", "length", "signals", "payload", "crc_byte", "id_byte", "fast")
+    __slots__ = ("msg", "name", "frame_id", "length", "signals", "payload", "payload_sigs", "crc_byte", "id_byte",
+                 "fast", "counter_shift", "crc_start")
 
     def __init__(self, msg) -> None:
         self.msg = msg
@@ -169,17 +175,19 @@ class _Layout:
             s.byte_order == "little_endian" and not s.conversion.is_float for s in msg.signals)
         self.signals = tuple(_Signal(s) for s in msg.signals) if self.fast else ()
         self.payload = frozenset(s.name for s in msg.signals if s.name not in E2E_SIGNALS)
+        self.payload_sigs = tuple(s for s in self.signals if s.name not in E2E_SIGNALS)
+        self.counter_shift = msg.get_signal_by_name(COUNTER_SIGNAL).start
         self.crc_byte = msg.get_signal_by_name(CRC_SIGNAL).start // 8
         self.id_byte = bytes([msg.frame_id & 0xFF])
+        self.crc_start = _J1850[0xFF ^ (msg.frame_id & 0xFF)]  # the CRC state after the id byte
 
 
-def _crc_excluding(id_byte: bytes, data: bytes | bytearray, i: int) -> int:
-    crc = 0xFF
+def _crc_layout(lay: "_Layout", data: bytes | bytearray) -> int:
     t = _J1850
-    crc = t[crc ^ id_byte[0]]
-    for k, b in enumerate(data):
-        if k != i:
-            crc = t[crc ^ b]
+    crc = lay.crc_start
+    i = lay.crc_byte
+    for b in (data[1:] if i == 0 else data[:i] + data[i + 1:]):
+        crc = t[crc ^ b]
     return crc ^ 0xFF
 
 
@@ -233,7 +241,7 @@ class Codec:
         lay = self._layout.get(name) if isinstance(name, str) else None
         if lay is None:
             lay = self._layout[self.message(name).name]
-        return _crc_excluding(lay.id_byte, data, lay.crc_byte)
+        return _crc_layout(lay, data)
 
     # -- encode
     def encode_frame(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
@@ -256,18 +264,17 @@ class Codec:
             raise FrameError(COUNTER, f"alive counter {counter!r} outside 0..15", lay.name)
         if not lay.fast:
             return self._encode_cantools(lay, values, int(counter))
-        word = 0
-        for sig in lay.signals:
-            n = sig.name
-            v = values[n] if n in values else (int(counter) if n == COUNTER_SIGNAL else 0)
+        word = int(counter) << lay.counter_shift  # Crc = 0 while the CRC is computed
+        for sig in lay.payload_sigs:
+            v = values[sig.name]
             raw = sig.to_raw(v)
-            if raw not in sig.choices and ((sig.lo is not None and v < sig.lo) or (sig.hi is not None and v > sig.hi)):
-                raise FrameError(OUT_OF_RANGE, f"{n}={v} outside [{sig.lo}, {sig.hi}]", lay.name)
-            if not sig.raw_lo <= raw <= sig.raw_hi:
-                raise FrameError(OUT_OF_RANGE, f"{n}={v}: raw {raw} does not fit {sig.length} bits", lay.name)
+            if (v < sig.lo or v > sig.hi) and raw not in sig.choices:
+                raise FrameError(OUT_OF_RANGE, f"{sig.name}={v} outside [{sig.lo}, {sig.hi}]", lay.name)
+            if raw < sig.raw_lo or raw > sig.raw_hi:
+                raise FrameError(OUT_OF_RANGE, f"{sig.name}={v}: raw {raw} does not fit {sig.length} bits", lay.name)
             word |= (raw & sig.mask) << sig.shift
         raw_bytes = bytearray(word.to_bytes(lay.length, "little"))
-        raw_bytes[lay.crc_byte] = _crc_excluding(lay.id_byte, raw_bytes, lay.crc_byte)
+        raw_bytes[lay.crc_byte] = _crc_layout(lay, raw_bytes)
         return bytes(raw_bytes)
 
     def _encode_cantools(self, lay: _Layout, values: Mapping[str, float], counter: int) -> bytes:
@@ -280,7 +287,7 @@ class Codec:
             raise FrameError(OUT_OF_RANGE, str(exc), lay.name) from exc
         # Crc is one whole unsigned byte (checked in __init__): setting it through the signal and
         # encoding again gives exactly these bytes with that one byte replaced
-        raw[lay.crc_byte] = _crc_excluding(lay.id_byte, raw, lay.crc_byte)
+        raw[lay.crc_byte] = _crc_layout(lay, raw)
         return bytes(raw)
 
     def encode_command(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
@@ -304,7 +311,7 @@ class Codec:
         if len(data) != lay.length:
             raise FrameError(WRONG_LENGTH, f"{len(data)} bytes, expected {lay.length}", lay.name)
         crc = data[lay.crc_byte]
-        want = _crc_excluding(lay.id_byte, data, lay.crc_byte)
+        want = _crc_layout(lay, data)
         if crc != want:
             raise FrameError(BAD_CRC, f"crc 0x{crc:02X}, expected 0x{want:02X}", lay.name)
         if not lay.fast:
@@ -313,11 +320,10 @@ class Codec:
         values: dict[str, Any] = {}
         for sig in lay.signals:
             raw = (word >> sig.shift) & sig.mask
-            if sig.signed and raw >> (sig.length - 1):
-                raw -= 1 << sig.length
+            if raw & sig.sign_bit:
+                raw -= sig.span
             v = raw * sig.scale + sig.offset  # cantools' raw_to_scaled, the same expression
-            if (sig.lo is not None and v < sig.lo - 0.5 * abs(sig.scale)) or \
-                    (sig.hi is not None and v > sig.hi + 0.5 * abs(sig.scale)):
+            if v < sig.dec_lo or v > sig.dec_hi:
                 raise FrameError(OUT_OF_RANGE, f"{sig.name}={v} outside [{sig.lo}, {sig.hi}]", lay.name)
             values[sig.name] = v
         return lay.name, values
@@ -380,6 +386,8 @@ def send_frames(bus, frames: Iterable[tuple[int, bytes]], t_ns: int | None = Non
     """Send encoded (arbitration id, data) classic frames on the python-can `bus`, in order; a frame
     the bus refuses is skipped. `t_ns`: the sender's clock, as the frames' timestamp (a bus that
     preserves timestamps, like the Zenoh bus of the services, carries it). Returns (sent, failed)."""
+    import can  # python-can: only where frames meet a bus (the lockstep simulator has none)
+
     sent = failed = 0
     ts = 0.0 if t_ns is None else t_ns * 1e-9
     for fid, data in frames:

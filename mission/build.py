@@ -3,12 +3,24 @@ the drift equilibrium they are planned on (pure construction, no stepping, no pl
 
 `build_mission(MissionConfig)` is what the controller service, the monitor and the simulator
 all call; the simulator adds the plant (simulator/world.py) and never feeds its truth back here.
+
+Building solves the drift equilibria (scipy) and integrates the path: ~0.3 s, plus ~0.4 s to
+import scipy. The result is kept on disk (`~/.cache/driftgate/missions/`, `DRIFTGATE_CACHE_DIR`
+overrides, `DRIFTGATE_NO_CACHE=1` skips it), keyed by the mission's configuration and a hash of
+every source and data file it depends on (mission/, vehicle/ and the parameter and tyre files),
+like numba's cache: an edit to any of them builds afresh. The cache holds data only (arrays in
+.npz, everything else as JSON: no pickle), and a cached mission equals a fresh one bit for bit
+(tested).
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import json
 import math
+import os
+from pathlib import Path
 
 import msgspec
 import numpy as np
@@ -90,8 +102,21 @@ def build_trajectory(mc: MissionConfig) -> trj.Trajectory:
     return trj.circle(t.radius_m, t.laps, t.beta_ref_rad, **common)
 
 
-def build_mission(mc: MissionConfig) -> Mission:
+def build_mission(mc: MissionConfig, *, cache: bool = True) -> Mission:
     vp_model = nominal_params(mc.vehicle.params_file, mc.vehicle.mass_kg)
+    folder = _cache_folder() if cache else None
+    key = _cache_key(mc) if folder is not None else ""
+    if folder is not None:
+        hit = _load(folder, key, mc, vp_model)
+        if hit is not None:
+            return hit
+    mission = _build(mc, vp_model)
+    if folder is not None:
+        _store(folder, key, mission)
+    return mission
+
+
+def _build(mc: MissionConfig, vp_model: VehicleParams) -> Mission:
     traj = build_trajectory(mc)
     try:
         eq = _equilibrium_cached(
@@ -101,6 +126,87 @@ def build_mission(mc: MissionConfig) -> Mission:
     except NoEquilibrium:
         eq = None
     return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq)
+
+
+# --- the disk cache --------------------------------------------------------------------------------
+CACHE_FORMAT = 1
+
+
+def _cache_folder() -> Path | None:
+    if os.environ.get("DRIFTGATE_NO_CACHE", "0") not in ("", "0"):
+        return None
+    base = os.environ.get("DRIFTGATE_CACHE_DIR")
+    root = Path(base) if base else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "driftgate"
+    folder = root / "missions"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    return folder
+
+
+@functools.lru_cache(maxsize=1)
+def _source_hash() -> str:
+    """Every file a built mission depends on: this package, the vehicle model and its data."""
+    here = Path(__file__).resolve().parent
+    vehicle = here.parent / "vehicle"
+    files = sorted(here.glob("*.py")) + sorted(vehicle.glob("*.py")) + sorted((vehicle / "data").glob("*"))
+    h = hashlib.sha256(f"{CACHE_FORMAT}".encode())
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def _cache_key(mc: MissionConfig) -> str:
+    h = hashlib.sha256(_source_hash().encode())
+    # name and description do not change what is built
+    h.update(msgspec.json.encode(msgspec.structs.replace(mc, name="", description="")))
+    if mc.vehicle.params_file:
+        h.update(Path(mc.vehicle.params_file).read_bytes())
+    return h.hexdigest()[:32]
+
+
+def _store(folder: Path, key: str, mission: Mission) -> None:
+    t = mission.traj
+    meta = {"format": CACHE_FORMAT, "name": t.name, "params": t.params, "segment_labels": list(t.segment_labels),
+            "elements": msgspec.to_builtins(t.elements),
+            "equilibrium": msgspec.to_builtins(mission.equilibrium) if mission.equilibrium is not None else None}
+    arrays = {f"a_{k}": getattr(t, k) for k in _ARRAYS}
+    arrays["element_s"] = t.element_s
+    tmp = folder / f".{key}.{os.getpid()}"
+    try:
+        np.savez(f"{tmp}.npz", **arrays)
+        Path(f"{tmp}.json").write_text(json.dumps(meta))
+        os.replace(f"{tmp}.npz", folder / f"{key}.npz")  # the arrays first: a .json means both are there
+        os.replace(f"{tmp}.json", folder / f"{key}.json")
+    except (OSError, TypeError, ValueError):
+        for suffix in (".npz", ".json"):
+            Path(f"{tmp}{suffix}").unlink(missing_ok=True)
+
+
+def _load(folder: Path, key: str, mc: MissionConfig, vp_model: VehicleParams) -> Mission | None:
+    from driftgate.vehicle.equilibrium import DriftEquilibrium
+
+    jpath, npath = folder / f"{key}.json", folder / f"{key}.npz"
+    try:
+        meta = json.loads(jpath.read_text())
+        if meta.get("format") != CACHE_FORMAT:
+            return None
+        with np.load(npath) as z:
+            arrays = {k: np.ascontiguousarray(z[f"a_{k}"]) for k in _ARRAYS}
+            element_s = np.ascontiguousarray(z["element_s"])
+        elements = msgspec.convert(meta["elements"], list[trj.Element])
+        eq = msgspec.convert(meta["equilibrium"], DriftEquilibrium) if meta["equilibrium"] is not None else None
+    except (OSError, ValueError, KeyError, msgspec.ValidationError):
+        return None  # absent or unreadable: build afresh
+    traj = trj.Trajectory(name=meta["name"], params=meta["params"], elements=elements, element_s=element_s,
+                          arrays=arrays, segment_labels=tuple(meta["segment_labels"]))
+    return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq)
+
+
+_ARRAYS = ("s", "x", "y", "psi_path", "kappa", "beta_ref", "dbeta_ref_ds", "r_ref", "V_ref", "a_ref", "phi_dot_ref",
+           "segment_id", "in_drift", "lap", "element")
 
 
 def expected_duration_s(traj: trj.Trajectory) -> float:

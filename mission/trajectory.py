@@ -39,7 +39,6 @@ from typing import Any, Callable, Sequence
 
 import msgspec
 import numpy as np
-from scipy.optimize import brentq
 
 # ---------------------------------------------------------------------------
 # Segment labels (fixed ids for the standard ones; custom labels get ids >= len(SEGMENT_LABELS)).
@@ -473,6 +472,8 @@ def solve_s_transition(radius_m: float, center_distance_m: float) -> tuple[float
     hi = math.pi * R  # half heading change Lh / (2R) <= pi/2
     if f(hi) < 0.0:
         raise ValueError(f"center_distance_m ({D}) too large for a pure clothoid S with R = {R}")
+    from scipy.optimize import brentq  # imported when a path is built (a cached mission needs none)
+
     lh = brentq(f, 1e-9, hi, xtol=1e-13, rtol=1e-15, maxiter=200)
     return 2.0 * lh, _half_s_offset(R, lh)[1]
 
@@ -495,6 +496,8 @@ def solve_uturn_radius(width_m: float, clothoid_m: float) -> float:
     hi = max(width_m, 1.0)
     while f(hi) < 0.0:
         hi *= 2.0
+    from scipy.optimize import brentq
+
     return brentq(f, lo, hi, xtol=1e-12, rtol=1e-15, maxiter=200)
 
 

@@ -43,8 +43,8 @@ def _timed_run(seconds: float, integrator: str, record: bool = False) -> dict:
     orig = plant_mod.Plant.advance
 
     def advance(self, steer, torque, brake, n_ticks):
-        if record:
-            samples.append(np.concatenate((self.x, self.cmd, self.u, self.mu)))
+        if record:  # the state, what the plant is told, for how long (the periods are split at events)
+            samples.append(np.concatenate((self.x, [steer, torque, brake], self.u, self.mu, [n_ticks])))
         t0 = time.perf_counter_ns()
         orig(self, steer, torque, brake, n_ticks)
         wall[0] += time.perf_counter_ns() - t0
@@ -104,10 +104,12 @@ def solve_ivp_baseline(path: str, start: int, count: int) -> dict:
     nfev = 0
     wall = 0.0
     max_dev = 0.0
+    sim_s = 0.0
     for k, row in enumerate(samples):
         x0 = row[:n].copy()
         u = row[n + 3 : n + 6].copy()
         mu = row[n + 6 : n + 10].copy()
+        dt = float(row[n + 10]) * 1e-3
 
         def f(_t, x, u=u, mu=mu):
             dx = np.zeros(n)
@@ -115,12 +117,12 @@ def solve_ivp_baseline(path: str, start: int, count: int) -> dict:
             return dx
 
         t0 = time.perf_counter()
-        sol = solve_ivp(f, (0.0, PERIOD_S), x0, method="RK45", max_step=1e-3, rtol=1e-6, atol=1e-6)
+        sol = solve_ivp(f, (0.0, dt), x0, method="RK45", max_step=1e-3, rtol=1e-6, atol=1e-6)
+        sim_s += dt
         wall += time.perf_counter() - t0
         nfev += int(sol.nfev)
         if k + 1 < len(samples):  # sanity: lands near the next recorded state (longitudinal speed)
             max_dev = max(max_dev, abs(float(sol.y[tt.S_VX, -1] - samples[k + 1][tt.S_VX])))
-    sim_s = len(samples) * PERIOD_S
     return {"sim_s": sim_s, "wall_s": wall, "rtf": sim_s / wall if wall > 0 else float("nan"), "nfev": nfev,
             "max_speed_dev_mps": max_dev}
 
@@ -133,7 +135,8 @@ def bench_plant(seconds: float = 20.0, baseline_seconds: float = 0.5, quiet: boo
     rk4 = _timed_run(seconds, "rk4", record=True)
     dopri = _timed_run(seconds, "dopri")
     samples = rk4.pop("samples")
-    count = max(1, min(int(round(baseline_seconds / PERIOD_S)), len(samples)))
+    per_sample_s = float(np.mean(samples[:, -1])) * 1e-3
+    count = max(1, min(int(round(baseline_seconds / per_sample_s)), len(samples)))
     start = max(0, min(len(samples) - count, len(samples) // 2))  # mid-run: in the drift when it is long enough
     with tempfile.TemporaryDirectory(prefix="driftgate-bench-") as tmp:
         path = os.path.join(tmp, "samples.npy")

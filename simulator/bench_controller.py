@@ -28,7 +28,7 @@ def _record(max_steps: int):
 
     sc = load_scenario("figure8")
     world = build_world(sc)
-    ctrl = make_controller(sc, world)
+    ctrl = make_controller(world.mission)
     inputs = []
     orig = ctrl.step
 
@@ -45,7 +45,7 @@ def replay_timings(max_steps: int = 0, boundary: bool = False) -> dict:
     from driftgate.controller.base import make_controller
 
     sc, world, inputs = _record(max_steps)
-    ctrl = make_controller(sc, world)
+    ctrl = make_controller(world.mission)
     ctrl.reset(*inputs[0])
     times = []
     for ins, fb in inputs:

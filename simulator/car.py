@@ -40,10 +40,6 @@ FEEDBACK_ORDER = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_
 DEFAULT_ORIGIN = GeodeticOrigin(48.1351, 11.5820, 520.0)
 
 
-def _clip(v: float, lo: float, hi: float) -> float:
-    return min(max(float(v), lo), hi)
-
-
 class EcuEmulation:
     """The car's drift-mode ECU as seen from the CAN bus (clock-free: times are passed in)."""
 
@@ -74,7 +70,14 @@ class EcuEmulation:
         return True
 
     def fresh(self, t_ns: int) -> bool:
-        return all(n in self.last_ns and 0 <= t_ns - self.last_ns[n] <= self.timeout_ns for n in COMMAND_FRAMES)
+        last = self.last_ns
+        if len(last) < len(COMMAND_FRAMES):
+            return False
+        for n in COMMAND_FRAMES:
+            age = t_ns - last[n]
+            if age < 0 or age > self.timeout_ns:
+                return False
+        return True
 
     @property
     def requested_mode(self) -> int:
@@ -102,21 +105,23 @@ class EcuEmulation:
         return self._held_steer, 0.0, self.driver_brake_nm, m.MODE_OFF
 
 
-def feedback_signals(x: np.ndarray, fb: m.VehicleFeedback, gear_ratio: float, ecu: EcuEmulation) -> dict[str, dict[str, float]]:
-    """Signal values of the five feedback frames from the plant state and the sensors' feedback."""
+def feedback_signals(x: np.ndarray, fb: tuple[float, ...], gear_ratio: float,
+                     ecu: EcuEmulation) -> dict[str, dict[str, float]]:
+    """Signal values of the five feedback frames from the plant state and the sensors' feedback
+    sample (Sensors.feedback_sample), clipped to the DBC ranges."""
+    steer, tau, brake, w_rear, w_fl, w_fr = fb
     ws = 204.75
+    w_rear = min(max(w_rear, -ws), ws)
     driver = ecu.mode == m.MODE_OFF
+    brake = min(max(brake, 0.0), 6553.5)
     return {
-        "STEER_FB": {"SteerAngle": _clip(fb.steer_angle_rad, -3.2768, 3.2767),
-                     "SteerRate": _clip(x[tt.S_DELTA_DOT], -32.768, 32.767), "SteerTorqueDriver": 0.0},
-        "ENGINE_FB": {"EngineTorque": _clip(fb.engine_torque_nm, -3276.8, 3276.7),
-                      "EngineSpeed": _clip(gear_ratio * x[tt.S_W_R], 0.0, 1310.7), "Gear": 2},
-        "WHEEL_SPEEDS": {"WheelSpeedFL": _clip(fb.wheel_speed_fl_radps, -ws, ws),
-                         "WheelSpeedFR": _clip(fb.wheel_speed_fr_radps, -ws, ws),
-                         "WheelSpeedRL": _clip(fb.wheel_speed_rear_radps, -ws, ws),
-                         "WheelSpeedRR": _clip(fb.wheel_speed_rear_radps, -ws, ws)},
-        "BRAKE_FB": {"BrakeTorque": _clip(fb.brake_torque_nm, 0.0, 6553.5),
-                     "BrakePressure": _clip(fb.brake_torque_nm * 2000.0, 0.0, 6553500.0),  # assumed 2 kPa/Nm
+        "STEER_FB": {"SteerAngle": min(max(steer, -3.2768), 3.2767),
+                     "SteerRate": min(max(float(x[tt.S_DELTA_DOT]), -32.768), 32.767), "SteerTorqueDriver": 0.0},
+        "ENGINE_FB": {"EngineTorque": min(max(tau, -3276.8), 3276.7),
+                      "EngineSpeed": min(max(gear_ratio * float(x[tt.S_W_R]), 0.0), 1310.7), "Gear": 2},
+        "WHEEL_SPEEDS": {"WheelSpeedFL": min(max(w_fl, -ws), ws), "WheelSpeedFR": min(max(w_fr, -ws), ws),
+                         "WheelSpeedRL": w_rear, "WheelSpeedRR": w_rear},
+        "BRAKE_FB": {"BrakeTorque": brake, "BrakePressure": min(brake * 2000.0, 6553500.0),  # assumed 2 kPa/Nm
                      "DriverBraking": int(driver)},
         "VEHICLE_STATUS": {"DriftMode": ecu.mode, "DriverOverride": 0, "EscState": int(driver),
                            "CommandsAccepted": int(not driver), "CmdSeqEcho": ecu.cmd_seq % 65536},
@@ -155,21 +160,20 @@ class SimCar:
     def ncom_packet(self, t_ns: int) -> bytes:
         """The INS sample at t_ns as the 72 NCOM bytes the RT3000 would send."""
         p = self.plant
-        ins = self.sensors.ins(t_ns * 1e-9, p.x, p.aux)
-        return self.ncom.packet(t_ns, ins.x_m, ins.y_m, ins.psi_rad, ins.vx_mps, ins.vy_mps,
-                                ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2)
+        return self.ncom.packet_enu(t_ns, *self.sensors.ins_sample(p.x, p.aux))
 
     # --- the ECU --------------------------------------------------------------------------------
     def feedback_frames(self, t_ns: int) -> list[tuple[int, bytes]]:
         """The ECU's feedback cycle at t_ns: five encoded frames, VEHICLE_STATUS last."""
         x = self.plant.x
-        fb = self.sensors.feedback(t_ns * 1e-9, x)
-        self.wheel_meas = fb.wheel_speed_rear_radps
+        fb = self.sensors.feedback_sample(x)
         sig = feedback_signals(x, fb, self.gear, self.ecu)
+        self.wheel_meas = sig["WHEEL_SPEEDS"]["WheelSpeedRL"]
         frames = []
+        encode = self.sender.encode
         for name in FEEDBACK_ORDER:
             try:
-                frames.append(self.sender.encode(name, sig[name]))
+                frames.append(encode(name, sig[name]))
             except FrameError:
                 self.encode_errors += 1
         return frames
@@ -189,7 +193,11 @@ class SimCar:
         self.plant.advance(steer, tau, brake, n_ticks)
 
     def finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.plant.x)))
+        # a NaN or inf anywhere in the state reaches the velocities and the pose within one tick
+        # (every state feeds the body's equations): the sum of those tells, at a tenth of np.isfinite's cost
+        x = self.plant.x
+        return math.isfinite(float(x[tt.S_VX]) + float(x[tt.S_VY]) + float(x[tt.S_R]) + float(x[tt.S_X])
+                             + float(x[tt.S_Y]) + float(x[tt.S_W_R]) + float(x[tt.S_DELTA]) + float(x[tt.S_TAU]))
 
     def truth(self, t_ns: int) -> m.SimTruth:
         """Ground truth of the control period starting at t_ns (call after `apply`)."""

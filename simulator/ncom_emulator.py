@@ -14,12 +14,13 @@ removed (ISO a_z = 0).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from driftgate.estimator import frames
-from driftgate.estimator.ncom import NAV_LOCKED, NcomPacket, encode_ncom, status_channel0
+from driftgate.estimator.ncom import NAV_LOCKED, encode_ncom_fields, status_channel0
 from driftgate.vehicle import two_track as tt
 
 # 2026-01-05 00:00 GPS time is about GPS week 2399: any fixed minute will do for the sim.
@@ -34,40 +35,39 @@ class NcomEmulatorConfig:
     num_sats: int = 14
 
 
+_NO_STATUS = bytes(8)
+
+
 class NcomEmulator:
     def __init__(self, origin: frames.GeodeticOrigin, config: NcomEmulatorConfig | None = None):
         self.origin = origin
         self.cfg = config or NcomEmulatorConfig()
         self._count = 0
+        self._plane = frames.tangent_plane(origin)
 
     def packet(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, vx_mps: float,
                vy_mps: float, yaw_rate_radps: float, ax_mps2: float = 0.0,
                ay_mps2: float = 0.0) -> bytes:
         """One 72-byte NCOM packet for the truth state at time t_ns (track frame, ISO axes)."""
+        ve, vn = frames.body_to_enu(vx_mps, vy_mps, psi_rad)
+        return self.packet_enu(t_ns, x_m, y_m, psi_rad, ve, vn, yaw_rate_radps, ax_mps2, ay_mps2)
+
+    def packet_enu(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, ve_mps: float, vn_mps: float,
+                   yaw_rate_radps: float, ax_mps2: float = 0.0, ay_mps2: float = 0.0) -> bytes:
+        """The same from the velocity in the track frame (east, north), as an INS measures it."""
         c = self.cfg
         gps_ms = c.gps_start_minutes * 60_000 + t_ns // 1_000_000
         minutes, time_ms = divmod(gps_ms, 60_000)
-        lat, lon, alt = frames.track_to_geodetic(x_m, y_m, 0.0, self.origin)
-        ve, vn = frames.body_to_enu(vx_mps, vy_mps, psi_rad)
-        heading, pitch, roll, acx, acy, acz, wx, wy, wz = frames.iso_to_oxts(frames.IsoKinematics(
-            psi_rad=psi_rad, pitch_rad=0.0, roll_rad=0.0,
-            acc_x_mps2=ax_mps2, acc_y_mps2=ay_mps2, acc_z_mps2=0.0,
-            rate_x_radps=0.0, rate_y_radps=0.0, rate_z_radps=yaw_rate_radps))
+        lat, lon, alt = self._plane.to_geodetic(x_m, y_m, 0.0)
+        # ISO -> OxTS axes: frames.iso_to_oxts for a planar car (pitch = roll = 0, a_z = 0, only r)
+        heading = frames.wrap_angle(0.5 * math.pi - psi_rad)
         if self._count % max(c.channel0_every, 1) == 0:
             channel, status = 0, status_channel0(minutes, c.num_sats)
         else:
-            channel, status = 1, bytes(8)  # innovations, all flagged "not valid"
+            channel, status = 1, _NO_STATUS  # innovations, all flagged "not valid"
         self._count += 1
-        return encode_ncom(NcomPacket(
-            time_ms=time_ms,
-            acc_x_mps2=acx, acc_y_mps2=acy, acc_z_mps2=acz,
-            rate_x_radps=wx, rate_y_radps=wy, rate_z_radps=wz,
-            nav_status=c.nav_status,
-            lat_rad=lat, lon_rad=lon, alt_m=alt,
-            vel_n_mps=vn, vel_e_mps=ve, vel_d_mps=0.0,
-            heading_rad=heading, pitch_rad=pitch, roll_rad=roll,
-            channel=channel, status=status,
-        ))
+        return encode_ncom_fields(time_ms, ax_mps2, -ay_mps2, -0.0, 0.0, -0.0, -yaw_rate_radps, c.nav_status,
+                                  lat, lon, alt, vn_mps, ve_mps, -0.0, heading, -0.0, 0.0, channel, status)
 
     def from_plant(self, t_ns: int, x: np.ndarray, aux: np.ndarray) -> bytes:
         """Packet from the two-track plant's state and auxiliary vectors (vehicle/two_track.py)."""

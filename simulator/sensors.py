@@ -55,6 +55,22 @@ class Sensors:
             self._omega_hist.append(omega0)
         self._seq = 0
 
+    def ins_sample(self, x: np.ndarray, aux: np.ndarray) -> tuple[float, float, float, float, float, float, float, float]:
+        """One noisy INS sample as the RT3000 measures it, before its NCOM quantisation (the
+        encoder rounds to the LSBs): x, y [m], yaw [rad, wrapped], velocity east, north [m/s], yaw
+        rate [rad/s], ax, ay [m/s^2] (body). The same draws as `ins`."""
+        c = self.cfg
+        g = self.rng.standard_normal(8)
+        psi = x[tt.S_PSI]
+        vx, vy = x[tt.S_VX], x[tt.S_VY]
+        cs, sn = math.cos(psi), math.sin(psi)
+        self._seq += 1
+        return (float(x[tt.S_X] + c.pos_noise_m * g[3]), float(x[tt.S_Y] + c.pos_noise_m * g[4]),
+                wrap_angle(psi + c.yaw_noise_rad * g[2]),
+                float(vx * cs - vy * sn + c.vel_noise_mps * g[0]), float(vx * sn + vy * cs + c.vel_noise_mps * g[1]),
+                float(x[tt.S_R] + c.rate_noise_radps * g[5]), float(aux[tt.A_AX] + c.acc_noise_mps2 * g[6]),
+                float(aux[tt.A_AY] + c.acc_noise_mps2 * g[7]))
+
     def ins(self, t: float, x: np.ndarray, aux: np.ndarray) -> InsState:
         c = self.cfg
         g = self.rng.standard_normal(8)
@@ -89,6 +105,15 @@ class Sensors:
             age_s=0.0,
             seq=self._seq,
         )
+
+    def feedback_sample(self, x: np.ndarray) -> tuple[float, float, float, float, float, float]:
+        """What the ECU's feedback cycle reports, before the DBC's resolution: steering angle [rad],
+        engine torque, brake torque [Nm], rear (delayed), front-left, front-right wheel speeds
+        [rad/s]."""
+        hist = self._omega_hist
+        hist.append(float(x[tt.S_W_R]))
+        return (float(x[tt.S_DELTA]), float(x[tt.S_TAU]), float(x[tt.S_TB]), hist[0], float(x[tt.S_W_FL]),
+                float(x[tt.S_W_FR]))
 
     def feedback(self, t: float, x: np.ndarray) -> VehicleFeedback:
         self._omega_hist.append(float(x[tt.S_W_R]))

@@ -36,7 +36,8 @@ class TruthLog:
         self.matcher = PathMatcher(traj)
         self.matcher.reset()
         self.n_max = int(n_max)
-        self.cols = {k: np.zeros(self.n_max) for k in LOG_FLOAT_COLUMNS}
+        self._rows = np.zeros((self.n_max, len(LOG_FLOAT_COLUMNS)))  # one row per add: one numpy write
+        self.cols = {k: self._rows[:, i] for i, k in enumerate(LOG_FLOAT_COLUMNS)}
         self.cols.update({k: np.zeros(self.n_max, dtype=np.int16) for k in LOG_INT_COLUMNS})
         self.cols.update({k: np.zeros(self.n_max, dtype=bool) for k in LOG_BOOL_COLUMNS})
         self.n = 0
@@ -72,36 +73,12 @@ class TruthLog:
         beta = tr.beta_rad
         mt = self.matcher.update(tr.x_m, tr.y_m, tr.psi_rad + beta)
         k = self.n
+        self._rows[k] = (
+            tr.t_ns * 1e-9, tr.x_m, tr.y_m, tr.psi_rad, beta, tr.yaw_rate_radps, tr.speed_mps, tr.vx_mps, tr.vy_mps,
+            tr.omega_rear_radps, tr.omega_rear_meas_radps, tr.steer_angle_rad, tr.steer_cmd_rad, tr.engine_torque_nm,
+            tr.engine_torque_cmd_nm, tr.brake_torque_nm, tr.brake_cmd_nm, mt.s, mt.e, mt.dphi, mt.beta_ref, mt.r_ref,
+            mt.V_ref, mt.kappa, tr.ax_mps2, tr.ay_mps2, tr.mu, tr.fz_rl_n, tr.fz_rr_n)
         c = self.cols
-        c["t"][k] = tr.t_ns * 1e-9
-        c["x"][k] = tr.x_m
-        c["y"][k] = tr.y_m
-        c["psi"][k] = tr.psi_rad
-        c["beta"][k] = beta
-        c["r"][k] = tr.yaw_rate_radps
-        c["V"][k] = tr.speed_mps
-        c["vx"][k] = tr.vx_mps
-        c["vy"][k] = tr.vy_mps
-        c["omega"][k] = tr.omega_rear_radps
-        c["omega_meas"][k] = tr.omega_rear_meas_radps
-        c["delta"][k] = tr.steer_angle_rad
-        c["delta_cmd"][k] = tr.steer_cmd_rad
-        c["tau"][k] = tr.engine_torque_nm
-        c["tau_cmd"][k] = tr.engine_torque_cmd_nm
-        c["brake"][k] = tr.brake_torque_nm
-        c["brake_cmd"][k] = tr.brake_cmd_nm
-        c["s"][k] = mt.s
-        c["e_lat"][k] = mt.e
-        c["dphi"][k] = mt.dphi
-        c["beta_ref"][k] = mt.beta_ref
-        c["r_ref"][k] = mt.r_ref
-        c["V_ref"][k] = mt.V_ref
-        c["kappa_ref"][k] = mt.kappa
-        c["ax"][k] = tr.ax_mps2
-        c["ay"][k] = tr.ay_mps2
-        c["mu_rear"][k] = tr.mu
-        c["fz_rl"][k] = tr.fz_rl_n
-        c["fz_rr"][k] = tr.fz_rr_n
         c["mode"][k] = tr.controller_mode
         c["ecu_mode"][k] = tr.ecu_mode
         c["gateway_mode"][k] = tr.gateway_mode
@@ -120,7 +97,7 @@ class TruthLog:
         return True
 
     def log(self) -> dict[str, np.ndarray]:
-        return {key: col[: self.n].copy() for key, col in self.cols.items()}
+        return {key: np.ascontiguousarray(col[: self.n]) for key, col in self.cols.items()}
 
     @property
     def last(self) -> dict[str, float]:

@@ -77,9 +77,17 @@ def test_blocks_are_linked_into_the_namespace_package_for_static_tools():
 def test_a_non_editable_install_finds_its_dbc_and_data_without_warnings(tmp_path):
     """`pip install .` (a wheel, not an editable install): the gateway's codec finds the DBC and the
     vehicle its parameter and tyre files as package data, and the build prints no warning."""
+    import shutil
+
+    src = tmp_path / "src-tree"  # a copy: the build writes build/ and *.egg-info next to its sources
+    src.mkdir()
+    for name in (*BLOCKS, "dbc", "src"):
+        shutil.copytree(ROOT / name, src / name, symlinks=True, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
     wheels = tmp_path / "wheels"
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels),
-                        str(ROOT)], capture_output=True, text=True, timeout=600)
+                        str(src)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     out = r.stdout + r.stderr
     for word in ("Deprecat", "BuildBackendWarning", "would be ignored"):

@@ -21,7 +21,6 @@ import math
 
 import msgspec
 import numpy as np
-from scipy.optimize import fsolve, least_squares
 
 from .params import C_ETA, C_GEAR, C_IW_R, C_RW, C_TAU_LT, VehicleParams, pack_chassis
 from .single_track import (
@@ -108,6 +107,8 @@ def drift_equilibrium(
             for k0 in (0.3, 0.1, 0.8):
                 z0 = np.array([vf * v0, d0 * math.copysign(1.0, R), k0])
                 try:
+                    from scipy.optimize import least_squares  # lazily: a cached mission needs no scipy
+
                     sol = least_squares(
                         lambda z: _st_residual(z, cp, tp, R, beta_rad, mu)[0],
                         z0,
@@ -226,6 +227,8 @@ def two_track_steady_state(
         V, eq.steer_rad, w_front[0], w_front[1], eq.wheel_speed_radps,
         -V * V / R * math.sin(beta), V * V / R * math.cos(beta),
     ])
+    from scipy.optimize import fsolve
+
     sol, info, ier, msg = fsolve(resid, z0, full_output=True, xtol=1e-13, maxfev=4000)
     r_max = float(np.max(np.abs(resid(sol))))
     if ier != 1 and r_max > 1e-6:
