@@ -27,9 +27,15 @@ A participant that died (its liveliness token is gone) is no longer waited for; 
 silent longer than the wall-clock grace is reported and waited for no more until it has caught
 up, so a hung service still lets simulated time run (and the others' watchdogs trip on it).
 
-Each instant has two phases: phase 0 sets every participant's clock; phase 1, sent only when a
-participant's ack says a timer of its is due, runs the timers. So no timer's output reaches a
-participant whose clock still reads the previous instant.
+One clock message per instant: participants set their clock and run their due timers. A counted
+input stamped with a later time than a participant's clock (every message carries its sender's
+clock; in simulation all senders are on the master's time) sets the clock and runs the due timers
+first, as the clock message itself would (`Shell._advance_to`): a participant's own timers precede
+the inputs of the same instant, whichever link was faster, as in the lockstep runner. Before the
+instant's event the master waits only where the order could differ: for the NCOM consumer's clock
+(a datagram carries no stamp of ours), and, when a participant's *ordered* timer is due (one whose
+output another participant must handle before the event: the operator's arming key), for the
+whole chain. Two waits per period in all, instead of one per message.
 
 Start-up: participants send `ready` acks once their subscriptions are declared, and `linked`
 ones once they have seen every participant's ready ack (their links carry data both ways); the
@@ -193,10 +199,33 @@ class Conductor:
         with self.cv:
             return [p for p, st in self.peers.items() if not st.alive]
 
-    def timers_due(self, t_ns: int) -> bool:
-        """Whether a live participant has a timer on the control path due at or before t_ns."""
+    def ordered_timers_due(self, t_ns: int) -> bool:
+        """Whether a live participant has an ordered timer due at or before t_ns."""
         with self.cv:
-            return any(st.alive and st.ack is not None and st.ack.next_timer_ns <= t_ns for st in self.peers.values())
+            return any(st.alive and not st.lagging and st.ack is not None and st.ack.next_ordered_timer_ns <= t_ns
+                       for st in self.peers.values())
+
+    def wait_clock(self, step: int, key: str, stop: threading.Event | None = None) -> bool:
+        """Block until every live participant that reads `key` has handled clock step `step` (or the
+        grace expired: False, reported and marked lagging as in `wait_quiescent`)."""
+        deadline = time.monotonic() + self.grace_s
+        with self.cv:
+            while True:
+                late = [p for p, st in self.peers.items() if st.alive and not st.lagging and st.ack is not None
+                        and key in st.ack.consumed and st.ack.step < step]
+                if not late:
+                    return True
+                if stop is not None and stop.is_set():
+                    return False
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    self.grace_expiries += 1
+                    self.log.append(f"step {step}: {', '.join(late)} did not take the clock within "
+                                    f"{self.grace_s * 1e3:.0f} ms; moving on without waiting for them")
+                    for p in late:
+                        self.peers[p].lagging = True
+                    return False
+                self.cv.wait(min(left, 0.05))
 
     def _published_total(self, key: str) -> tuple[int, bool]:
         """Sum published on `key` by everyone, and whether a dead publisher is among them."""

@@ -260,9 +260,8 @@ class SimTruth(_Msg, frozen=True):
 class SimClock(_Msg, frozen=True):
     """Simulated time from the time master (the simulator) in `up --sim --clock sim`.
 
-    Two phases per instant: phase 0 sets the time to `t_ns`; phase 1 (only when a participant
-    has a timer due) runs the timers due at `t_ns`. Each is answered with a ClockAck once handled,
-    so every participant's clock reads `t_ns` before any timer output exists.
+    Participants set their clock to `t_ns`, run their timers due at it, and answer with a ClockAck
+    (bus/clock.py). `phase` is reserved (always 0).
     `hello` messages (step 0, before time starts) only announce the participants; they are not
     counted (see bus/clock.py)."""
 
@@ -284,7 +283,8 @@ class ClockAck(_Msg, frozen=True):
     linked: bool = False  # has seen every participant's ready ack (its links carry data)
     consumed: dict[str, int] = msgspec.field(default_factory=dict)
     published: dict[str, int] = msgspec.field(default_factory=dict)
-    next_timer_ns: int = 0  # when its next timer on the control path is due (the master sends phase 1 then)
+    next_timer_ns: int = 0  # when its next timer on the control path is due
+    next_ordered_timer_ns: int = 0  # ... of those whose output must settle before the instant's event
 
 
 class OperatorArm(_Msg, frozen=True):

@@ -54,7 +54,11 @@ class Relay:
         self._out_pubs: dict[str, object] = {}
         self._in_pubs: dict[str, object] = {}
         self._lock = threading.Lock()
-        self._subs = [mesh.declare_subscriber(f"{keys.PREFIX}/**", self._outward, allowed_origin=zenoh.Locality.REMOTE)]
+        # every key of the table but the lockstep protocol's acks (one subscription per entry, so the
+        # acks never even reach this process)
+        self._subs = [mesh.declare_subscriber(f"{keys.PREFIX}/*/{spec.name}", self._outward,
+                                              allowed_origin=zenoh.Locality.REMOTE)
+                      for spec in keys.KEYS.values() if spec.name != "sim/ack/*"]
         for owner in keys.INBOUND_PUBLISHERS:
             for spec in keys.published_by(owner):
                 name = spec.name.replace("/*", f"/{owner}") if spec.is_family else spec.name
@@ -69,8 +73,6 @@ class Relay:
         return p
 
     def _outward(self, sample) -> None:
-        if "/sim/ack/" in str(sample.key_expr):
-            return  # the lockstep protocol's own chatter (bus/clock.py): for the time master only
         try:
             with self._lock:
                 # batched (not express) towards the clients: a transmit queue of 16 batches then

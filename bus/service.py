@@ -262,10 +262,10 @@ class CountedPublisher:
 
 
 class _Timer:
-    __slots__ = ("timer", "fn", "counted")
+    __slots__ = ("timer", "fn", "counted", "ordered")
 
-    def __init__(self, timer: PeriodicTimer, fn: Callable[[int], None], counted: bool):
-        self.timer, self.fn, self.counted = timer, fn, counted
+    def __init__(self, timer: PeriodicTimer, fn: Callable[[int], None], counted: bool, ordered: bool):
+        self.timer, self.fn, self.counted, self.ordered = timer, fn, counted, ordered
 
 
 class Shell:
@@ -312,32 +312,48 @@ class Shell:
         self._hb_next = 0
         self._hb_period_ns = int(1e9 / keys.spec(f"health/{name}").rate_hz)
         self._ack_pub = None
+        self._peer_ack_sub = None
         if self._lockstep:
             self._ack_pub = self.session.declare_publisher(keys.key(self.vehicle, f"sim/ack/{name}"), express=True)
             self._entities.append(self._ack_pub)
             self._entities.append(self.session.declare_subscriber(keys.key(self.vehicle, CLOCK_KEY), self._on_clock))
-            self._entities.append(self.session.declare_subscriber(keys.wildcard(self.vehicle, "sim/ack/*"),
-                                                                  self._on_peer_ack))
+            # the others' acks matter only until this participant is linked (then undeclared)
+            self._peer_ack_sub = self.session.declare_subscriber(keys.wildcard(self.vehicle, "sim/ack/*"),
+                                                                 self._on_peer_ack)
             self.counts.reads(CLOCK_KEY)
 
     # --- time -----------------------------------------------------------------------------------
     def now(self) -> int:
         return self.clock.now_ns()
 
-    def every(self, period_ns: int, fn: Callable[[int], None], phase_ns: int = 0, *, counted: bool = True) -> None:
+    def every(self, period_ns: int, fn: Callable[[int], None], phase_ns: int = 0, *, counted: bool = True,
+              ordered: bool = False) -> None:
         """Run `fn(t_ns)` under the lock on the clock's grid k * period + phase (wall clock: from
         `run_timers`; simulated clock: when the time master's clock reaches a grid point).
-        `counted=False` for timers that publish nothing on the control path (heartbeats)."""
-        self._timers.append(_Timer(PeriodicTimer(period_ns, phase_ns), fn, counted))
+        `counted=False` for timers that publish nothing on the control path (heartbeats);
+        `ordered=True` for a timer whose output another participant must handle before the
+        instant's event (the operator's arming key): the time master then lets it settle first."""
+        self._timers.append(_Timer(PeriodicTimer(period_ns, phase_ns), fn, counted, ordered))
 
     def _fire_timers(self, t: int) -> None:
         for tm in self._timers:
             if tm.timer.due(t):
                 tm.fn(t)
 
-    def next_timer_ns(self, t: int) -> int:
-        due = [tm.timer.next_due(t) for tm in self._timers if tm.counted]
+    def next_timer_ns(self, t: int, ordered_only: bool = False) -> int:
+        due = [tm.timer.next_due(t) for tm in self._timers if tm.counted and (tm.ordered or not ordered_only)]
         return min(due) if due else 1 << 62
+
+    def _advance_to(self, t_ns: int) -> None:
+        """Simulated clock: an input stamped later than this participant's clock proves the time
+        master has announced that time (every participant's stamp is its clock, and the master's is
+        ahead of all): set the clock and run the timers due up to it, as the clock message itself
+        (which may come later, on another link) would, so own timers still precede the inputs of
+        the same instant, as in the lockstep runner. Never used on the wall clock (a sender's stamp
+        is never trusted there)."""
+        if self.simulated and self._lockstep and t_ns > self.clock.t_ns:
+            self.clock.set(t_ns, self.clock.step)
+            self._fire_timers(t_ns)
 
     def run_timers(self) -> None:
         """The service's main loop until `stop`: fire the timers on the wall clock (a simulated
@@ -378,8 +394,7 @@ class Shell:
                 return
             try:
                 self.clock.set(msg.t_ns, msg.step)
-                if msg.phase == 1:
-                    self._fire_timers(msg.t_ns)
+                self._fire_timers(msg.t_ns)
             except Exception as exc:
                 self.fail(exc)
             self.counts.consume(CLOCK_KEY)
@@ -401,6 +416,9 @@ class Shell:
     def _update_linked(self) -> None:
         self._linked = bool(self._participants) and self._ready and set(self._participants) <= (
             self._seen_ready | {self.name})
+        if self._linked and self._peer_ack_sub is not None:
+            sub, self._peer_ack_sub = self._peer_ack_sub, None
+            threading.Thread(target=sub.undeclare, daemon=True).start()  # not from inside its own callback
 
     def _ack(self) -> None:
         """After every handled input (lockstep participants only; caller holds the lock)."""
@@ -411,14 +429,19 @@ class Shell:
         self._ack_pub.put(m.encode(m.ClockAck(
             t_ns=self.clock.now_ns(), service=self.name, seq=self._ack_seq, step=self.clock.step, ready=True,
             linked=self._linked, consumed=dict(c.consumed), published=dict(c.published),
-            next_timer_ns=self.next_timer_ns(self.clock.now_ns()))))
+            next_timer_ns=self.next_timer_ns(self.clock.now_ns()),
+            next_ordered_timer_ns=self.next_timer_ns(self.clock.now_ns(), ordered_only=True))))
 
     # --- inputs ---------------------------------------------------------------------------------
-    def input(self, key: str) -> "_Input":
-        """`with shell.input("can/vehicle"):` around the handling of one input that does not come
-        through `subscribe` (a CAN frame, a UDP datagram): the lock, then the count and the ack."""
+    def input(self, key: str, more: Callable[[], bool] | None = None) -> "_Input":
+        """`with shell.input("can/vehicle").at(stamp_ns) as t:` around the handling of one input
+        that does not come through `subscribe` (a CAN frame, a UDP datagram): the lock, then the
+        count and the ack. `at`: the input's own stamp, if it carries the sender's clock (a CAN
+        frame does; an NCOM datagram does not). `more()`: True when another input from the same
+        source is already waiting; the ack is then left to the last one of the burst (the time
+        master only needs the final counts)."""
         self.counts.reads(key)
-        return _Input(self, key)
+        return _Input(self, key, more)
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
         self.stop.set()
@@ -468,9 +491,11 @@ class Shell:
         def cb(sample) -> None:
             payload = sample.payload.to_bytes()
             with self.lock:
-                t = self.now()
                 try:
                     msg = decode_counted(name, payload, self.errors)
+                    if msg is not None:
+                        self._advance_to(msg.t_ns)
+                    t = self.now()
                     if msg is not None and not self.stop.is_set():
                         on_msg(msg, t)
                 except Exception as exc:  # never let a callback raise into zenoh's thread
@@ -515,20 +540,34 @@ class Shell:
 
 
 class _Input:
-    __slots__ = ("shell", "key")
+    __slots__ = ("shell", "key", "stamp", "more")
 
-    def __init__(self, shell: Shell, key: str):
-        self.shell, self.key = shell, key
+    def __init__(self, shell: Shell, key: str, more: Callable[[], bool] | None = None):
+        self.shell, self.key, self.stamp, self.more = shell, key, None, more
+
+    def at(self, stamp_ns: int | None) -> "_Input":
+        """The input carries its sender's clock (see Shell._advance_to)."""
+        inp = _Input(self.shell, self.key, self.more)
+        inp.stamp = stamp_ns
+        return inp
 
     def __enter__(self) -> int:
-        self.shell.lock.acquire()
-        return self.shell.now()
+        sh = self.shell
+        sh.lock.acquire()
+        if self.stamp is not None:
+            try:
+                sh._advance_to(self.stamp)
+            except BaseException:
+                sh.lock.release()
+                raise
+        return sh.now()
 
     def __exit__(self, *exc) -> None:
         sh = self.shell
         try:
             sh.counts.consume(self.key)
-            sh._ack()
+            if self.more is None or not self.more():  # a burst (an ECU cycle's frames) is answered once
+                sh._ack()
         finally:
             sh.lock.release()
 

@@ -190,6 +190,10 @@ class ZenohBus(BusABC):
             raise CanOperationError("bus was shut down")
         return item, False
 
+    def pending(self) -> bool:
+        """Whether a received frame is already waiting (not part of python-can's API)."""
+        return not self._queue.empty()
+
     # ------------------------------------------------------------------ send side
     def send(self, msg: Message, timeout: float | None = None) -> None:
         """Publish one frame (zenoh put does not block on receivers; `timeout` is accepted for

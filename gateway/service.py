@@ -128,7 +128,8 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
             node.on_operator(msg, t)
             say_events()
 
-        can_in = shell.input(can_key)  # declared before ready(): the count exists from the start
+        # declared before ready(): the count exists from the start; a burst is acknowledged once
+        can_in = shell.input(can_key, more=getattr(bus, "pending", None))
 
         def can_rx() -> None:
             while not shell.stop.is_set():
@@ -138,7 +139,7 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                     return
                 if msg is None:
                     continue
-                with can_in as t:
+                with can_in.at(_stamp(msg)) as t:
                     fb = node.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, t)
                     if fb is not None:
                         fb_pub.put(m.encode(fb))
@@ -174,6 +175,11 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                 bus.shutdown()
         if own:
             shell.close()
+
+
+def _stamp(msg) -> int | None:
+    """A frame's sender clock (the Zenoh bus preserves it; other interfaces stamp arrival)."""
+    return int(round(msg.timestamp * 1e9)) if msg.timestamp else None
 
 
 def main(config_path: str) -> int:

@@ -47,7 +47,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -57,8 +59,10 @@ import numpy as np
 from driftgate.bus import keys
 from driftgate.bus import messages as m
 
-TARGET_P50_MS = 1.0
-TARGET_P99_MS = 3.0
+# issue 8's targets, over consecutive 60 s runs: the median of the runs' p50 and p99, every run's
+# deadline misses, and every watchdog trip explained by a stall of the machine
+TARGET_P50_MS = 0.7
+TARGET_P99_MS = 2.0
 TARGET_DEADLINE_PCT = 0.1
 DEADLINE_MS = 10.0
 HOPS = ("ncom_to_ins_state", "ins_state_to_command", "command_to_can", "end_to_end_observed", "end_to_end")
@@ -338,47 +342,121 @@ def report(res: dict) -> str:
             f"{k} {_fmt(v['max_ms']).strip()} (>30 ms: {v['over_30ms']})" for k, v in g.items()))
     t = res["targets"]
     e2e = res["hops"]["end_to_end"]
-    lines.append(f"  issue 4 targets: end-to-end p50 <= {t['end_to_end_p50_ms']} ms ({_fmt(e2e['p50_ms']).strip()}), "
-                 f"p99 <= {t['end_to_end_p99_ms']} ms ({_fmt(e2e['p99_ms']).strip()}), deadline misses "
-                 f"< {t['deadline_pct']} % ({d['pct']:.3f}): {'met' if res['meets_targets'] else 'NOT met'}")
+    lines.append(f"  this run against the targets: end-to-end p50 <= {t['end_to_end_p50_ms']} ms "
+                 f"({_fmt(e2e['p50_ms']).strip()}), p99 <= {t['end_to_end_p99_ms']} ms ({_fmt(e2e['p99_ms']).strip()}), "
+                 f"deadline misses < {t['deadline_pct']} % ({d['pct']:.3f})")
     return "\n".join(lines)
 
 
 def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int, scenario: str,
              realtime: bool) -> tuple[dict | None, int]:
-    """One `up --sim` run with the probe: (result, up's exit status); result None if never ACTIVE."""
+    """One `up --sim --clock wall` run with the probe and a stall probe per CPU beside it: (result,
+    up's exit status); result None if never ACTIVE."""
     from driftgate.simulator import up
+    from driftgate.simulator.stallprobe import StallProbes, coincides
 
     probe = LatencyProbe()
-    args = argparse.Namespace(sim=True, scenario=scenario, set=[], duration=float(duration_s), out=str(out),
+    # the plant's time starts before the gateway is armed: drive long enough for `duration_s` after
+    args = argparse.Namespace(sim=True, scenario=scenario, set=[], duration=float(duration_s) + 120.0, out=str(out),
                               endpoint=endpoint, ncom_port=int(ncom_port), startup_timeout=180.0,
-                              stop_on_complete=False, realtime=realtime, clock="wall")
-    rc = up.main(args, probe=probe)
+                              stop_on_complete=False, realtime=realtime, clock="wall",
+                              active_duration_s=float(duration_s))
+    out.mkdir(parents=True, exist_ok=True)
+    stalls = StallProbes(out / "stall-probe")
+    if not os.environ.get("DRIFTGATE_NO_STALL_PROBE"):
+        stalls.start()
+    try:
+        rc = up.main(args, probe=probe)
+    finally:
+        stalls.stop()
     if probe.t_active_ns is None:
         print("driftgate: bench latency: the gateway never became ACTIVE; nothing measured", file=sys.stderr)
         return None, rc or 1
     res = probe.analyse()
     res["duration_s"] = float(duration_s)
     res["up_exit_status"] = rc
-    out.mkdir(parents=True, exist_ok=True)
     res["scheduling"] = scheduling_from_logs(out, up.SERVICES)
+    t0, t1 = probe.t_active_ns, probe.t_end_ns
+    res["stalls"] = stalls.summary(t0, t1)
+    seen = stalls.stalls()
+    trips = [int(float(t) * 1e9) for t in re.findall(r"SAFE_STOP \(watchdog_\w+\) on \w+ at t=([0-9.]+) s",
+                                                     _read(out / "gateway.log"))]
+    res["watchdog_trips"] = [{"at_s": round((t - t0) * 1e-9, 3), "on_a_stall": coincides(t, seen)} for t in trips]
+    res["ended_early_s"] = round(res["window_s"], 1) if res["window_s"] < duration_s - 1.0 else None
     (out / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
     return res, rc
 
 
+def _read(p: Path) -> str:
+    try:
+        return p.read_text(errors="replace")
+    except OSError:
+        return ""
+
+
+def summary_row(k: int, res: dict) -> str:
+    e = res["hops"]["end_to_end"]
+    st = res["stalls"]
+    trips = res["watchdog_trips"]
+    tr = ", ".join(f"{t['at_s']:.1f} s ({'on a stall' if t['on_a_stall'] else 'NO stall'})" for t in trips) or "-"
+    early = f" (ended at {res['ended_early_s']:.1f} s)" if res.get("ended_early_s") else ""
+    return (f"  run {k}: {res['window_s']:5.1f} s{early}  p50 {_fmt(e['p50_ms']).strip()}  p99 {_fmt(e['p99_ms']).strip()}  "
+            f"max {_fmt(e['max_ms']).strip()} ms  misses {res['deadline']['misses']} ({res['deadline']['pct']:.3f} %)  "
+            f"stalls >10/>20/>30 ms: {st['stalls_over_10ms']}/{st['stalls_over_20ms']}/{st['stalls_over_30ms']} "
+            f"(longest {st['longest_ms']:.1f} ms)  watchdog trips: {tr}")
+
+
+def verdict(results: list[dict]) -> dict:
+    """The issue's targets over the runs: median p50 and p99, misses of every run, trips on stalls."""
+    p50 = [r["hops"]["end_to_end"]["p50_ms"] for r in results]
+    p99 = [r["hops"]["end_to_end"]["p99_ms"] for r in results]
+    med50, med99 = float(np.median(p50)), float(np.median(p99))
+    worst_miss = max(r["deadline"]["pct"] for r in results)
+    trips = [t for r in results for t in r["watchdog_trips"]]
+    unexplained = [t for t in trips if not t["on_a_stall"]]
+    return {"runs": len(results), "median_p50_ms": med50, "median_p99_ms": med99, "worst_deadline_pct": worst_miss,
+            "watchdog_trips": len(trips), "trips_without_a_stall": len(unexplained),
+            "meets_targets": bool(med50 <= TARGET_P50_MS and med99 <= TARGET_P99_MS and worst_miss < TARGET_DEADLINE_PCT
+                                  and not unexplained)}
+
+
 def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency", endpoint: str | None = None,
                   ncom_port: int = 0, scenario: str = "figure8", realtime: bool = True,
-                  baseline: bool = False) -> int:
-    """`baseline`: afterwards the same run with every service on the normal scheduler (OUT/baseline,
-    free ports), and the ratio of the two end-to-end latencies."""
+                  baseline: bool = False, runs: int = 1) -> int:
+    """`runs` consecutive runs (OUT/run-K), every one reported, tripped or not, with the stalls the
+    probes saw; then the targets over them. `baseline`: afterwards one more run with every service
+    on the normal scheduler (OUT/baseline, free ports), and the ratio of the end-to-end latencies."""
     # the observer's callbacks stamp arrivals: let them get the GIL soon (supervisor process only)
     sys.setswitchinterval(0.0005)
     outp = Path(out)
-    res, rc = _measure(duration_s, outp, endpoint, ncom_port, scenario, realtime)
-    if res is None:
-        return rc
-    print(report(res))
-    print(f"  wrote {outp / 'latency.json'}")
+    results: list[dict] = []
+    rc = 0
+    for k in range(1, max(1, runs) + 1):
+        folder = outp if runs <= 1 else outp / f"run-{k}"
+        res, rc_k = _measure(duration_s, folder, endpoint if k == 1 else None, ncom_port if k == 1 else 0, scenario,
+                             realtime)
+        rc = rc or rc_k
+        if res is None:
+            continue
+        results.append(res)
+        print(report(res))
+        print(summary_row(k, res))
+        print(f"  wrote {folder / 'latency.json'}", flush=True)
+    if not results:
+        return rc or 1
+    v = verdict(results)
+    if runs > 1:
+        print(f"bench latency: {len(results)} runs of {duration_s:.0f} s")
+        for k, res in enumerate(results, 1):
+            print(summary_row(k, res))
+    print(f"  targets (issue 8): median p50 <= {TARGET_P50_MS} ms ({v['median_p50_ms']:.3f}), median p99 <= "
+          f"{TARGET_P99_MS} ms ({v['median_p99_ms']:.3f}), deadline misses < {TARGET_DEADLINE_PCT} % in every run "
+          f"(worst {v['worst_deadline_pct']:.3f}), every watchdog trip on a measured stall ({v['watchdog_trips']} trips, "
+          f"{v['trips_without_a_stall']} without): {'met' if v['meets_targets'] else 'NOT met'}")
+    (outp / "summary.json").parent.mkdir(parents=True, exist_ok=True)
+    (outp / "summary.json").write_text(json.dumps({"verdict": v, "runs": [
+        {"end_to_end": r["hops"]["end_to_end"], "deadline": r["deadline"], "stalls": r["stalls"],
+         "watchdog_trips": r["watchdog_trips"], "window_s": r["window_s"]} for r in results]}, indent=2) + "\n")
     if not baseline:
         return rc
     print("bench latency: baseline, the same run on the normal scheduler (--no-realtime)", flush=True)
@@ -386,11 +464,11 @@ def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency
     if base is None:
         return rc or rc_b
     print(report(base))
+    res = results[0]
     a, b = res["hops"]["end_to_end"], base["hops"]["end_to_end"]
     ratio = {q: b[q] / a[q] if a[q] > 0 else math.nan for q in ("p50_ms", "p99_ms")}
     print(f"  end-to-end, {'real-time layout' if realtime else 'normal'} vs the normal scheduler: "
           f"p50 {a['p50_ms']:.3f} vs {b['p50_ms']:.3f} ms (x{ratio['p50_ms']:.2f}), "
           f"p99 {a['p99_ms']:.3f} vs {b['p99_ms']:.3f} ms (x{ratio['p99_ms']:.2f})")
     res["baseline_normal_scheduler"] = {"end_to_end": b, "ratio": ratio, "out": str(outp / "baseline")}
-    (outp / "latency.json").write_text(json.dumps(res, indent=2) + "\n")
     return rc

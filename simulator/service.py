@@ -147,9 +147,14 @@ class SimClockPort(_Port):
         self.clock_pub = clock_pub
         self.step = 0
         self.logged = 0
+        self.wait_ns = 0  # wall time spent waiting for the chain (the lockstep protocol's cost)
+        self.waits = 0
 
     def _wait(self) -> None:
+        w0 = time.monotonic_ns()
         self.cond.wait_quiescent(self.step, self.shell.stop)
+        self.wait_ns += time.monotonic_ns() - w0
+        self.waits += 1
         log = self.cond.log
         while self.logged < len(log):
             print(f"simulator: {log[self.logged]}", flush=True)
@@ -160,18 +165,20 @@ class SimClockPort(_Port):
         self.step += 1
         with sh.lock:
             sh.clock.set(t, self.step)
-        self.clock_pub.put(m.encode(m.SimClock(t_ns=t, step=self.step, phase=0)))  # counted by the publisher
-        self._wait()
-        if self.cond.timers_due(t):
-            self.clock_pub.put(m.encode(m.SimClock(t_ns=t, step=self.step, phase=1)))
-            self._wait()
+        self.clock_pub.put(m.encode(m.SimClock(t_ns=t, step=self.step)))  # counted by the publisher
+        if self.cond.ordered_timers_due(t):
+            self._wait()  # an ordered timer's output (the operator's key) settles before the event
 
     def ncom(self, packet: bytes, t: int) -> None:
+        from driftgate.bus.clock import NCOM_KEY
+
+        # a datagram carries no stamp of ours: its reader must have taken this instant's clock
+        self.cond.wait_clock(self.step, NCOM_KEY, self.shell.stop)
         super().ncom(packet, t)
         self._wait()
 
     def feedback(self, frames, t: int) -> None:
-        super().feedback(frames, t)
+        super().feedback(frames, t)  # stamped frames, on the clock's own link to the gateway
         self._wait()
 
     def ecu_time(self, t: int) -> int:
@@ -338,7 +345,8 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
 
 def _note(port, car, cond) -> str:
     t = port.t_last * 1e-9
-    extra = f" grace_expiries={cond.grace_expiries} dead={cond.dead()}" if cond is not None else \
+    extra = (f" grace_expiries={cond.grace_expiries} dead={cond.dead()} waits={port.waits} "
+             f"wait_ms_per_wait={port.wait_ns / max(port.waits, 1) * 1e-6:.2f}") if cond is not None else \
         f" overruns={getattr(port, 'overruns', 0)}"
     return (f"t={t:.2f}s ecu={m.MODE_NAMES[car.ecu.mode]} rejected={car.ecu.frames_rejected} "
             f"send_errors={port.send_errors}{extra}")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 
@@ -119,8 +120,12 @@ def test_bench_latency_short_run(tmp_path):
         assert rc == 0, text
         res = json.loads((out / "latency.json").read_text())
         for key in ("ins_states", "commands", "matched", "unmatched", "hops", "deadline", "targets",
-                    "meets_targets", "window_s", "controller_heartbeat", "gateway"):
+                    "meets_targets", "window_s", "controller_heartbeat", "gateway", "stalls", "watchdog_trips"):
             assert key in res, key
+        # the machine-stall probe ran beside it, on every CPU, and its trips (if any) are judged
+        assert len(res["stalls"]["probe"]) == len(os.sched_getaffinity(0)), res["stalls"]
+        assert all(set(t) == {"at_s", "on_a_stall"} for t in res["watchdog_trips"])
+        assert "stalls >10/>20/>30 ms" in text and "targets (issue 8)" in text
         assert res["matched"] > 0, text
         for hop in HOPS:
             s = res["hops"][hop]

@@ -213,3 +213,11 @@ def test_key_helpers():
         keys.spec("health/**")
     assert keys.staleness_limits()["control/command"] == pytest.approx(0.03)
     assert "can/*" not in keys.staleness_limits()
+
+
+def test_deploy_readme_carries_the_key_table():
+    """deploy/README.md's key list is the table in bus/keys.py, not a copy that drifts."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
+    assert keys.markdown_table() in readme

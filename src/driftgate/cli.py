@@ -5,10 +5,11 @@
     driftgate compare [--scenario ...] --b key=value [--b ...] [--out DIR]
     driftgate scenarios [--keys]
     driftgate bench plant|controller
-    driftgate bench latency [--duration S] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
+    driftgate bench latency [--duration S] [--runs N] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
     driftgate equilibrium [--radius R] [--beta B] [--mu MU]
-    driftgate up --sim [--duration S] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
-    driftgate gateway|estimator|controller|simulator --config FILE
+    driftgate up --sim [--clock sim|wall] [--duration S] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
+    driftgate router --listen ENDPOINT [--mesh ENDPOINT]
+    driftgate gateway|estimator|controller|simulator|monitor --config FILE
 
 Errors in user input print one line naming the offending key or value and exit 2.
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -139,7 +141,7 @@ def cmd_sweep(args) -> int:
 
 
 _LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port",
-                  "realtime": "--no-realtime", "baseline": "--baseline"}
+                  "realtime": "--no-realtime", "baseline": "--baseline", "runs": "--runs"}
 
 
 def cmd_bench(args) -> int:
@@ -158,8 +160,11 @@ def cmd_bench(args) -> int:
         err = link_args_error(args.endpoint, args.ncom_port)
         if err is not None:
             return _fail(f"bench latency: {err}")
+        runs = 1 if args.runs is None else args.runs
+        if not 1 <= runs <= 100:
+            return _fail(f"bench latency: --runs {runs}: expected 1..100")
         return bench_latency(duration, args.out or "out/bench-latency", args.endpoint, args.ncom_port or 0,
-                             realtime=args.realtime is not False, baseline=bool(args.baseline))
+                             realtime=args.realtime is not False, baseline=bool(args.baseline), runs=runs)
     if args.what == "plant":
         from driftgate.simulator import bench
 
@@ -196,6 +201,15 @@ def cmd_service(args) -> int:
 
     mod = importlib.import_module(SERVICE_MODULES[args.command])
     return mod.main(args.config)
+
+
+def cmd_router(args) -> int:
+    from driftgate.bus.router import main as router_main
+
+    argv = [a for ep in args.listen for a in ("--listen", ep)] + [a for ep in args.mesh or [] for a in ("--mesh", ep)]
+    if args.allow_non_loopback:
+        argv.append("--allow-non-loopback")
+    return router_main(argv)
 
 
 def cmd_up(args) -> int:
@@ -268,6 +282,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--ncom-port", type=int, default=None, help="latency: NCOM UDP port (default: a free port)")
     sp.add_argument("--no-realtime", dest="realtime", action="store_const", const=False, default=None,
                     help="latency: the services on the normal scheduler (as `up --no-realtime`)")
+    sp.add_argument("--runs", type=int, default=None,
+                    help="latency: consecutive runs, every one reported (tripped ones too) with the machine's stalls; "
+                         "the targets are judged over them (default 1)")
     sp.add_argument("--baseline", action="store_const", const=True, default=None,
                     help="latency: then the same run on the normal scheduler, and the ratio (twice the time)")
     sp.set_defaults(func=cmd_bench)
@@ -296,6 +313,14 @@ def build_parser() -> argparse.ArgumentParser:
                          "the estimator -> controller -> gateway path, where permitted)")
     sp.set_defaults(func=cmd_up)
 
+    sp = sub.add_parser("router", help="the car's Zenoh router and the relay to the services' mesh (bus/router.py)")
+    sp.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                    help="endpoint for clients (Zenoh's default transport), e.g. tcp/127.0.0.1:7447 (repeatable)")
+    sp.add_argument("--mesh", action="append", metavar="ENDPOINT",
+                    help="endpoint the services' low-latency mesh links to, e.g. tcp/127.0.0.1:7449 (repeatable)")
+    sp.add_argument("--allow-non-loopback", action="store_true", help="permit endpoints off 127.0.0.1 (the car)")
+    sp.set_defaults(func=cmd_router)
+
     for name in SERVICE_MODULES:
         sp = sub.add_parser(name, help=f"run the {name} service (see deploy/{name}.toml)")
         sp.add_argument("--config", required=True, metavar="FILE", help="service config (TOML)")
@@ -303,9 +328,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# Commands whose process holds Zenoh sessions: zenoh-python's callback threads are not daemon
+# threads, so a session left open anywhere (a library's, an error path's) would keep the
+# interpreter from exiting after main returned: a service that has stopped must also end, for
+# systemd and for `driftgate up`. These commands leave through os._exit once main has returned
+# and everything was flushed (their own sessions are closed in their `finally` blocks).
+_ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench"}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    rc = int(args.func(args) or 0)
+    if argv is None and args.command in _ZENOH_COMMANDS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
 
 
 if __name__ == "__main__":
