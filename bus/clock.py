@@ -208,24 +208,13 @@ class Conductor:
     def wait_clock(self, step: int, key: str, stop: threading.Event | None = None) -> bool:
         """Block until every live participant that reads `key` has handled clock step `step` (or the
         grace expired: False, reported and marked lagging as in `wait_quiescent`)."""
-        deadline = time.monotonic() + self.grace_s
-        with self.cv:
-            while True:
-                late = [p for p, st in self.peers.items() if st.alive and not st.lagging and st.ack is not None
-                        and key in st.ack.consumed and st.ack.step < step]
-                if not late:
-                    return True
-                if stop is not None and stop.is_set():
-                    return False
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    self.grace_expiries += 1
-                    self.log.append(f"step {step}: {', '.join(late)} did not take the clock within "
-                                    f"{self.grace_s * 1e3:.0f} ms; moving on without waiting for them")
-                    for p in late:
-                        self.peers[p].lagging = True
-                    return False
-                self.cv.wait(min(left, 0.05))
+
+        def pending() -> tuple[list[str], str]:
+            late = [p for p, st in self.peers.items() if st.alive and not st.lagging and st.ack is not None
+                    and key in st.ack.consumed and st.ack.step < step]
+            return late, "did not take the clock"
+
+        return self._wait(step, pending, stop)
 
     def _published_total(self, key: str) -> tuple[int, bool]:
         """Sum published on `key` by everyone, and whether a dead publisher is among them."""
@@ -262,23 +251,34 @@ class Conductor:
     def wait_quiescent(self, step: int, stop: threading.Event | None = None) -> bool:
         """Block until everything sent so far is handled (True), or a participant stayed silent
         past the grace (False: it is reported and marked lagging), or `stop` is set."""
+
+        def pending() -> tuple[list[str], str]:
+            self._recover_lagging(step)
+            b = self.blockers(step)
+            late = sorted({who for who, *_ in b if who != self.name}) or ([self.name] if b else [])
+            return late, f"no answer ({b[:3]})"
+
+        return self._wait(step, pending, stop)
+
+    def _wait(self, step: int, pending, stop: threading.Event | None) -> bool:
+        """Wait (on the acks' condition) until `pending()` names nobody; after the grace, mark the
+        named participants lagging, log it and return False."""
         deadline = time.monotonic() + self.grace_s
         with self.cv:
             while True:
-                self._recover_lagging(step)
-                b = self.blockers(step)
-                if not b:
+                late, what = pending()
+                if not late:
                     return True
                 if stop is not None and stop.is_set():
                     return False
                 left = deadline - time.monotonic()
                 if left <= 0:
                     self.grace_expiries += 1
-                    late = sorted({who for who, *_ in b if who != self.name})
-                    self.log.append(f"step {step}: no answer within {self.grace_s * 1e3:.0f} ms from "
-                                    f"{', '.join(late) or self.name} ({b[:3]}); moving on without waiting for them")
+                    self.log.append(f"step {step}: {', '.join(late)}: {what} within {self.grace_s * 1e3:.0f} ms; "
+                                    "moving on without waiting for them")
                     for who in late:
-                        self.peers[who].lagging = True
+                        if who in self.peers:
+                            self.peers[who].lagging = True
                     return False
                 self.cv.wait(min(left, 0.05))
 

@@ -32,7 +32,9 @@ this is the systemd unit `driftgate-router.service`.
 from __future__ import annotations
 
 import argparse
+import collections
 import gc
+import os
 import signal
 import sys
 import threading
@@ -44,16 +46,31 @@ from driftgate.bus import session as zs
 from driftgate.bus.service import die_with_parent
 
 
-class Relay:
-    """Forwards samples between the mesh session and the router session (see the module docstring)."""
+RELAY_QUEUE = 20_000  # samples between the mesh and the router (~10 s of the car's traffic)
 
-    def __init__(self, mesh: zenoh.Session, router: zenoh.Session):
+
+class Relay:
+    """Forwards samples between the mesh session and the router session (see the module docstring).
+
+    Outward, the mesh's Zenoh callback only appends the sample to a bounded queue; a thread of its
+    own puts them on the router. So nothing the router side does (a client that does not keep up,
+    this process's GIL) can hold up the callback that drains the mesh's links: the services'
+    low-latency writes to this process never wait. When the queue is full the oldest sample is
+    dropped and counted (`dropped`); the router's own queues drop rather than wait, too."""
+
+    def __init__(self, mesh: zenoh.Session, router: zenoh.Session, queue_size: int = RELAY_QUEUE):
         self.mesh, self.router = mesh, router
         self.out = 0
         self.inbound = 0
+        self.dropped = 0
         self._out_pubs: dict[str, object] = {}
         self._in_pubs: dict[str, object] = {}
         self._lock = threading.Lock()
+        self._queue: collections.deque = collections.deque(maxlen=queue_size)
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._sender = threading.Thread(target=self._send_loop, name="relay-out", daemon=True)
+        self._sender.start()
         # every key of the table but the lockstep protocol's acks (one subscription per entry, so the
         # acks never even reach this process)
         self._subs = [mesh.declare_subscriber(f"{keys.PREFIX}/*/{spec.name}", self._outward,
@@ -73,14 +90,36 @@ class Relay:
         return p
 
     def _outward(self, sample) -> None:
+        q = self._queue
+        if len(q) == q.maxlen:
+            self.dropped += 1
+        q.append((str(sample.key_expr), sample.payload))
+        self._wake.set()
+
+    def _send_loop(self) -> None:
+        # the process may run SCHED_FIFO (so the mesh's links are drained at once, in Zenoh's
+        # threads); this thread's work towards the clients never outranks the plant: it runs on the
+        # normal scheduler whatever the process does (measured: a relay sending at FIFO 24 beside
+        # the plant's FIFO 20 delayed the plant's wake-ups by 11-19 ms)
         try:
-            with self._lock:
-                # batched (not express) towards the clients: a transmit queue of 16 batches then
-                # holds hundreds of messages, not 16, and rides out a client's scheduling hiccup
-                self._pub(self.router, self._out_pubs, str(sample.key_expr), False).put(sample.payload)
-                self.out += 1
-        except Exception:  # never raise into zenoh's thread
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (OSError, AttributeError):
             pass
+        q = self._queue
+        while not self._stop.is_set():
+            self._wake.wait(0.5)
+            self._wake.clear()
+            while q:
+                try:
+                    key, payload = q.popleft()
+                    # batched (not express) towards the clients: a transmit queue of 16 batches
+                    # then holds hundreds of messages, and rides out a client's hiccup
+                    self._pub(self.router, self._out_pubs, key, False).put(payload)
+                    self.out += 1
+                except IndexError:
+                    break
+                except Exception:  # a closed session at shutdown, a refused put: never the car's problem
+                    pass
 
     def _inward(self, sample) -> None:
         try:
@@ -96,6 +135,9 @@ class Relay:
                 s.undeclare()
             except Exception:
                 pass
+        self._stop.set()
+        self._wake.set()
+        self._sender.join(timeout=5.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="endpoint the services' low-latency mesh links to, e.g. tcp/127.0.0.1:7449 (repeatable; "
                         "none: a plain router)")
     p.add_argument("--allow-non-loopback", action="store_true", help="permit endpoints off 127.0.0.1 (the car)")
+    p.add_argument("--sched-priority", type=int, default=0,
+                   help="SCHED_FIFO priority (0: normal), so the mesh's links are drained at once")
+    p.add_argument("--cpus", default="", help="CPU affinity, e.g. 0 or 0,1")
     args = p.parse_args(argv)
     for ep in args.listen + args.mesh:
         try:
@@ -115,12 +160,22 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     stop = threading.Event()
     die_with_parent()
+    if args.sched_priority or args.cpus:
+        from driftgate.bus.service import RealtimeSection, apply_realtime
+
+        try:
+            cpus = [int(c) for c in args.cpus.split(",") if c.strip()]
+        except ValueError:
+            print(f"driftgate: error: --cpus {args.cpus!r}: expected CPU numbers, e.g. 0,1", file=sys.stderr)
+            return 2
+        print(f"router: {apply_realtime(RealtimeSection(sched_priority=args.sched_priority, cpus=cpus))}", flush=True)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     mesh = relay = None
     try:
+        # a client that does not keep up: drop at once rather than hold the relay's sender
         router = zs.open_session("router", listen=args.listen, allow_non_loopback=args.allow_non_loopback,
-                                 lowlatency=False)
+                                 lowlatency=False, drop_wait_us=0)
         if args.mesh:
             mesh = zs.open_session("peer", listen=args.mesh, allow_non_loopback=args.allow_non_loopback,
                                    lowlatency=True)
@@ -139,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if relay is not None:
             relay.close()
-            print(f"router: relayed {relay.out} messages out, {relay.inbound} in", flush=True)
+            print(f"router: relayed {relay.out} messages out ({relay.dropped} dropped), {relay.inbound} in", flush=True)
             mesh.close()
         router.close()
     return 0

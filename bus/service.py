@@ -244,16 +244,31 @@ def _counted(name: str) -> bool:
 class CountedPublisher:
     """A Zenoh publisher of one key of the table that counts what it puts (lockstep protocol)."""
 
-    __slots__ = ("_pub", "_counts", "_key", "name")
+    __slots__ = ("_pub", "_counts", "_key", "name", "_slow", "service", "slow_puts")
 
-    def __init__(self, pub, counts: Counts | None, name: str):
+    SLOW_NS = 5_000_000
+
+    def __init__(self, pub, counts: Counts | None, name: str, service: str = "", watch_slow: bool = False):
         self._pub = pub
         self._counts = counts if _counted(name) else None
         self._key = name
         self.name = name
+        self.service = service
+        self._slow = watch_slow  # wall clock: log a put that held the caller (a link that did not take it)
+        self.slow_puts = 0
 
     def put(self, payload: bytes) -> None:
-        self._pub.put(payload)
+        if self._slow:
+            w0 = time.monotonic_ns()
+            self._pub.put(payload)
+            dt = time.monotonic_ns() - w0
+            if dt > self.SLOW_NS:
+                self.slow_puts += 1
+                if self.slow_puts <= 50:
+                    print(f"{self.service}: a put of {self._key} held the caller {dt * 1e-6:.1f} ms at monotonic "
+                          f"{w0 * 1e-9:.3f} s", flush=True)
+        else:
+            self._pub.put(payload)
         if self._counts is not None:
             self._counts.publish(self._key)
 
@@ -478,7 +493,7 @@ class Shell:
         keys.check_owner(self.name, name)
         pub = self.session.declare_publisher(self.key(name), express=express)
         self._entities.append(pub)
-        return CountedPublisher(pub, self.counts, name)
+        return CountedPublisher(pub, self.counts, name, self.name, watch_slow=not self.simulated)
 
     def subscribe(self, name: str, on_msg: Callable[[Any, int], None]):
         """Subscribe to key suffix `name`; `on_msg(msg, t_rx_ns)` gets each valid message under the
@@ -523,6 +538,7 @@ class Shell:
         self.stop.set()
         with self.lock:
             self._closed = True
+        print(f"{self.name}: garbage collections while running: {gc_summary()}", flush=True)
         for ent in reversed(self._entities):
             try:
                 ent.undeclare()
@@ -606,11 +622,44 @@ def log_long_gc(service: str, threshold_ms: float = 5.0) -> None:
             start["t"] = time.monotonic_ns()
             return
         dt_ms = (time.monotonic_ns() - start["t"]) * 1e-6
-        if dt_ms > threshold_ms and not _GC_STATE["startup"]:
-            print(f"{service}: gc generation {info.get('generation')} took {dt_ms:.1f} ms "
-                  f"(collected {info.get('collected')})", flush=True)
+        if _GC_STATE["startup"]:
+            return
+        gen = int(info.get("generation", 0))
+        n, total, worst = GC_STATS.get(gen, (0, 0.0, 0.0))
+        GC_STATS[gen] = (n + 1, total + dt_ms, max(worst, dt_ms))
+        if dt_ms > threshold_ms:
+            print(f"{service}: gc generation {gen} took {dt_ms:.1f} ms (collected {info.get('collected')})",
+                  flush=True)
 
     gc.callbacks.append(cb)
+
+
+GC_STATS: dict[int, tuple[int, float, float]] = {}  # generation -> (collections, total ms, longest ms)
+
+
+def gc_summary() -> str:
+    return ", ".join(f"gen{g} {n}x {tot:.1f} ms (longest {w:.1f})" for g, (n, tot, w) in sorted(GC_STATS.items())) \
+        or "no collections"
+
+
+class InputGapLog:
+    """Wall clock: log when a 100 Hz input stream falls silent for longer than `limit_ns` (where a
+    late chain was late: the estimator's NCOM, the controller's ins/state, the gateway's commands
+    tell a stall of the source from one in between). On the simulated clock it stays quiet (time
+    does not pass between inputs there)."""
+
+    def __init__(self, service: str, what: str, enabled: bool, limit_ns: int = 20_000_000, max_lines: int = 50):
+        self.service, self.what, self.enabled = service, what, enabled
+        self.limit_ns, self.left = limit_ns, max_lines
+        self.last = 0
+
+    def arrived(self, now_ns: int, detail: str = "") -> None:
+        gap = now_ns - self.last
+        if self.enabled and self.last and gap > self.limit_ns and self.left > 0:
+            self.left -= 1
+            print(f"{self.service}: no {self.what} for {gap * 1e-6:.1f} ms before t={now_ns * 1e-9:.3f} s{detail}",
+                  flush=True)
+        self.last = now_ns
 
 
 class LatencyWindow:

@@ -96,6 +96,7 @@ def config_dict(
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
     lowlatency: bool = False,
+    drop_wait_us: int | None = None,
 ) -> dict[str, Any]:
     """The configuration as a plain dict (what `make_config` feeds to zenoh as JSON5).
 
@@ -152,7 +153,10 @@ def config_dict(
     if lowlatency:
         cfg["transport"] = {"unicast": {"lowlatency": True, "qos": {"enabled": False}}}
     else:
-        cfg["transport"] = {"link": {"tx": {"queue": {"size": dict.fromkeys(_QUEUE_PRIORITIES, TX_QUEUE_BATCHES)}}}}
+        queue: dict[str, Any] = {"size": dict.fromkeys(_QUEUE_PRIORITIES, TX_QUEUE_BATCHES)}
+        if drop_wait_us is not None:  # how long a put waits for a full queue before it drops
+            queue["congestion_control"] = {"drop": {"wait_before_drop": int(drop_wait_us)}}
+        cfg["transport"] = {"link": {"tx": {"queue": queue}}}
     return cfg
 
 
@@ -166,6 +170,7 @@ def make_config(
     allow_non_loopback: bool = False,
     connect_timeout_ms: int | None = None,
     lowlatency: bool = False,
+    drop_wait_us: int | None = None,
 ) -> zenoh.Config:
     """A zenoh.Config that uses only the given endpoints (see `config_dict`)."""
     d = config_dict(
@@ -177,6 +182,7 @@ def make_config(
         allow_non_loopback=allow_non_loopback,
         connect_timeout_ms=connect_timeout_ms,
         lowlatency=lowlatency,
+        drop_wait_us=drop_wait_us,
     )
     return zenoh.Config.from_json5(json.dumps(d))
 

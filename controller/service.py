@@ -20,7 +20,8 @@ import time
 import msgspec
 
 from driftgate.bus import messages as m
-from driftgate.bus.service import ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, service_main
+from driftgate.bus.service import (ConfigFileError, InputGapLog, LatencyWindow, ServiceConfig, Shell, check_config,
+                                   service_main)
 
 SERVICE = "controller"
 
@@ -99,7 +100,8 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
         cmd_pub = shell.publisher("control/command")
         dbg_pub = shell.publisher("control/debug", express=False)
         lat = LatencyWindow()  # ins/state receive -> command published (wall clock)
-        loop = {"worst_ms": 0.0, "last_ins_t": None, "last_w": 0, "gaps": 0}
+        loop = {"worst_ms": 0.0, "last_ins_t": None}
+        gaps = InputGapLog(SERVICE, "ins/state", not shell.simulated)
 
         def note() -> str:
             return f"steps={node.steps} mode={node.mode} worst_ms={loop['worst_ms']:.2f} {lat.text()}"
@@ -108,11 +110,7 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
             """One control step, in the Zenoh callback that delivered `ins` (the command is published
             before the callback returns)."""
             w0 = time.monotonic_ns()
-            gap = w0 - loop["last_w"]
-            if loop["last_w"] and gap > 20_000_000 and not shell.simulated and loop["gaps"] < 50:
-                loop["gaps"] += 1
-                print(f"controller: no ins/state for {gap * 1e-6:.1f} ms before t={w0 * 1e-9:.3f} s", flush=True)
-            loop["last_w"] = w0
+            gaps.arrived(w0)
             try:
                 cmd, debug = node.on_ins(ins)
             except Exception as exc:  # a broken core is fatal: stop loudly, the gateway safe-stops

@@ -22,6 +22,7 @@ from driftgate.bus.service import (
     DEFAULT_ORIGIN_LAT_DEG,
     DEFAULT_ORIGIN_LON_DEG,
     ConfigFileError,
+    InputGapLog,
     LatencyWindow,
     ServiceConfig,
     Shell,
@@ -31,7 +32,6 @@ from driftgate.bus.service import (
 )
 
 SERVICE = "estimator"
-INPUT_GAP_NS = 20_000_000  # a 100 Hz stream this late is logged (wall clock)
 
 
 class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -78,7 +78,7 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
         rx_errors = [0]
         lat = LatencyWindow()
         ncom_in = shell.input(NCOM_KEY)  # declared before ready(): the count exists from the start
-        last_rx, gaps_logged = [0], [0]  # wall clock: the diagnosis of a late chain starts at its input
+        gaps = InputGapLog(SERVICE, "NCOM packet", not shell.simulated)  # where a late chain was late
 
         def note() -> str:
             st = core.decoder.stats if hasattr(core.decoder, "stats") else None
@@ -98,12 +98,7 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
                     shell.stop.wait(0.01)
                     continue
                 w0 = time.monotonic_ns()
-                gap = w0 - last_rx[0]
-                if last_rx[0] and gap > INPUT_GAP_NS and not shell.simulated and gaps_logged[0] < 50:
-                    gaps_logged[0] += 1
-                    print(f"estimator: no NCOM packet for {gap * 1e-6:.1f} ms before t={w0 * 1e-9:.3f} s (packet {core.decoder.stats.received + 1})",
-                          flush=True)
-                last_rx[0] = w0
+                gaps.arrived(w0, f" (packet {core.decoder.stats.received + 1})")
                 with ncom_in as t:
                     out = core.on_ncom(data, t)
                     if out is not None:

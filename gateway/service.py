@@ -24,7 +24,8 @@ import time
 import can
 
 from driftgate.bus import messages as m
-from driftgate.bus.service import ConfigFileError, LatencyWindow, ServiceConfig, Shell, check_config, service_main
+from driftgate.bus.service import (ConfigFileError, InputGapLog, LatencyWindow, ServiceConfig, Shell, check_config,
+                                   service_main)
 
 SERVICE = "gateway"
 
@@ -37,7 +38,7 @@ class GatewayServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=Tru
     feedback_timeout_s: float = 0.05
     operator_deadman: bool = True
     operator_stale_s: float = 0.5
-    steer_rate_radps: float = 1.2
+    steer_rate_radps: float = 3.0  # see gateway/core.py GatewayConfig
     brake_max_nm: float = 2000.0
     safe_stop_brake_nm: float = -1.0  # < 0: GatewayConfig's default
 
@@ -98,7 +99,7 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
         st_pub = shell.publisher("gateway/status", express=False)
         lat = LatencyWindow()
         counts = {"tx_errors": 0}
-        gaps = {"last": 0, "n": 0}  # wall clock: where a late chain was late
+        gaps = InputGapLog(SERVICE, "control/command", not shell.simulated)
 
         def send(frames) -> None:
             if frames:
@@ -115,11 +116,7 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
 
         def on_command(msg: m.ControlCommand, t: int) -> None:
             w0 = time.monotonic_ns()
-            gap = w0 - gaps["last"]
-            if gaps["last"] and gap > 20_000_000 and not shell.simulated and gaps["n"] < 50:
-                gaps["n"] += 1
-                print(f"gateway: no control/command for {gap * 1e-6:.1f} ms before t={w0 * 1e-9:.3f} s", flush=True)
-            gaps["last"] = w0
+            gaps.arrived(w0)
             send(node.on_command(msg, t))
             lat.add(time.monotonic_ns() - w0)  # command receive -> its four frames on the bus
             say_events()

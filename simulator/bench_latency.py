@@ -349,11 +349,11 @@ def report(res: dict) -> str:
 
 
 def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int, scenario: str,
-             realtime: bool) -> tuple[dict | None, int]:
+             realtime: bool, softirq_priority: int | None = None) -> tuple[dict | None, int]:
     """One `up --sim --clock wall` run with the probe and a stall probe per CPU beside it: (result,
     up's exit status); result None if never ACTIVE."""
     from driftgate.simulator import up
-    from driftgate.simulator.stallprobe import StallProbes, coincides
+    from driftgate.simulator.stallprobe import SoftirqPriority, StallProbes, coincides, softirq_policy
 
     probe = LatencyProbe()
     # the plant's time starts before the gateway is armed: drive long enough for `duration_s` after
@@ -366,7 +366,9 @@ def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int,
     if not os.environ.get("DRIFTGATE_NO_STALL_PROBE"):
         stalls.start()
     try:
-        rc = up.main(args, probe=probe)
+        with SoftirqPriority(softirq_priority):
+            softirq = softirq_policy()
+            rc = up.main(args, probe=probe)
     finally:
         stalls.stop()
     if probe.t_active_ns is None:
@@ -376,6 +378,7 @@ def _measure(duration_s: float, out: Path, endpoint: str | None, ncom_port: int,
     res["duration_s"] = float(duration_s)
     res["up_exit_status"] = rc
     res["scheduling"] = scheduling_from_logs(out, up.SERVICES)
+    res["scheduling"]["softirq"] = softirq
     t0, t1 = probe.t_active_ns, probe.t_end_ns
     res["stalls"] = stalls.summary(t0, t1)
     seen = stalls.stalls()
@@ -422,9 +425,10 @@ def verdict(results: list[dict]) -> dict:
 
 def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency", endpoint: str | None = None,
                   ncom_port: int = 0, scenario: str = "figure8", realtime: bool = True,
-                  baseline: bool = False, runs: int = 1) -> int:
+                  baseline: bool = False, runs: int = 1, softirq_priority: int | None = None) -> int:
     """`runs` consecutive runs (OUT/run-K), every one reported, tripped or not, with the stalls the
-    probes saw; then the targets over them. `baseline`: afterwards one more run with every service
+    probes saw; then the targets over them. `softirq_priority`: the kernel's softirq threads at
+    SCHED_FIFO of that priority during the runs (put back afterwards). `baseline`: afterwards one more run with every service
     on the normal scheduler (OUT/baseline, free ports), and the ratio of the end-to-end latencies."""
     # the observer's callbacks stamp arrivals: let them get the GIL soon (supervisor process only)
     sys.setswitchinterval(0.0005)
@@ -434,7 +438,7 @@ def bench_latency(duration_s: float = 60.0, out: str | Path = "out/bench-latency
     for k in range(1, max(1, runs) + 1):
         folder = outp if runs <= 1 else outp / f"run-{k}"
         res, rc_k = _measure(duration_s, folder, endpoint if k == 1 else None, ncom_port if k == 1 else 0, scenario,
-                             realtime)
+                             realtime, softirq_priority)
         rc = rc or rc_k
         if res is None:
             continue

@@ -191,7 +191,27 @@ class SimClockPort(_Port):
 
 class WallClockPort(_Port):
     """Real time: the plant paced to CLOCK_MONOTONIC, the ECU applying the newest frames at every
-    wake-up (`substep` ticks)."""
+    wake-up (`substep` ticks). A step of its own that takes longer than 10 ms is logged with what
+    it was (the diagnosis of a late plant: its work, or a write that waited)."""
+
+    SLOW_NS = 10_000_000
+
+    def _timed(self, what: str, fn, *a) -> None:
+        w0 = time.monotonic_ns()
+        fn(*a)
+        dt = time.monotonic_ns() - w0
+        if dt > self.SLOW_NS and self.slow_logged < 50:
+            self.slow_logged += 1
+            print(f"simulator: {what} took {dt * 1e-6:.1f} ms at monotonic {w0 * 1e-9:.3f} s", flush=True)
+
+    def ncom(self, packet: bytes, t: int) -> None:
+        self._timed("sending the NCOM packet", super().ncom, packet, t)
+
+    def feedback(self, frames, t: int) -> None:
+        self._timed("sending the feedback frames", super().feedback, frames, t)
+
+    def truth(self, msg) -> None:
+        self._timed("publishing sim/truth", super().truth, msg)
 
     def __init__(self, *a, substep: int, max_lag_ns: int, **kw):
         super().__init__(*a, **kw)
@@ -201,6 +221,8 @@ class WallClockPort(_Port):
         self.t0 = 0
         self.overruns = 0
         self.late_logged = 0
+        self.slow_logged = 0
+        self.last_late_ns = 0
 
     def _pace(self, t: int) -> None:
         sh = self.shell
@@ -217,6 +239,11 @@ class WallClockPort(_Port):
             self.wall0 += lag  # re-base: the plant cannot catch up, keep real time from here
             return
         sleep_until_ns(target, sh.stop)
+        late = sh.now() - target
+        if late > self.SLOW_NS and self.slow_logged < 50 and target - self.last_late_ns > 100_000_000:
+            self.slow_logged += 1  # the first late wake-up of a burst (the next ones catch up)
+            self.last_late_ns = target
+            print(f"simulator: woke {late * 1e-6:.1f} ms late at monotonic {target * 1e-9:.3f} s", flush=True)
 
     def instant(self, t: int) -> None:
         self._pace(t)
@@ -229,9 +256,16 @@ class WallClockPort(_Port):
         done = 0
         while done < n_ticks and not sh.stop.is_set():
             n = min(self.substep, n_ticks - done)
+            w0 = time.monotonic_ns()
             with sh.lock:
+                w1 = time.monotonic_ns()
                 car.apply(sh.now())
                 car.advance(n)
+            w2 = time.monotonic_ns()
+            if w2 - w0 > self.SLOW_NS and self.slow_logged < 50:
+                self.slow_logged += 1
+                print(f"simulator: a plant step took {(w2 - w0) * 1e-6:.1f} ms (waiting for the lock "
+                      f"{(w1 - w0) * 1e-6:.1f} ms) at monotonic {w0 * 1e-9:.3f} s", flush=True)
             done += n
             if done < n_ticks:
                 self._pace(t + done * 1_000_000)

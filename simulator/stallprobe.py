@@ -124,6 +124,65 @@ class StallProbes:
                 "probe": self.header()}
 
 
+def softirq_threads() -> list[tuple[int, str]]:
+    """(pid, name) of the kernel's per-CPU softirq threads (`ksoftirqd/N`): the loopback's packet
+    delivery runs there whenever the kernel defers it, i.e. whenever a CPU is busy with real-time
+    tasks, on the normal scheduler below every SCHED_FIFO service."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                comm = (d / "comm").read_text().strip()
+            except OSError:
+                continue
+            if comm.startswith("ksoftirqd/"):
+                out.append((int(d.name), comm))
+    return sorted(out, key=lambda t: t[1])
+
+
+def softirq_policy() -> str:
+    """The softirq threads' scheduling, as one line for a report."""
+    parts = []
+    for pid, name in softirq_threads():
+        try:
+            pol, prio = os.sched_getscheduler(pid), os.sched_getparam(pid).sched_priority
+        except OSError:
+            continue
+        parts.append(f"{name} {'SCHED_FIFO ' + str(prio) if pol == os.SCHED_FIFO else 'normal'}")
+    return ", ".join(parts) or "unknown"
+
+
+class SoftirqPriority:
+    """`with SoftirqPriority(32):` runs the softirq threads at SCHED_FIFO 32 (above the services and
+    the probes) and puts back each thread's own policy afterwards; what PREEMPT_RT deployments do
+    for their network and CAN interrupt threads. Needs CAP_SYS_NICE; without it, says so and
+    changes nothing."""
+
+    def __init__(self, priority: int | None):
+        self.priority = priority
+        self.saved: list[tuple[int, int, int]] = []
+
+    def __enter__(self) -> "SoftirqPriority":
+        if self.priority is None:
+            return self
+        for pid, name in softirq_threads():
+            try:
+                old = (pid, os.sched_getscheduler(pid), os.sched_getparam(pid).sched_priority)
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.saved.append(old)
+            except OSError as exc:
+                print(f"stall probe: cannot raise {name} to SCHED_FIFO {self.priority}: {exc}", file=sys.stderr)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for pid, pol, prio in self.saved:
+            try:
+                os.sched_setscheduler(pid, pol, os.sched_param(prio))
+            except OSError as e:
+                print(f"stall probe: cannot restore the policy of pid {pid}: {e}", file=sys.stderr)
+        self.saved.clear()
+
+
 def coincides(trip_ns: int, stalls: list[tuple[int, int, int]], window_ns: int = 30_000_000,
               slack_ns: int = 15_000_000, min_ns: int = 10_000_000) -> bool:
     """A stall of at least `min_ns` overlapping [trip - window - slack, trip]: the 30 ms without a

@@ -85,6 +85,10 @@ def mesh_sections(relay: str, peer_endpoints: dict[str, str]) -> dict[str, Zenoh
 # the gateway (safety: watchdog, safe stop) highest; the plant below them, everything else
 # (router, supervisor, monitor, tests) on the normal scheduler.
 SCHED_PRIORITY = {"gateway": 30, "controller": 29, "estimator": 28, "simulator": 20}
+# the router's relay: above the plant on the plant's CPU(s), so the services' writes to it are taken
+# at once (a relay starved by the plant filled its socket buffers and stalled the mesh's writers:
+# measured, a 50-200 ms stop of the plant's NCOM at the drift entry in 5 runs of 5)
+ROUTER_PRIORITY = 24
 
 
 def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSection]:
@@ -327,8 +331,16 @@ def main(args, probe=None) -> int:
     from driftgate.simulator.world import build_world, expected_duration_s
 
     try:
+        # the car's layout in both clock modes: on the simulated clock the lockstep protocol's round
+        # trips are shorter with it too (measured: the figure-eight in 38 s of wall time against 50 s),
+        # and the services wait most of the time, so the router, its relay and the observers keep
+        # their CPU (tested: every message reaches a stock client in both modes)
+        rt = realtime_sections() if getattr(args, "realtime", True) else None
+        router_rt = []
+        if rt is not None:  # the relay drains the mesh's links at once: above the plant, beside it
+            router_rt = ["--sched-priority", str(ROUTER_PRIORITY), "--cpus", ",".join(map(str, rt["simulator"].cpus))]
         rp = children.start_cmd("router", [sys.executable, "-m", "driftgate.bus.router", "--listen", endpoint,
-                                           "--mesh", relay_ep], out / "router.log")
+                                           "--mesh", relay_ep, *router_rt], out / "router.log")
         _say(f"started router pid {rp.pid}")
         if not _wait_listening(endpoint, rp, args.startup_timeout) or not _wait_listening(relay_ep, rp, 10.0):
             reason["why"] = f"the Zenoh router did not come up on {endpoint} (see {out / 'router.log'})"
@@ -337,11 +349,6 @@ def main(args, probe=None) -> int:
              f"(mode client, connect={endpoint}), keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
         names = list(SERVICES) + ([OPERATOR] if simulated else [])
         peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in names}
-        # the car's layout in both clock modes: on the simulated clock the lockstep protocol's round
-        # trips are shorter with it too (measured: the figure-eight in 38 s of wall time against 50 s),
-        # and the services wait most of the time, so the router, its relay and the observers keep
-        # their CPU (tested: every message reaches a stock client in both modes)
-        rt = realtime_sections() if getattr(args, "realtime", True) else None
         mission_file = out / "mission.toml"
         write_config(sc.mission(), mission_file)
         participants = ["gateway", "estimator", "controller", OPERATOR]
@@ -349,7 +356,7 @@ def main(args, probe=None) -> int:
                                realtime=rt, clock=clock, participants=participants)
         if rt is not None:
             _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}" for n, r in rt.items())
-                 + " (--no-realtime: the normal scheduler)")
+                 + f", router FIFO {ROUTER_PRIORITY} (--no-realtime: the normal scheduler)")
         for name in SERVICES:
             write_config(cfgs[name], out / f"{name}.toml")
 

@@ -38,16 +38,21 @@ def _is_driftgate(pid: int) -> bool:
         return False
 
 
+def terminate(proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """SIGTERM a process this test started, wait, then SIGKILL it."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
 def stop_all(proc: subprocess.Popen, pids: list[int]) -> None:
     """SIGTERM the supervisor `proc` (wait, then SIGKILL), then SIGKILL any of its children `pids`
     still running."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+    terminate(proc)
     for pid in pids:
         if alive(pid) and _is_driftgate(pid):
             try:

@@ -135,7 +135,8 @@ def test_bench_latency_short_run(tmp_path):
         # observed hops between two links (state -> command -> frame) may come in either order
         for hop in ("ncom_to_ins_state", "end_to_end_observed", "end_to_end"):
             assert res["hops"][hop]["min_ms"] > 0, (hop, res["hops"][hop])
-        assert set(res["scheduling"]) == {"gateway", "estimator", "controller", "simulator"}
+        assert set(res["scheduling"]) == {"gateway", "estimator", "controller", "simulator", "softirq"}
+        assert "ksoftirqd/" in res["scheduling"]["softirq"]  # what the kernel's delivery ran at
         assert {"misses", "pct", "late", "no_command"} <= set(res["deadline"])
         assert "end_to_end" in text and "deadline misses" in text
     finally:

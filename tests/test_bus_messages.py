@@ -221,3 +221,33 @@ def test_deploy_readme_carries_the_key_table():
 
     readme = (Path(__file__).resolve().parents[1] / "deploy" / "README.md").read_text()
     assert keys.markdown_table() in readme
+
+
+def test_a_service_publishes_only_the_keys_it_owns():
+    assert keys.check_owner("estimator", "ins/state").name == "ins/state"
+    assert keys.check_owner("controller", "health/controller").name == "health/*"  # its own instance
+    assert keys.check_owner("simulator", "can/vehicle").name == "can/*"  # the car is a node of its bus
+    for service, name in (("controller", "ins/state"), ("monitor", "control/command"), ("gateway", "operator/arm"),
+                          ("estimator", "can/vehicle"), ("controller", "sim/clock")):
+        with pytest.raises(keys.NotOwner, match=service):
+            keys.check_owner(service, name)
+    # what the relay lets into the car's mesh: the operator's keys only
+    assert {s.name for s in keys.published_by("operator")} == {"operator/arm", "health/*", "sim/ack/*"}
+
+
+def test_a_put_that_holds_the_caller_is_logged_on_the_wall_clock_only(capsys):
+    import time as _time
+
+    from driftgate.bus.service import CountedPublisher
+
+    class SlowPub:
+        def put(self, payload):
+            _time.sleep(0.008)  # longer than SLOW_NS whatever the machine
+
+    watched = CountedPublisher(SlowPub(), None, "ins/state", "estimator", watch_slow=True)
+    watched.put(b"x")
+    assert watched.slow_puts == 1
+    assert "estimator: a put of ins/state held the caller" in capsys.readouterr().out
+    quiet = CountedPublisher(SlowPub(), None, "ins/state", "estimator", watch_slow=False)  # simulated clock
+    quiet.put(b"x")
+    assert quiet.slow_puts == 0 and capsys.readouterr().out == ""

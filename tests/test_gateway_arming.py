@@ -113,7 +113,7 @@ def test_core_activation_starts_steering_from_measured_angle():
     g.on_command(ControlCommand(seq=1, steer_angle_rad=0.3), 0)
     g.on_operator(OperatorArm(request=ACTIVE), 0)
     out = g.on_command(ControlCommand(seq=2, steer_angle_rad=0.3), 10 * MS)
-    assert out.steer_angle_rad == pytest.approx(-0.2 + 0.012)
+    assert out.steer_angle_rad == pytest.approx(-0.2 + 0.03)  # from the wheels, at the 3 rad/s limit
 
 
 def test_core_operator_disarm_while_active_is_a_safe_stop():

@@ -58,7 +58,7 @@ def test_steer_rate_limit_on_command_time():
     g, seq = active_gateway()
     outs = [g.on_command(ControlCommand(seq=seq + k, steer_angle_rad=0.5), (k + 1) * 10 * MS).steer_angle_rad
             for k in range(3)]
-    assert outs == pytest.approx([0.012, 0.024, 0.036])  # 1.2 rad/s * 10 ms per command
+    assert outs == pytest.approx([0.03, 0.06, 0.09])  # 3 rad/s * 10 ms per command
     assert g.counters.clipped["steer_rate"] == 3
 
 

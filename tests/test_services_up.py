@@ -19,7 +19,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from _procs import alive, pids_in, stop_all  # tests/_procs.py
+from _procs import alive, pids_in, stop_all, terminate  # tests/_procs.py
 from driftgate.bus import session as zs
 from driftgate.simulator.metrics import METRIC_KEYS
 
@@ -75,16 +75,6 @@ def _observer(endpoint: str, out: Path) -> subprocess.Popen:
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def _stop_observer(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-    try:
-        p.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(timeout=10)
-
-
 def _assert_saw_everything(res: dict, from_start: bool, what: str) -> None:
     """At least 99.9 % of the sequence numbers of ins/state, control/command and vehicle/feedback
     (from the first one it saw; from 1 when it joined before the services) and of the CAN frames."""
@@ -103,6 +93,29 @@ def _observer_result(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
+def _run_with_observers(tmp_path, join_after: str, extra: tuple[str, ...] = (), delay_s: float = 0.0):
+    """`up --sim` with two stock observers: one started before the router listens, one after
+    `join_after` appears in up's output. Returns (exit status, pids, out folder, port)."""
+    port = zs.free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    early = _observer(endpoint, tmp_path / "early.json")  # before the router even listens
+    late = None
+    proc, port, out = _start(tmp_path, *extra, port=port)
+    pids: list[int] = []
+    try:
+        assert _wait_for(tmp_path, proc, join_after, 600), _text(tmp_path)
+        time.sleep(delay_s)
+        late = _observer(endpoint, tmp_path / "late.json")
+        rc = proc.wait(timeout=900)
+        pids = _pids(tmp_path)
+    finally:
+        stop_all(proc, pids or _pids(tmp_path))
+        terminate(early)
+        if late is not None:
+            terminate(late)
+    return rc, pids, out, port
+
+
 @pytest.mark.slow
 def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(tmp_path):
     """The process replay (issue 8): on the simulated clock `up --sim` and `driftgate sim` produce the
@@ -114,22 +127,7 @@ def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everythin
     r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
-    port = zs.free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    early = _observer(endpoint, tmp_path / "early.json")  # before the router even listens
-    late = None
-    proc, port, out = _start(tmp_path, port=port)
-    pids: list[int] = []
-    try:
-        assert _wait_for(tmp_path, proc, "controller mode DRIFT", 600), _text(tmp_path)
-        late = _observer(endpoint, tmp_path / "late.json")
-        rc = proc.wait(timeout=900)
-        pids = _pids(tmp_path)
-    finally:
-        stop_all(proc, pids or _pids(tmp_path))
-        _stop_observer(early)
-        if late is not None:
-            _stop_observer(late)
+    rc, pids, out, port = _run_with_observers(tmp_path, "controller mode DRIFT")
     text = _text(tmp_path)
     assert rc == 0, text
     assert "SAFE_STOP" not in text and "grace" not in (out / "simulator.log").read_text(), text
@@ -248,23 +246,8 @@ def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_tim
 @pytest.mark.slow
 def test_observers_see_everything_on_the_wall_clock(tmp_path):
     """The same observers in real time: joined before the services, and mid-run."""
-    port = zs.free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    early = _observer(endpoint, tmp_path / "early.json")
-    late = None
-    proc, port, out = _start(tmp_path, "--clock", "wall", "--duration", "16", port=port)
-    pids: list[int] = []
-    try:
-        assert _wait_for(tmp_path, proc, "driving the scenario", 300), _text(tmp_path)
-        time.sleep(3.0)
-        late = _observer(endpoint, tmp_path / "late.json")
-        rc = proc.wait(timeout=300)
-        pids = _pids(tmp_path)
-    finally:
-        stop_all(proc, pids or _pids(tmp_path))
-        _stop_observer(early)
-        if late is not None:
-            _stop_observer(late)
+    rc, _pids_, _out, _port = _run_with_observers(tmp_path, "driving the scenario", ("--clock", "wall", "--duration", "16"),
+                                                  delay_s=3.0)
     assert rc == 0, _text(tmp_path)
     _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
     _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-run")

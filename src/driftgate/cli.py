@@ -5,7 +5,7 @@
     driftgate compare [--scenario ...] --b key=value [--b ...] [--out DIR]
     driftgate scenarios [--keys]
     driftgate bench plant|controller
-    driftgate bench latency [--duration S] [--runs N] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
+    driftgate bench latency [--duration S] [--runs N] [--softirq-priority P] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
     driftgate equilibrium [--radius R] [--beta B] [--mu MU]
     driftgate up --sim [--clock sim|wall] [--duration S] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
     driftgate router --listen ENDPOINT [--mesh ENDPOINT]
@@ -141,7 +141,8 @@ def cmd_sweep(args) -> int:
 
 
 _LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port",
-                  "realtime": "--no-realtime", "baseline": "--baseline", "runs": "--runs"}
+                  "realtime": "--no-realtime", "baseline": "--baseline", "runs": "--runs",
+                  "softirq_priority": "--softirq-priority"}
 
 
 def cmd_bench(args) -> int:
@@ -163,8 +164,11 @@ def cmd_bench(args) -> int:
         runs = 1 if args.runs is None else args.runs
         if not 1 <= runs <= 100:
             return _fail(f"bench latency: --runs {runs}: expected 1..100")
+        if args.softirq_priority is not None and not 1 <= args.softirq_priority <= 99:
+            return _fail(f"bench latency: --softirq-priority {args.softirq_priority}: expected 1..99")
         return bench_latency(duration, args.out or "out/bench-latency", args.endpoint, args.ncom_port or 0,
-                             realtime=args.realtime is not False, baseline=bool(args.baseline), runs=runs)
+                             realtime=args.realtime is not False, baseline=bool(args.baseline), runs=runs,
+                             softirq_priority=args.softirq_priority)
     if args.what == "plant":
         from driftgate.simulator import bench
 
@@ -285,6 +289,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--runs", type=int, default=None,
                     help="latency: consecutive runs, every one reported (tripped ones too) with the machine's stalls; "
                          "the targets are judged over them (default 1)")
+    sp.add_argument("--softirq-priority", type=int, default=None, metavar="P",
+                    help="latency: run the kernel's softirq threads (ksoftirqd/N, the loopback's packet delivery) at "
+                         "SCHED_FIFO P during the runs, above the services (32), and put them back afterwards")
     sp.add_argument("--baseline", action="store_const", const=True, default=None,
                     help="latency: then the same run on the normal scheduler, and the ratio (twice the time)")
     sp.set_defaults(func=cmd_bench)
