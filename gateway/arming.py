@@ -17,6 +17,12 @@ A disarm (or step back to ARMED) while ACTIVE goes through SAFE_STOP: the car
 is never dropped from autonomous control to nothing while moving; a second
 disarm returns to OFF. Faults (watchdog) move ACTIVE to SAFE_STOP; in the other
 states they change nothing (there is nothing to stop).
+
+The driver wins over everything (`driver`): a driver input (override, braking,
+steering torque) while the software commands the car (ACTIVE or SAFE_STOP) goes
+to OFF at once, not through SAFE_STOP (its brake would fight the driver), and
+latches: every request but a disarm is refused until the operator disarms, so a
+key still held from before never re-arms the car by itself.
 """
 
 from __future__ import annotations
@@ -45,11 +51,16 @@ TRANSITIONS: dict[tuple[int, int], int | str | None] = {
 }
 
 
+DRIVER_REASONS = ("driver_override", "driver_braking", "driver_steering")
+
+
 class ArmingMachine:
     def __init__(self) -> None:
         self.state = OFF
-        self.safe_stop_reason = ""
+        self.safe_stop_reason = ""  # why the car left ACTIVE (kept until the next disarm)
         self.rejected_requests = 0
+        self.driver_latched = False  # released to the driver: nothing but a disarm is accepted
+        self.driver_releases = 0
 
     @property
     def name(self) -> str:
@@ -57,6 +68,13 @@ class ArmingMachine:
 
     def request(self, req: int, command_stream_fresh: bool) -> bool:
         """Apply an operator request; returns True if accepted. Unknown requests are rejected."""
+        if self.driver_latched:
+            if req != MODE_OFF:
+                self.rejected_requests += 1
+                return False
+            self.driver_latched = False  # the deliberate disarm: arming is possible again
+            self.safe_stop_reason = ""
+            return True
         nxt = TRANSITIONS.get((self.state, req))
         if nxt == ACTIVATE_IF_FRESH:
             nxt = ACTIVE if command_stream_fresh else None
@@ -76,4 +94,18 @@ class ArmingMachine:
             return False
         self.state = SAFE_STOP
         self.safe_stop_reason = reason
+        return True
+
+    def driver(self, reason: str) -> bool:
+        """The driver took over (`reason` one of DRIVER_REASONS): ACTIVE or SAFE_STOP -> OFF,
+        latched. Returns True if it released the car; in OFF and ARMED nothing is commanded, so
+        nothing changes."""
+        if reason not in DRIVER_REASONS:
+            raise ValueError(f"unknown driver input {reason!r}")
+        if self.state not in (ACTIVE, SAFE_STOP):
+            return False
+        self.state = OFF
+        self.safe_stop_reason = reason
+        self.driver_latched = True
+        self.driver_releases += 1
         return True

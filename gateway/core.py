@@ -13,6 +13,10 @@
       |
     ShapedCommand  -> DBC encoder -> CAN (event-driven, at once)
 
+    the driver (feedback frames: DriverOverride, DriverBraking, |SteerTorqueDriver| above
+    `driver_steer_torque_nm`) -> `driver_input`: ACTIVE / SAFE_STOP -> OFF at once, latched
+    until a disarm; its frame (drift mode OFF, torque 0, brake 0) goes out in the same call
+
 The steering rate limit runs on the `t_ns` the shell passes in (the gateway's
 receive time), not on the command's own stamp: a corrupt or jumping stamp from
 the controller cannot open the limit. Lock is applied before rate so the limiter
@@ -63,11 +67,16 @@ class GatewayConfig:
     engine_torque_max_nm: float = 900.0
     brake_max_nm: float = BRAKE_MAX_NM
     watchdog_timeout_ns: int = 30_000_000
+    # a driver's hand on the wheel: above this steering torque (STEER_FB.SteerTorqueDriver) the car
+    # is handed back. Assumed: 3 Nm, the order of production EPS hands-on detection, above the
+    # torque of hands resting on the rim
+    driver_steer_torque_nm: float = 3.0
     safe_stop: SafeStopConfig = field(default_factory=SafeStopConfig)
 
     def __post_init__(self) -> None:
         nums = (self.steer_lock_rad, self.steer_rate_radps, self.engine_torque_min_nm,
-                self.engine_torque_max_nm, self.brake_max_nm, self.safe_stop.brake_target_nm,
+                self.engine_torque_max_nm, self.brake_max_nm, self.driver_steer_torque_nm,
+                self.safe_stop.brake_target_nm,
                 self.safe_stop.brake_rate_nmps, self.safe_stop.steer_hold_s,
                 self.safe_stop.steer_rate_radps)
         if not all_finite(*nums):
@@ -78,6 +87,8 @@ class GatewayConfig:
             raise ValueError(f"brake_max_nm must be in (0, {BRAKE_MAX_NM}]")
         if not 0.0 <= self.safe_stop.brake_target_nm <= self.brake_max_nm:
             raise ValueError("safe_stop.brake_target_nm must be within [0, brake_max_nm]")
+        if not 0.0 < self.driver_steer_torque_nm <= 50.0:
+            raise ValueError("driver_steer_torque_nm must be in (0, 50] Nm")
         if self.engine_torque_min_nm > 0.0 or self.engine_torque_max_nm < 0.0:
             raise ValueError("engine torque range must contain 0 (safe stop commands 0 Nm)")
         if min(self.safe_stop.brake_rate_nmps, self.safe_stop.steer_rate_radps) <= 0.0 or \
@@ -161,6 +172,17 @@ class GatewayCore:
         if ok and msg.request == MODE_ARMED:
             self._armed_by = msg.operator
         return ok
+
+    def driver_input(self, reason: str, t_ns: int) -> ShapedCommand | None:
+        """The driver braked, steered or overrode (arming.DRIVER_REASONS): while the software
+        commands the car, release it at once; returns the frame to send now (drift mode OFF,
+        torque 0, brake 0), None if nothing was commanded."""
+        if not self.arming.driver(reason):
+            return None
+        if self._measured_steer is not None:
+            self._steer, _ = saturate(self._measured_steer, -self.cfg.steer_lock_rad, self.cfg.steer_lock_rad)
+        self._engine = self._brake = 0.0
+        return self._frame(t_ns)
 
     def on_feedback(self, fb: VehicleFeedback) -> None:
         if fb.valid and all_finite(fb.steer_angle_rad):

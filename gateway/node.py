@@ -7,6 +7,7 @@ the time from the caller (the service's injected clock; the lockstep simulator's
     operator/arm    --> GatewayCore.on_operator
     CAN feedback    --> FrameReceiver (CRC, alive counter) --> FeedbackAssembler
                         --> vehicle/feedback on VEHICLE_STATUS (the ECU's cycle ends with it)
+                    --> the driver's signals --> GatewayCore.driver_input --> CAN, at once
     timer (100 Hz)  --> operator dead-man, GatewayCore.tick (watchdog, safe-stop frames),
                         stale feedback republished invalid, gateway/status at 10 Hz
 
@@ -111,6 +112,28 @@ class TimerOutput(msgspec.Struct):
     status: m.GatewayStatus | None = None
 
 
+class FrameOutput(msgspec.Struct):
+    """What one received frame caused: the vehicle/feedback to publish (the ECU's cycle closed)
+    and command frames to send at once (the driver took over)."""
+
+    feedback: m.VehicleFeedback | None = None
+    frames: list[Frame] = []
+
+
+NO_OUTPUT = FrameOutput()
+
+
+def driver_input(name: str, values: dict[str, float], steer_torque_limit_nm: float) -> str | None:
+    """The driver's input a feedback frame reports (arming.DRIVER_REASONS), or None."""
+    if name == "VEHICLE_STATUS" and values.get("DriverOverride", 0):
+        return "driver_override"
+    if name == "BRAKE_FB" and values.get("DriverBraking", 0):
+        return "driver_braking"
+    if name == "STEER_FB" and abs(values.get("SteerTorqueDriver", 0.0)) > steer_torque_limit_nm:
+        return "driver_steering"
+    return None
+
+
 class GatewayNode:
     def __init__(self, config: GatewayNodeConfig | None = None, codec: Codec | None = None):
         self.cfg = c = config or GatewayNodeConfig()
@@ -151,22 +174,33 @@ class GatewayNode:
         self.core.on_operator(msg, t)
         self._note_state(t, "operator", self.core.watchdog.last_fresh_ns)
 
-    def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> m.VehicleFeedback | None:
-        """A frame from the bus; returns the VehicleFeedback to publish when an ECU cycle closed."""
+    def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> FrameOutput:
+        """A frame from the bus: the VehicleFeedback to publish when an ECU cycle closed, and the
+        frames that hand the car back when it reports the driver's input (sent at once)."""
         try:
             name, values = self.receiver.receive(arbitration_id, data, is_extended=is_extended)
         except FrameError:
-            return None
+            return NO_OUTPUT
         if name not in FEEDBACK_FRAMES:
-            return None  # a command frame (another gateway? our own echoed): not ours to use
+            return NO_OUTPUT  # a command frame (another gateway? our own echoed): not ours to use
         self.frames_rx += 1
         self.fbs.on_frame(name, values, t_ns)
+        frames: list[Frame] = []
+        driver = driver_input(name, values, self.cfg.core.driver_steer_torque_nm)
+        if driver is not None:
+            t = self._core_time(t_ns)
+            shaped = self.core.driver_input(driver, t)
+            if shaped is not None:
+                frames = self._encode(shaped)
+                self.events.append(f"released to the driver ({driver}) on {name} at t={t * 1e-9:.3f} s: drift mode "
+                                   "OFF, torque 0, brake 0; latched until the operator disarms")
+                self._prev_state = self.core.state
         if name != "VEHICLE_STATUS":
-            return None
+            return FrameOutput(frames=frames) if frames else NO_OUTPUT
         fb = self.fbs.feedback(t_ns)
         if fb is not None:
             self.core.on_feedback(fb)
-        return fb
+        return FrameOutput(feedback=fb, frames=frames)
 
     def on_timer(self, t_ns: int) -> TimerOutput:
         """The 100 Hz timer (TIMER_PERIOD_NS): operator dead-man, watchdog and safe-stop frames,

@@ -41,6 +41,7 @@ class GatewayServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=Tru
     steer_rate_radps: float = 3.0  # see gateway/core.py GatewayConfig
     brake_max_nm: float = 2000.0
     safe_stop_brake_nm: float = -1.0  # < 0: GatewayConfig's default
+    driver_steer_torque_nm: float = 3.0  # a driver's torque on the wheel above this hands the car back
 
 
 def check_gateway_config(cfg: GatewayServiceConfig, where: str = "config") -> None:
@@ -63,7 +64,8 @@ def core_config(cfg: GatewayServiceConfig):
     ss = base.safe_stop
     if cfg.safe_stop_brake_nm >= 0:
         ss = SafeStopConfig(**{**ss.__dict__, "brake_target_nm": cfg.safe_stop_brake_nm})
-    return GatewayConfig(steer_rate_radps=cfg.steer_rate_radps, brake_max_nm=cfg.brake_max_nm, safe_stop=ss)
+    return GatewayConfig(steer_rate_radps=cfg.steer_rate_radps, brake_max_nm=cfg.brake_max_nm,
+                         driver_steer_torque_nm=cfg.driver_steer_torque_nm, safe_stop=ss)
 
 
 def node_config(cfg: GatewayServiceConfig):
@@ -137,9 +139,12 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                 if msg is None:
                     continue
                 with can_in.at(_stamp(msg)) as t:
-                    fb = node.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, t)
-                    if fb is not None:
-                        fb_pub.put(m.encode(fb))
+                    out = node.on_frame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id, t)
+                    if out.frames:  # the driver took over: the car is handed back in this frame
+                        send(out.frames)
+                        say_events()
+                    if out.feedback is not None:
+                        fb_pub.put(m.encode(out.feedback))
 
         def timer(t: int) -> None:
             node.decode_errors = shell.errors.total

@@ -9,6 +9,11 @@
   while DRIFT_MODE_CMD says ACTIVE or SAFE_STOP and every command frame is fresher than its
   timeout; otherwise the driver takes over (engine torque 0, brake `driver_brake_nm`, steering
   held where it is);
+- the safety driver, when the scenario injects one (`sim.driver_event` at `sim.driver_event_at_s`,
+  held from then on): "override" (the ECU leaves drift mode itself and reports DriverOverride),
+  "brake" (the pedal: DriverBraking, and at least `driver_brake_nm` on the brakes whatever the
+  command) or "steer" (a hand on the wheel: SteerTorqueDriver = `sim.driver_steer_torque_nm`;
+  the rack still follows the command, as an EPS in position control does);
 - the ECU's feedback cycle: STEER_FB, ENGINE_FB, WHEEL_SPEEDS, BRAKE_FB and VEHICLE_STATUS
   (last: it closes the cycle), with the rear wheel speed delayed as on the vehicle CAN;
 - the ground truth of one control period (`truth`): the state at the INS sample and the
@@ -40,10 +45,19 @@ FEEDBACK_ORDER = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_
 DEFAULT_ORIGIN = GeodeticOrigin(48.1351, 11.5820, 520.0)
 
 
+DRIVER_EVENTS = ("none", "override", "brake", "steer")
+
+
 class EcuEmulation:
     """The car's drift-mode ECU as seen from the CAN bus (clock-free: times are passed in)."""
 
-    def __init__(self, codec: Codec, command_timeout_ns: int = 50_000_000, driver_brake_nm: float = 1500.0):
+    def __init__(self, codec: Codec, command_timeout_ns: int = 50_000_000, driver_brake_nm: float = 1500.0,
+                 driver_event: str = "none", driver_event_at_ns: int = 0, driver_steer_torque_nm: float = 5.0):
+        if driver_event not in DRIVER_EVENTS:
+            raise ValueError(f"driver event {driver_event!r}: expected one of {DRIVER_EVENTS}")
+        self.driver_event = driver_event
+        self.driver_event_at_ns = int(driver_event_at_ns)
+        self.driver_steer_torque_nm = float(driver_steer_torque_nm)
         self.rx = FrameReceiver(codec)
         self.timeout_ns = int(command_timeout_ns)
         self.driver_brake_nm = float(driver_brake_nm)
@@ -87,16 +101,24 @@ class EcuEmulation:
     def controller_mode(self) -> int:
         return int(self.values["DRIFT_MODE_CMD"]["CtrlMode"]) if "DRIFT_MODE_CMD" in self.values else 0
 
-    def apply(self, t_ns: int, steer_now_rad: float) -> tuple[float, float, float, int]:
-        """(steer, engine torque, brake, applied mode) for the plant at t_ns."""
+    def driver(self, t_ns: int) -> str:
+        """The safety driver's input at t_ns (the scenario's time): one of DRIVER_EVENTS, "none"
+        before the event."""
+        return self.driver_event if self.driver_event != "none" and t_ns >= self.driver_event_at_ns else "none"
+
+    def apply(self, t_ns: int, steer_now_rad: float, driver: str = "none") -> tuple[float, float, float, int]:
+        """(steer, engine torque, brake, applied mode) for the plant at t_ns (the ECU's clock;
+        `driver`: what the safety driver does now, `driver(t)` on the scenario's time)."""
         mode = self.requested_mode
-        if self.fresh(t_ns) and mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP):
+        if self.fresh(t_ns) and mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP) and driver != "override":
             self.mode = mode
             self._held_steer = None
             self.cmd_seq = int(self.values["DRIFT_MODE_CMD"]["CmdSeq"])
+            brake = self.values["DRIFT_BRAKE_CMD"]["BrakeTorqueCmd"]
+            if driver == "brake":  # the pedal adds to the command: at least the driver's brake
+                brake = max(brake, self.driver_brake_nm)
             return (self.values["DRIFT_STEER_CMD"]["SteerAngleCmd"],
-                    self.values["DRIFT_TORQUE_CMD"]["EngineTorqueCmd"],
-                    self.values["DRIFT_BRAKE_CMD"]["BrakeTorqueCmd"], mode)
+                    self.values["DRIFT_TORQUE_CMD"]["EngineTorqueCmd"], brake, mode)
         if self._held_steer is None:
             self._held_steer = float(steer_now_rad)
             if self.mode != m.MODE_OFF:
@@ -106,24 +128,27 @@ class EcuEmulation:
 
 
 def feedback_signals(x: np.ndarray, fb: tuple[float, ...], gear_ratio: float,
-                     ecu: EcuEmulation) -> dict[str, dict[str, float]]:
+                     ecu: EcuEmulation, act: str = "none") -> dict[str, dict[str, float]]:
     """Signal values of the five feedback frames from the plant state and the sensors' feedback
-    sample (Sensors.feedback_sample), clipped to the DBC ranges."""
+    sample (Sensors.feedback_sample), clipped to the DBC ranges. The driver's signals report only
+    what the safety driver does (`EcuEmulation.driver`); the brake the car gets when nothing
+    commands it is the ESC's hold (EscState)."""
     steer, tau, brake, w_rear, w_fl, w_fr = fb
     ws = 204.75
     w_rear = min(max(w_rear, -ws), ws)
     driver = ecu.mode == m.MODE_OFF
     brake = min(max(brake, 0.0), 6553.5)
+    torque = min(max(ecu.driver_steer_torque_nm, -327.68), 327.67) if act == "steer" else 0.0
     return {
         "STEER_FB": {"SteerAngle": min(max(steer, -3.2768), 3.2767),
-                     "SteerRate": min(max(float(x[tt.S_DELTA_DOT]), -32.768), 32.767), "SteerTorqueDriver": 0.0},
+                     "SteerRate": min(max(float(x[tt.S_DELTA_DOT]), -32.768), 32.767), "SteerTorqueDriver": torque},
         "ENGINE_FB": {"EngineTorque": min(max(tau, -3276.8), 3276.7),
                       "EngineSpeed": min(max(gear_ratio * float(x[tt.S_W_R]), 0.0), 1310.7), "Gear": 2},
         "WHEEL_SPEEDS": {"WheelSpeedFL": min(max(w_fl, -ws), ws), "WheelSpeedFR": min(max(w_fr, -ws), ws),
                          "WheelSpeedRL": w_rear, "WheelSpeedRR": w_rear},
         "BRAKE_FB": {"BrakeTorque": brake, "BrakePressure": min(brake * 2000.0, 6553500.0),  # assumed 2 kPa/Nm
-                     "DriverBraking": int(driver)},
-        "VEHICLE_STATUS": {"DriftMode": ecu.mode, "DriverOverride": 0, "EscState": int(driver),
+                     "DriverBraking": int(act == "brake")},
+        "VEHICLE_STATUS": {"DriftMode": ecu.mode, "DriverOverride": int(act == "override"), "EscState": int(driver),
                            "CommandsAccepted": int(not driver), "CmdSeqEcho": ecu.cmd_seq % 65536},
     }
 
@@ -144,7 +169,9 @@ class SimCar:
         self.ncom = NcomEmulator(origin)
         self.codec = codec or Codec()
         self.sender = FrameSender(self.codec)
-        self.ecu = EcuEmulation(self.codec, command_timeout_ns, driver_brake_nm)
+        self.ecu = EcuEmulation(self.codec, command_timeout_ns, driver_brake_nm, driver_event=sc.sim.driver_event,
+                                driver_event_at_ns=int(round(sc.sim.driver_event_at_s * 1e9)),
+                                driver_steer_torque_nm=sc.sim.driver_steer_torque_nm)
         self.gear = world.vp_plant.drivetrain.drift_gear_ratio
         self.set_points = (float(x0[tt.S_DELTA]), 0.0, float(driver_brake_nm))
         self.wheel_meas = 0.0  # rear wheel speed of the last feedback cycle
@@ -167,7 +194,7 @@ class SimCar:
         """The ECU's feedback cycle at t_ns: five encoded frames, VEHICLE_STATUS last."""
         x = self.plant.x
         fb = self.sensors.feedback_sample(x)
-        sig = feedback_signals(x, fb, self.gear, self.ecu)
+        sig = feedback_signals(x, fb, self.gear, self.ecu, self.ecu.driver(t_ns))
         self.wheel_meas = sig["WHEEL_SPEEDS"]["WheelSpeedRL"]
         frames = []
         encode = self.sender.encode
@@ -181,9 +208,12 @@ class SimCar:
     def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
         return self.ecu.on_frame(arbitration_id, data, is_extended, t_ns)
 
-    def apply(self, t_ns: int) -> tuple[float, float, float]:
-        """The ECU decides what the actuators get from t_ns on (held until the next call)."""
-        steer, tau, brake, _mode = self.ecu.apply(t_ns, float(self.plant.x[tt.S_DELTA]))
+    def apply(self, t_ns: int, t_sim_ns: int | None = None) -> tuple[float, float, float]:
+        """The ECU decides what the actuators get from t_ns (its clock) on, held until the next
+        call; `t_sim_ns`: the scenario's time (the safety driver's), t_ns when None."""
+        ecu = self.ecu
+        driver = ecu.driver(t_ns if t_sim_ns is None else t_sim_ns)
+        steer, tau, brake, _mode = ecu.apply(t_ns, float(self.plant.x[tt.S_DELTA]), driver)
         self.set_points = (float(steer), float(tau), float(brake))
         return self.set_points
 

@@ -69,7 +69,7 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
                 port.feedback(car.feedback_frames(t), t)
             else:
                 port.ncom(car.ncom_packet(t), t)
-            car.apply(port.ecu_time(t))
+            car.apply(port.ecu_time(t), t)
             if kind == INS:
                 port.truth(car.truth(t))
             if port.done():

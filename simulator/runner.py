@@ -129,9 +129,12 @@ class Chain:
 
     def feedback(self, frames: list[tuple[int, bytes]], t: int) -> None:
         for fid, data in frames:
-            fb = self.gw.on_frame(fid, data, False, t)
-            if fb is not None:
-                self._vehicle_feedback(fb)
+            out = self.gw.on_frame(fid, data, False, t)
+            if out.frames:  # the driver took over: handed back at once
+                self._frames_to_car(out.frames, t)
+                self._gateway_events()
+            if out.feedback is not None:
+                self._vehicle_feedback(out.feedback)
 
     def truth(self, msg: m.SimTruth) -> None:
         if self.log.add(msg) and self.progress is not None and self.log.n % 100 == 0:

@@ -20,8 +20,7 @@ from typing import Any, Literal
 import msgspec
 
 from driftgate.mission import config as mcfg
-from driftgate.mission.config import (CIRCLE10_TRACK, ControllerConfig, MissionConfig, SettingsError, TrackConfig,
-                                      VehicleConfig)
+from driftgate.mission.config import ControllerConfig, MissionConfig, SettingsError, TrackConfig, VehicleConfig
 
 from .friction import SurfaceConfig
 
@@ -83,6 +82,11 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     arm_at_s: float = 0.2
     # the ECU's feedback cycle (five frames) runs this long after each INS sample
     feedback_offset_ms: int = 5
+    # the safety driver takes over at driver_event_at_s and keeps at it (simulator/car.py): "override"
+    # (the ECU's own switch), "brake" (the pedal), "steer" (driver_steer_torque_nm on the wheel)
+    driver_event: Literal["none", "override", "brake", "steer"] = "none"
+    driver_event_at_s: float = 0.0
+    driver_steer_torque_nm: float = 5.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -179,6 +183,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.control_rate_hz": (100.0, 100.0),
     "sim.arm_at_s": (0.0, 60.0),
     "sim.feedback_offset_ms": (0, 9),
+    "sim.driver_event_at_s": (0.0, 3600.0),
+    "sim.driver_steer_torque_nm": (-327.68, 327.67),
     "plant.uncertainty.random_frac": (0.0, 0.3),
 }
 

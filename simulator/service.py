@@ -259,7 +259,7 @@ class WallClockPort(_Port):
             w0 = time.monotonic_ns()
             with sh.lock:
                 w1 = time.monotonic_ns()
-                car.apply(sh.now())
+                car.apply(sh.now(), t + done * 1_000_000)
                 car.advance(n)
             w2 = time.monotonic_ns()
             if w2 - w0 > self.SLOW_NS and self.slow_logged < 50:

@@ -4,7 +4,9 @@
 carries, and the path-matching columns from its own PathMatcher (truth matched against the
 reference, as the controller matches its measurements). It also decides when a run ends, with
 the DESIGN.md definitions: a spin-out (|beta| > 1.2 rad or |e| > 10 m after drift entry; the row
-that shows it is the last) or completion (path done and at rest for 1 s), or the time budget.
+that shows it is the last) or completion (path done and at rest for 1 s), or a stop (the
+gateway left ACTIVE, for a safe stop or for the driver, and the car has been at rest for 1 s),
+or the time budget.
 Rows after the end are ignored, so a recorder that keeps receiving truth cuts the log where the
 lockstep runner stopped.
 """
@@ -15,7 +17,7 @@ import math
 
 import numpy as np
 
-from driftgate.bus.messages import SimTruth
+from driftgate.bus.messages import MODE_ACTIVE, SimTruth
 from driftgate.controller.path_matching import PathMatcher
 
 from .metrics import SPIN_BETA_RAD, SPIN_LATERAL_M
@@ -45,12 +47,15 @@ class TruthLog:
         self.spun_out = False
         self.completed = False
         self.rest_rows = 0
+        self.was_active = False
+        self.stopped = False  # the gateway left ACTIVE and the car came to rest
+        self.stop_rows = 0
         self.last_t_ns: int | None = None
         self.out_of_order = 0
 
     @property
     def done(self) -> bool:
-        return self.spun_out or self.completed or self.n >= self.n_max
+        return self.spun_out or self.completed or self.stopped or self.n >= self.n_max
 
     @property
     def reason(self) -> str:
@@ -58,6 +63,8 @@ class TruthLog:
             return "spun out"
         if self.completed:
             return "scenario completed"
+        if self.stopped:
+            return "the gateway left ACTIVE; the car is at rest"
         if self.n >= self.n_max:
             return "time budget spent"
         return ""
@@ -94,6 +101,14 @@ class TruthLog:
             self.completed = self.rest_rows >= REST_ROWS
         else:
             self.rest_rows = 0
+        if tr.gateway_mode == MODE_ACTIVE:
+            self.was_active = True
+            self.stop_rows = 0
+        elif self.was_active and tr.speed_mps < 0.1:
+            self.stop_rows += 1
+            self.stopped = self.stop_rows >= REST_ROWS and not self.completed
+        else:
+            self.stop_rows = 0
         return True
 
     def log(self) -> dict[str, np.ndarray]:

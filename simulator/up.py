@@ -355,7 +355,8 @@ def main(args, probe=None) -> int:
         cfgs = service_configs(relay_ep, ncom_port, args.scenario, overrides, str(mission_file), peer_endpoints=peers,
                                realtime=rt, clock=clock, participants=participants)
         if rt is not None:
-            _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}" for n, r in rt.items())
+            _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}"
+                                            for n, r in rt.items())
                  + f", router FIFO {ROUTER_PRIORITY} (--no-realtime: the normal scheduler)")
         for name in SERVICES:
             write_config(cfgs[name], out / f"{name}.toml")
@@ -390,7 +391,7 @@ def main(args, probe=None) -> int:
 
             shell.every(PERIOD_NS, operator_tick, PHASE_NS, ordered=True)  # the gateway takes it before the event
         else:
-            cmd_sub = shell.session.declare_subscriber(
+            cmd_sub = shell.session.declare_subscriber(  # noqa: F841 (held: dropped, it could be undeclared)
                 keys.key(keys.DEFAULT_VEHICLE, "control/command"),
                 lambda s: sup.on_command(None, 0))
         if probe is not None:
@@ -501,6 +502,9 @@ def _end_check(args, sup: _Supervision, shell, children: Children, dead_services
         done, why = sup.log.done, sup.log.reason
         rest = sup.rest_since_t
         last_t = sup.log.last.get("t", 0.0) if sup.log.n else 0.0
+        st = sup.status
+    if done and sup.log.stopped and st is not None:  # say why the gateway left ACTIVE
+        why = f"gateway {m.MODE_NAMES.get(st.state, st.state)} ({st.safe_stop_reason or 'operator'}), car at rest"
     if any(n == "simulator" for n, _ in dead_services):
         reason["why"] = "the simulator (the car and its clock) exited"
         return True

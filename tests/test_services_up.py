@@ -61,6 +61,24 @@ def _pids(tmp_path) -> list[int]:
     return pids_in(_text(tmp_path))
 
 
+def _stock_client(port: int, timeout_s: float = 60.0):
+    """A Zenoh session with Zenoh's default configuration (a client of up's router on `port`, no
+    scouting), opened as soon as the router listens."""
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            return zenoh.open(cfg)
+        except Exception:
+            time.sleep(0.1)
+    raise AssertionError(f"no Zenoh router on port {port} within {timeout_s:.0f} s")
+
+
 def _wait_for(tmp_path, proc, pattern: str, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and proc.poll() is None:
@@ -179,8 +197,6 @@ def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_tim
     30 ms of simulated time after the last command, never an ACTIVE frame again; the plant and the
     other services keep running until the car is at rest; `up` exits non-zero naming the
     controller and writes the metrics and the reason."""
-    import zenoh
-
     from driftgate.bus import messages as m
     from driftgate.gateway.codec import Codec
 
@@ -202,17 +218,7 @@ def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_tim
     pids: list[int] = []
     session = None
     try:
-        cfg = zenoh.Config()
-        cfg.insert_json5("mode", '"client"')
-        cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-        cfg.insert_json5("scouting/multicast/enabled", "false")
-        deadline = time.monotonic() + 60
-        while session is None and time.monotonic() < deadline:
-            try:
-                session = zenoh.open(cfg)
-            except Exception:
-                time.sleep(0.1)
-        assert session is not None
+        session = _stock_client(port)
         session.declare_subscriber("drift/amg/can/vehicle", on_frame)
         session.declare_subscriber("drift/amg/control/command", on_cmd)
         assert _wait_for(tmp_path, proc, "controller mode DRIFT\n", 600), _text(tmp_path)
@@ -235,19 +241,73 @@ def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_tim
     log = pq.read_table(out / "log.parquet").to_pydict()
     assert abs(log["V"][-1]) < 0.1 and max(log["V"]) > 10.0  # it was drifting, it is at rest
     assert log["ecu_mode"][-1] == m.MODE_SAFE_STOP
-    last_cmd = max(cmds)
+    # the controller's last command: the last one this observer saw, or a later one that reached
+    # the gateway only (the kill can fall between the controller's writes to its links): in ACTIVE
+    # the gateway sends frames only on a command, stamped with its receive time
+    active = [t for t, mode in frames if mode == m.MODE_ACTIVE]
+    last_cmd = max(max(cmds), max(active))
     stops = [t for t, mode in frames if mode == m.MODE_SAFE_STOP]
     assert stops, frames[-5:]
-    assert min(stops) - last_cmd <= 30_000_000, (min(stops) - last_cmd) * 1e-6
-    assert not [t for t, mode in frames if mode == m.MODE_ACTIVE and t > min(stops)]
-    assert "watchdog_timeout" in (out / "gateway.log").read_text()
+    assert 0 < min(stops) - last_cmd <= 30_000_000, (min(stops) - last_cmd) * 1e-6
+    assert not [t for t in active if t > min(stops)]
+    trip = re.search(r"SAFE_STOP \(watchdog_timeout\) on \w+ at t=([0-9.]+) s: last good command received "
+                     r"([0-9.]+) ms before", (out / "gateway.log").read_text())
+    assert trip is not None
+    # the log line states the true age, on the simulated clock
+    assert float(trip.group(2)) == pytest.approx((min(stops) - last_cmd) * 1e-6, abs=0.05)
+
+
+def test_the_safety_driver_braking_mid_drift_takes_the_car_back_over_the_real_processes(tmp_path):
+    """The ECU emulation (in the simulator process) reports the brake pedal mid-drift: the gateway
+    process sends drift mode OFF with zero torque and brake in the same ECU cycle, never ACTIVE
+    again although the operator's key stays held, and the car comes to rest under the driver."""
+    from driftgate.bus import messages as m
+    from driftgate.gateway.codec import Codec
+
+    codec = Codec()
+    ids = {codec.frame_id(n): n for n in ("DRIFT_MODE_CMD", "DRIFT_TORQUE_CMD", "DRIFT_BRAKE_CMD", "BRAKE_FB")}
+    frames: list[tuple[int, str, dict]] = []  # (t_ns, frame, values), every frame of interest on the bus
+
+    def on_frame(sample) -> None:
+        f = m.decode(sample.payload.to_bytes(), m.CanFrame)
+        if f.arbitration_id in ids:
+            frames.append((f.t_ns, ids[f.arbitration_id], codec.decode_frame(f.arbitration_id, f.data)[1]))
+
+    at_s = 20.0
+    proc, port, out = _start(tmp_path, "--set", "sim.driver_event=brake", "--set", f"sim.driver_event_at_s={at_s}")
+    session = None
+    try:
+        session = _stock_client(port)
+        session.declare_subscriber("drift/amg/can/vehicle", on_frame)
+        rc = proc.wait(timeout=600)
+    finally:
+        stop_all(proc, _pids(tmp_path))
+        if session is not None:
+            session.close()
+    text = _text(tmp_path)
+    assert rc == 0, text
+    run = json.loads((out / "run.json").read_text())
+    assert "driver_braking" in run["reason"] and "at rest" in run["reason"], run
+    assert "released to the driver (driver_braking)" in (out / "gateway.log").read_text()
+    at_ns = int(at_s * 1e9)
+    pedal = min(t for t, n, v in frames if n == "BRAKE_FB" and v["DriverBraking"] == 1)
+    assert at_ns <= pedal <= at_ns + 10_000_000  # the first feedback cycle after the driver's foot
+    modes = [(t, v["Mode"]) for t, n, v in frames if n == "DRIFT_MODE_CMD"]
+    assert any(mode == m.MODE_ACTIVE and t < pedal for t, mode in modes)
+    released = min(t for t, mode in modes if t >= pedal)
+    assert released == pedal  # handed back in the cycle that reported it, on the simulated clock
+    assert all(mode == m.MODE_OFF for t, mode in modes if t >= pedal)
+    assert all(v["EngineTorqueCmd"] == 0.0 for t, n, v in frames if n == "DRIFT_TORQUE_CMD" and t >= pedal)
+    assert all(v["BrakeTorqueCmd"] == 0.0 for t, n, v in frames if n == "DRIFT_BRAKE_CMD" and t >= pedal)
+    log = pq.read_table(out / "log.parquet").to_pydict()
+    assert abs(log["V"][-1]) < 0.1 and max(log["V"]) > 10.0
 
 
 @pytest.mark.slow
 def test_observers_see_everything_on_the_wall_clock(tmp_path):
     """The same observers in real time: joined before the services, and mid-run."""
-    rc, _pids_, _out, _port = _run_with_observers(tmp_path, "driving the scenario", ("--clock", "wall", "--duration", "16"),
-                                                  delay_s=3.0)
+    rc, _pids_, _out, _port = _run_with_observers(tmp_path, "driving the scenario",
+                                                  ("--clock", "wall", "--duration", "16"), delay_s=3.0)
     assert rc == 0, _text(tmp_path)
     _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
     _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-run")
