@@ -23,6 +23,12 @@ pair's counts balance, every message published before its publisher's ack has be
 before its consumer's ack, and by induction from the time master's own (exact) counts, every
 message ever caused has been consumed and its callback has returned: nothing is in flight.
 
+Keys that outside sessions may also publish (the operator's, `keys.INBOUND_PUBLISHERS`: the
+operator tool joining through the router's relay while the supervisor holds the key) can be
+consumed more often than the participants published them: there the count balances once the
+consumer has taken at least what the participants sent. An outside message is then handled at
+the instant it arrives, as an outside human's would be; it never stalls simulated time.
+
 A participant that died (its liveliness token is gone) is no longer waited for; one that stays
 silent longer than the wall-clock grace is reported and waited for no more until it has caught
 up, so a hung service still lets simulated time run (and the others' watchdogs trip on it).
@@ -50,10 +56,14 @@ import time
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from driftgate.bus import keys as _keys
 from driftgate.bus import messages as m
 
 NCOM_KEY = "ncom"  # the NCOM datagrams (UDP), counted like a key
 CLOCK_KEY = "sim/clock"
+# keys an outside session may publish too (through the router's relay), as counted by a consumer
+OUTSIDE_KEYS = frozenset(spec.name for owner in _keys.INBOUND_PUBLISHERS for spec in _keys.published_by(owner)
+                         if not spec.is_family)
 
 
 class Clock(Protocol):
@@ -217,9 +227,10 @@ class Conductor:
         return self._wait(step, pending, stop)
 
     def _published_total(self, key: str) -> tuple[int, bool]:
-        """Sum published on `key` by everyone, and whether a dead publisher is among them."""
+        """Sum published on `key` by everyone, and whether that is a lower bound only (a dead
+        publisher is among them, or outside sessions may publish the key too)."""
         total = self.own.published.get(key, 0)
-        uncertain = False
+        uncertain = key in OUTSIDE_KEYS
         for st in self.peers.values():
             if st.ack is not None:
                 n = st.ack.published.get(key, 0)

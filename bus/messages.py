@@ -290,11 +290,11 @@ class ClockAck(_Msg, frozen=True):
 class OperatorArm(_Msg, frozen=True):
     """The operator's arming key: request a state of the gateway's arming machine.
 
-    `request` is MODE_OFF (disarm), MODE_ARMED or MODE_ACTIVE; SAFE_STOP is never requested, it is
-    latched by the gateway until the operator re-arms.
+    `request` is MODE_OFF (disarm), MODE_ARMED, MODE_ACTIVE or MODE_SAFE_STOP (the e-stop: a safe
+    stop when ACTIVE, OFF otherwise, latched by the gateway until the operator disarms and re-arms).
     """
 
-    request: Annotated[int, msgspec.Meta(ge=0, le=2)] = MODE_OFF
+    request: Annotated[int, msgspec.Meta(ge=0, le=3)] = MODE_OFF
     operator: str = ""
     seq: int = 0
 

@@ -251,3 +251,22 @@ def test_a_put_that_holds_the_caller_is_logged_on_the_wall_clock_only(capsys):
     quiet = CountedPublisher(SlowPub(), None, "ins/state", "estimator", watch_slow=False)  # simulated clock
     quiet.put(b"x")
     assert quiet.slow_puts == 0 and capsys.readouterr().out == ""
+
+
+def test_the_lockstep_balance_tolerates_outside_operators_and_nothing_else():
+    """An operator tool joining through the router publishes operator/arm too: the gateway then
+    consumed more than the participants published, which must not stall simulated time; on a key
+    only participants publish, a count that does not balance still blocks."""
+    from driftgate.bus.clock import OUTSIDE_KEYS, Conductor
+
+    assert OUTSIDE_KEYS == {"operator/arm"}
+    c = Conductor(participants=("gateway", "operator", "controller"))
+    c.on_ack(m.ClockAck(service="operator", seq=1, step=3, published={"operator/arm": 2}))
+    c.on_ack(m.ClockAck(service="controller", seq=1, step=3, published={"control/command": 5}))
+    gw = dict(service="gateway", seq=1, step=3)
+    c.on_ack(m.ClockAck(**gw, consumed={"operator/arm": 3, "control/command": 5}))
+    assert c.blockers(3) == []  # one e-stop from outside: balanced
+    c.on_ack(m.ClockAck(**dict(gw, seq=2), consumed={"operator/arm": 1, "control/command": 5}))
+    assert c.blockers(3) == [("gateway", "operator/arm", 1, 2)]  # the supervisor's own still in flight
+    c.on_ack(m.ClockAck(**dict(gw, seq=3), consumed={"operator/arm": 2, "control/command": 6}))
+    assert c.blockers(3) == [("gateway", "control/command", 6, 5)]

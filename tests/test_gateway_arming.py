@@ -35,6 +35,10 @@ CASES = [
     (STOP, OFF, True, OFF, True),
     (STOP, ARMED, True, STOP, False),  # latched
     (STOP, ACTIVE, True, STOP, False),
+    (OFF, STOP, True, OFF, True),  # the e-stop: nothing to stop, latched OFF
+    (ARMED, STOP, True, OFF, True),
+    (ACTIVE, STOP, True, STOP, True),
+    (STOP, STOP, True, STOP, True),
 ]
 
 
@@ -79,7 +83,40 @@ def test_safe_stop_latched_until_disarm_then_arm():
     assert m.request(ARMED, True) and m.request(ACTIVE, True) and m.state == ACTIVE
 
 
+@pytest.mark.parametrize("state", [OFF, ARMED])
+def test_an_estop_with_nothing_commanded_latches_off_until_a_disarm(state):
+    m = _machine_in(state)
+    assert m.request(STOP, True) and m.state == OFF and m.latched and m.safe_stop_reason == "operator_estop"
+    assert not m.request(ARMED, True) and not m.request(ACTIVE, True) and m.state == OFF
+    assert m.request(STOP, True) and m.latched  # a repeated e-stop (a held button) is no rejection
+    assert m.rejected_requests == 2
+    assert m.request(OFF, True) and not m.latched and m.safe_stop_reason == ""
+    assert m.request(ARMED, True) and m.state == ARMED
+
+
+def test_an_estop_while_active_is_a_latched_safe_stop():
+    m = _machine_in(ACTIVE)
+    assert m.request(STOP, True) and m.state == STOP and m.safe_stop_reason == "operator_estop"
+    assert not m.request(ACTIVE, True) and not m.request(ARMED, True) and m.state == STOP
+    assert m.request(STOP, True) and m.safe_stop_reason == "operator_estop"
+    assert m.request(OFF, True) and m.state == OFF and m.request(ARMED, True) and m.state == ARMED
+
+
 # --- through the core ------------------------------------------------------------------------
+
+
+def test_core_estop_while_active_brakes_on_the_safe_stop_profile():
+    g = GatewayCore()
+    g.on_operator(OperatorArm(request=ARMED), 0)
+    g.on_command(ControlCommand(seq=1), 0)
+    g.on_operator(OperatorArm(request=ACTIVE), 0)
+    g.on_command(ControlCommand(seq=2, engine_torque_nm=500.0), 10 * MS)
+    g.on_operator(OperatorArm(request=STOP, operator="trackside"), 15 * MS)
+    assert g.state == STOP and g.arming.safe_stop_reason == "operator_estop"
+    out = g.tick(20 * MS)
+    assert out is not None and out.mode == STOP and out.engine_torque_nm == 0.0 and out.brake_torque_nm > 0.0
+    out = g.on_command(ControlCommand(seq=3, engine_torque_nm=500.0), 30 * MS)
+    assert out.mode == STOP and out.engine_torque_nm == 0.0  # the controller cannot undo it
 
 
 def test_core_outputs_per_state():

@@ -25,12 +25,12 @@ def test_a_driver_input_while_commanding_releases_to_off_and_latches(state, reas
     a = ArmingMachine()
     a.state = state
     assert a.driver(reason)
-    assert a.state == OFF and a.safe_stop_reason == reason and a.driver_latched
+    assert a.state == OFF and a.safe_stop_reason == reason and a.latched
     # a key still held (ARM, ACTIVE) never re-arms: refused and counted
     assert not a.request(ARMED, True) and not a.request(ACTIVE, True)
     assert a.state == OFF and a.rejected_requests == 2
     # the deliberate disarm clears the latch; then the usual arm -> activate
-    assert a.request(OFF, True) and not a.driver_latched and a.safe_stop_reason == ""
+    assert a.request(OFF, True) and not a.latched and a.safe_stop_reason == ""
     assert a.request(ARMED, True) and a.request(ACTIVE, True) and a.state == ACTIVE
 
 
@@ -39,7 +39,7 @@ def test_a_driver_input_when_nothing_is_commanded_changes_nothing(state):
     a = ArmingMachine()
     a.state = state
     assert not a.driver("driver_braking")
-    assert a.state == state and not a.driver_latched
+    assert a.state == state and not a.latched
 
 
 def test_an_unknown_driver_input_is_an_error():

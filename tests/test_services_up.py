@@ -257,6 +257,49 @@ def test_kill_9_of_the_controller_mid_drift_ends_in_a_safe_stop_on_simulated_tim
     assert float(trip.group(2)) == pytest.approx((min(stops) - last_cmd) * 1e-6, abs=0.05)
 
 
+def test_an_operator_estop_from_outside_mid_drift_is_a_latched_safe_stop(tmp_path):
+    """`driftgate operator estop`, a separate process joining the router with Zenoh's default
+    configuration, mid-drift: the gateway goes to SAFE_STOP (operator_estop) and stays there
+    although the supervisor keeps holding its key on ACTIVE; the car is braked to rest; the tool
+    saw the state it asked for. On the simulated clock: the outside key never stalls its time."""
+    from driftgate.bus import messages as m
+    from driftgate.gateway.codec import Codec
+
+    codec = Codec()
+    mode_id = codec.frame_id("DRIFT_MODE_CMD")
+    modes: list[tuple[int, int]] = []
+
+    def on_frame(sample) -> None:
+        f = m.decode(sample.payload.to_bytes(), m.CanFrame)
+        if f.arbitration_id == mode_id:
+            modes.append((f.t_ns, int(codec.decode_frame(f.arbitration_id, f.data)[1]["Mode"])))
+
+    proc, port, out = _start(tmp_path)
+    session = tool = None
+    try:
+        session = _stock_client(port)
+        session.declare_subscriber("drift/amg/can/vehicle", on_frame)
+        assert _wait_for(tmp_path, proc, "controller mode DRIFT\n", 600), _text(tmp_path)
+        tool = subprocess.run([sys.executable, "-m", "driftgate", "operator", "estop", "--endpoint",
+                               f"tcp/127.0.0.1:{port}", "--name", "trackside"],
+                              capture_output=True, text=True, timeout=120)
+        rc = proc.wait(timeout=600)
+    finally:
+        stop_all(proc, _pids(tmp_path))
+        if session is not None:
+            session.close()
+    assert tool.returncode == 0, tool.stdout + tool.stderr
+    assert "gateway SAFE_STOP (operator_estop)" in tool.stdout, tool.stdout
+    assert rc == 0, _text(tmp_path)
+    run = json.loads((out / "run.json").read_text())
+    assert "operator_estop" in run["reason"] and "at rest" in run["reason"], run
+    stops = [t for t, mode in modes if mode == m.MODE_SAFE_STOP]
+    assert stops and any(mode == m.MODE_ACTIVE for t, mode in modes if t < min(stops))
+    assert all(mode == m.MODE_SAFE_STOP for t, mode in modes if t >= min(stops))  # latched to the end
+    log = pq.read_table(out / "log.parquet").to_pydict()
+    assert abs(log["V"][-1]) < 0.1 and max(log["V"]) > 10.0
+
+
 def test_the_safety_driver_braking_mid_drift_takes_the_car_back_over_the_real_processes(tmp_path):
     """The ECU emulation (in the simulator process) reports the brake pedal mid-drift: the gateway
     process sends drift mode OFF with zero torque and brake in the same ECU cycle, never ACTIVE
@@ -313,10 +356,14 @@ def test_observers_see_everything_on_the_wall_clock(tmp_path):
     _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-run")
 
 
-def test_wall_clock_smoke_run_completes_or_trips_on_a_measured_stall(tmp_path):
-    """The one wall-clock run of the suite: it drives for real time beside a machine-stall probe
-    and is right either way: it runs to its end without a safe stop, or every watchdog trip
-    coincides with a stretch in which a CPU of this machine stood still (the probe's measure)."""
+def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
+    """The one wall-clock run of the suite, beside a machine-stall probe, right either way: it runs
+    to its end without a safe stop, or every watchdog trip is a true one (the gateway's log states
+    that the last good command was at least 30 ms old) and the system handled it: SAFE_STOP to the
+    end, never ACTIVE again, the car braked to rest. Whether a measured machine stall explains a
+    trip is printed (`bench latency` reports it over runs): on this 2-vCPU VM most do not (README,
+    Real time), so it is a measurement, not a pass condition."""
+    from driftgate.bus import messages as m
     from driftgate.simulator.stallprobe import StallProbes, coincides
 
     probes = StallProbes(tmp_path / "probe").start()
@@ -332,10 +379,22 @@ def test_wall_clock_smoke_run_completes_or_trips_on_a_measured_stall(tmp_path):
     assert rc == 0, text
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(metrics)
-    trips = [float(t) for t in re.findall(r"SAFE_STOP \(watchdog_\w+\) on \w+ at t=([0-9.]+) s",
-                                           (out / "gateway.log").read_text())]
-    stalls = probes.stalls()
-    for t in trips:
-        assert coincides(int(t * 1e9), stalls), (t, stalls[-10:])
+    assert "gateway ACTIVE" in text and not metrics["spun_out"], text
+    trips = re.findall(r"SAFE_STOP \(watchdog_(\w+)\) on \w+ at t=([0-9.]+) s: last good command received "
+                       r"([0-9.]+) ms before", (out / "gateway.log").read_text())
     if not trips:
-        assert "gateway ACTIVE" in text and not metrics["spun_out"], text
+        return
+    assert len(trips) == 1, trips  # latched: one trip, then SAFE_STOP to the end
+    reason, t, age = trips[0]
+    assert reason != "timeout" or float(age) >= 30.0, trips  # never a spurious trip
+    log = pq.read_table(out / "log.parquet").to_pydict()
+    gm = np.asarray(log["gateway_mode"])
+    first = int(np.argmax(gm == m.MODE_SAFE_STOP))
+    assert gm[first] == m.MODE_SAFE_STOP and np.all(gm[first:] == m.MODE_SAFE_STOP)
+    run = json.loads((out / "run.json").read_text())
+    if "at rest" in run["reason"]:  # else the 12 s ended first, the car still braking
+        assert "SAFE_STOP" in run["reason"] and abs(log["V"][-1]) < 0.1, (run, log["V"][-5:])
+    else:
+        assert log["V"][-1] < log["V"][first], run
+    print(f"watchdog trip at t={t} s (last command {age} ms old): on a measured machine stall: "
+          f"{coincides(int(float(t) * 1e9), probes.stalls())}")

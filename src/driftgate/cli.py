@@ -9,6 +9,7 @@
     driftgate equilibrium [--radius R] [--beta B] [--mu MU]
     driftgate up --sim [--clock sim|wall] [--duration S] [--out DIR] [--endpoint tcp/127.0.0.1:PORT] [--ncom-port N]
     driftgate router --listen ENDPOINT [--mesh ENDPOINT]
+    driftgate operator arm [--activate]|disarm|estop [--endpoint tcp/127.0.0.1:7447] [--hold S]
     driftgate gateway|estimator|controller|simulator|monitor --config FILE
 
 Errors in user input print one line naming the offending key or value and exit 2.
@@ -216,6 +217,12 @@ def cmd_router(args) -> int:
     return router_main(argv)
 
 
+def cmd_operator(args) -> int:
+    from driftgate.bus.operator_key import main as operator_main
+
+    return operator_main(args.rest)
+
+
 def cmd_up(args) -> int:
     from driftgate.simulator.up import main as up_main
 
@@ -328,6 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--allow-non-loopback", action="store_true", help="permit endpoints off 127.0.0.1 (the car)")
     sp.set_defaults(func=cmd_router)
 
+    # listed for --help; `main` hands its arguments to bus/operator_key.py's own parser
+    sub.add_parser("operator", help="the operator's arming key: arm (held), disarm, estop (bus/operator_key.py)")
+
     for name in SERVICE_MODULES:
         sp = sub.add_parser(name, help=f"run the {name} service (see deploy/{name}.toml)")
         sp.add_argument("--config", required=True, metavar="FILE", help="service config (TOML)")
@@ -340,11 +350,15 @@ def build_parser() -> argparse.ArgumentParser:
 # interpreter from exiting after main returned: a service that has stopped must also end, for
 # systemd and for `driftgate up`. These commands leave through os._exit once main has returned
 # and everything was flushed (their own sessions are closed in their `finally` blocks).
-_ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench"}
+_ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench", "operator"}
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    raw = sys.argv[1:] if argv is None else list(argv)
+    if raw[:1] == ["operator"]:  # its own parser (bus/operator_key.py), --help included
+        args = argparse.Namespace(command="operator", rest=raw[1:], func=cmd_operator)
+    else:
+        args = build_parser().parse_args(argv)
     rc = int(args.func(args) or 0)
     if argv is None and args.command in _ZENOH_COMMANDS:
         sys.stdout.flush()

@@ -1,0 +1,74 @@
+"""`driftgate operator arm|disarm|estop` as a process, against a real router and gateway process
+(the wall clock; nothing here races a deadline tighter than the key's 0.5 s): arm, release,
+e-stop latched against a new arm, disarm clears it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import pytest
+
+from _procs import terminate
+from driftgate.bus import session as zs
+from driftgate.bus.service import ClockSection, ZenohSection, write_config
+from driftgate.gateway.service import GatewayServiceConfig
+
+
+def _tool(port: int, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "driftgate", "operator", *args, "--endpoint",
+                           f"tcp/127.0.0.1:{port}", "--name", "test"], capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture()
+def car(tmp_path):
+    """A router with its relay and a gateway (no controller, no ECU: it stays OFF or ARMED)."""
+    port, mesh = zs.free_tcp_port(), zs.free_tcp_port()
+    logs = [open(tmp_path / n, "wb") for n in ("router.log", "gateway.log")]
+    procs = [subprocess.Popen([sys.executable, "-m", "driftgate", "router", "--listen", f"tcp/127.0.0.1:{port}",
+                               "--mesh", f"tcp/127.0.0.1:{mesh}"], stdout=logs[0], stderr=subprocess.STDOUT)]
+    cfg = GatewayServiceConfig(zenoh=ZenohSection(mode="peer", connect=[f"tcp/127.0.0.1:{mesh}"],
+                                                  listen=[zs.loopback_endpoint(zs.free_tcp_port())], lowlatency=True),
+                               clock=ClockSection(mode="wall"), can_interface="zenoh", can_channel="vehicle")
+    write_config(cfg, tmp_path / "gateway.toml")
+    time.sleep(1.0)
+    procs.append(subprocess.Popen([sys.executable, "-m", "driftgate", "gateway", "--config",
+                                   str(tmp_path / "gateway.toml")], stdout=logs[1], stderr=subprocess.STDOUT))
+    try:
+        deadline = time.monotonic() + 120
+        while "wall clock" not in (tmp_path / "gateway.log").read_text(errors="replace"):
+            assert time.monotonic() < deadline and procs[1].poll() is None, (tmp_path / "gateway.log").read_text()
+            time.sleep(0.1)
+        yield port, procs
+    finally:
+        for p in reversed(procs):
+            terminate(p)
+        for f in logs:
+            f.close()
+
+
+def test_the_operator_key_arms_estops_latched_and_disarms_over_the_router(car, tmp_path):
+    port, procs = car
+    r = _tool(port, "arm", "--hold", "1.5")
+    assert r.returncode == 0 and "gateway ARMED" in r.stdout and "key released: disarm sent" in r.stdout, \
+        r.stdout + r.stderr + (tmp_path / "gateway.log").read_text()
+    r = _tool(port, "estop")
+    assert r.returncode == 0 and "gateway OFF (operator_estop)" in r.stdout, r.stdout + r.stderr
+    # latched: a new arm is refused, and letting go of it does not clear the latch
+    r = _tool(port, "arm", "--hold", "1")
+    assert r.returncode == 1 and "NOT reached" in r.stdout and "disarm sent" not in r.stdout, r.stdout
+    r = _tool(port, "arm", "--hold", "1")
+    assert r.returncode == 1 and "gateway OFF (operator_estop)" in r.stdout, r.stdout
+    r = _tool(port, "disarm")
+    assert r.returncode == 0 and "done (disarm)" in r.stdout, r.stdout
+    r = _tool(port, "arm", "--hold", "1")
+    assert r.returncode == 0 and "gateway ARMED" in r.stdout, r.stdout
+    assert all(p.poll() is None for p in procs)  # nobody crashed on the way
+
+
+def test_the_operator_tool_without_a_router_says_so_and_fails():
+    port = zs.free_tcp_port()
+    r = subprocess.run([sys.executable, "-m", "driftgate", "operator", "estop", "--endpoint",
+                        f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and f"no Zenoh router at tcp/127.0.0.1:{port}" in r.stdout, r.stdout + r.stderr
