@@ -20,7 +20,8 @@ the drift controller along the reference's segments: STANDSTILL -> LAUNCH (appro
 -> DRIFT_ENTRY (entry) -> DRIFT (circles and figure-eight transitions) -> EXIT (exit)
 -> RETURN (Stanley, back to the start) -> STOP, and ABORT on spin-out (|beta| or
 |r| beyond a recoverable bound, or a lateral error beyond the abort limit) or stale /
-invalid input (INS invalid or not locked, or a time step missing).
+invalid input (INS invalid or not locked, a time step missing, or the vehicle feedback invalid
+for longer than `stale_s`: a feedback frame timed out at the gateway).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import math
 import msgspec
 import numpy as np
 
-from driftgate.bus.messages import ControlCommand, InsState, VehicleFeedback
+from driftgate.bus.messages import MODE_ACTIVE, MODE_SAFE_STOP, ControlCommand, InsState, VehicleFeedback
 from driftgate.vehicle.load_transfer import wheel_loads
 from driftgate.vehicle.params import VehicleParams, pack_chassis
 from driftgate.vehicle.tire import T_VXLOW, load_tire
@@ -72,7 +73,7 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     abort_beta_rad: float = 1.0  # recoverable sideslip bound
     abort_yaw_rate_radps: float = 2.5
     abort_lateral_m: float = 9.0
-    stale_s: float = 0.05  # INS older than this (or a gap in t) -> ABORT
+    stale_s: float = 0.05  # INS older than this (or a gap in t), or feedback invalid this long -> ABORT
     n_boundary: int = 24  # points per edge of the tangent-space boundary output
 
 
@@ -156,6 +157,7 @@ class DriftController:
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev: float | None = None
+        self._fb_bad_since: float | None = None  # INS time of the first step with invalid feedback
         self._omega_des_prev: float | None = None
         self._last_delta = 0.0
         self._omega_des_dot = 0.0
@@ -172,6 +174,7 @@ class DriftController:
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev = None
+        self._fb_bad_since = None
         self._omega_des_prev = None
         self._omega_des_dot = 0.0
         self._beta_int = 0.0
@@ -183,6 +186,16 @@ class DriftController:
         if self._t_prev is not None and t - self._t_prev > self.g.stale_s:
             stale = True
         self._t_prev = t
+        # the vehicle's feedback (steering angle, wheel speed, torque: the predictor's and the
+        # wheel-speed loop's inputs) marked invalid by the gateway (a frame timed out) for longer
+        # than the INS may be stale, while the car applies the commands (its last drift mode
+        # ACTIVE or SAFE_STOP; before the hand-over the controller only runs in the shadow): ABORT
+        if fb.valid or fb.drift_mode not in (MODE_ACTIVE, MODE_SAFE_STOP):
+            self._fb_bad_since = None
+        elif self._fb_bad_since is None:
+            self._fb_bad_since = t
+        elif t - self._fb_bad_since > self.g.stale_s:
+            stale = True
 
         xp = self.predictor.predict(
             ins.yaw_rate_radps, ins.beta_rad, ins.speed_mps, fb.wheel_speed_rear_radps,

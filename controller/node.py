@@ -6,6 +6,10 @@
   reports the ECU applying ACTIVE (VEHICLE_STATUS DriftMode), so the manoeuvre starts when the car
   is handed over, not when the process started. Before that the core still runs, keeping the
   command stream fresh (the gateway only activates on a fresh stream; it sends no torque before).
+- In that shadow run an ABORT (a start-up gap in the INS stream, no lock yet) is cleared at the
+  next state: the gateway takes a commanded ABORT for a safe stop, so an ABORT must mean that the
+  car, in the controller's hands, has to stop. In control (the feedback last reported ACTIVE or
+  SAFE_STOP; invalid feedback changes nothing), ABORT stays latched.
 - The published `seq` is the node's own and never goes back across resets (the gateway's
   watchdog would trip); `source_seq` is the ins/state seq it was computed from.
 - `control/debug` every `debug_every` steps (0: never): tangent space, prediction, references
@@ -42,10 +46,14 @@ class ControllerNode:
         self._initialised = False
         self._handed_over = False  # the car applies ACTIVE (last feedback)
         self._was_handed_over = False
+        self._in_control = False  # the last valid feedback: ACTIVE or SAFE_STOP applied
+        self.shadow_aborts = 0
 
     def on_feedback(self, fb: m.VehicleFeedback) -> None:
         self.fb = fb
         self._handed_over = fb.valid and fb.drift_mode == m.MODE_ACTIVE
+        if fb.valid:
+            self._in_control = fb.drift_mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP)
 
     def on_ins(self, ins: m.InsState) -> tuple[m.ControlCommand, m.ControlDebug | None]:
         fb = self.fb or m.VehicleFeedback(t_ns=ins.t_ns, valid=False)
@@ -54,6 +62,9 @@ class ControllerNode:
             core.reset(ins, fb)
             self._initialised = True
             self.resets += 1
+        elif not self._in_control and getattr(core, "mode", None) == m.ControllerMode.ABORT:
+            core.reset(ins, fb)  # an abort in the shadow run: nothing to stop
+            self.shadow_aborts += 1
         self._was_handed_over = self._handed_over
         cmd = core.step(ins, fb)
         self.seq += 1

@@ -3,6 +3,8 @@
     ControlCommand, t_ns
       |
       1. watchdog       sequence must increase; a good command within 30 ms   (watchdog.py)
+         abort          the controller's own ABORT (mode 7: spin-out, stale or invalid input)
+                        -> SAFE_STOP: the gateway's profile, latched, is the safe state
       2. finite         any NaN/inf field -> command dropped, last valid held (filters.all_finite)
       3. steer lock     |delta| <= 34 deg = 0.5934 rad                        (filters.saturate)
       4. steer rate     |d delta/dt| <= 3 rad/s on the gateway's t_ns        (filters.RateLimiter)
@@ -37,6 +39,7 @@ from driftgate.bus.messages import (
     MODE_ARMED,
     MODE_SAFE_STOP,
     ControlCommand,
+    ControllerMode,
     GatewayStatus,
     OperatorArm,
     VehicleFeedback,
@@ -117,6 +120,7 @@ class GatewayCounters:
         self.ignored_not_active = 0
         self.clipped = dict.fromkeys(LIMITS, 0)
         self.watchdog_trips = 0
+        self.controller_aborts = 0
         self.trip_reasons: dict[str, int] = {}
 
     @property
@@ -205,6 +209,11 @@ class GatewayCore:
             if trip != "timeout":
                 return self._frame(t_ns)
 
+        # the controller asks for a stop: the gateway's safe stop, not the controller's own commands
+        if cmd.mode == ControllerMode.ABORT and finite and self.arming.fault("controller_abort"):
+            n.controller_aborts += 1
+            self._enter_safe_stop(t_ns)
+
         # 2. NaN / inf: drop, hold the last valid set-points
         if not finite:
             n.rejected_nonfinite += 1
@@ -220,9 +229,10 @@ class GatewayCore:
         brake, clip = saturate(cmd.brake_torque_nm, 0.0, c.brake_max_nm)
         n.clipped["brake"] += clip
 
+        self._controller_mode = cmd.mode  # CtrlMode: what the controller does now (the car's logger)
         if self.arming.state != MODE_SAFE_STOP:
             self._steer, self._engine, self._brake = steer, engine, brake
-            self._source_seq, self._controller_mode = cmd.seq, cmd.mode
+            self._source_seq = cmd.seq
         if self.arming.state != MODE_ACTIVE:
             n.ignored_not_active += 1
         # 7. state gate

@@ -173,6 +173,7 @@ class SimCar:
                                 driver_event_at_ns=int(round(sc.sim.driver_event_at_s * 1e9)),
                                 driver_steer_torque_nm=sc.sim.driver_steer_torque_nm)
         self.gear = world.vp_plant.drivetrain.drift_gear_ratio
+        self.feedback_dropout_ns = int(round(sc.sim.feedback_dropout_at_s * 1e9))
         self.set_points = (float(x0[tt.S_DELTA]), 0.0, float(driver_brake_nm))
         self.wheel_meas = 0.0  # rear wheel speed of the last feedback cycle
         self.encode_errors = 0
@@ -191,7 +192,10 @@ class SimCar:
 
     # --- the ECU --------------------------------------------------------------------------------
     def feedback_frames(self, t_ns: int) -> list[tuple[int, bytes]]:
-        """The ECU's feedback cycle at t_ns: five encoded frames, VEHICLE_STATUS last."""
+        """The ECU's feedback cycle at t_ns: five encoded frames, VEHICLE_STATUS last (none once
+        the scenario's feedback dropout began: `sim.feedback_dropout_at_s`)."""
+        if self.feedback_dropout_ns and t_ns >= self.feedback_dropout_ns:
+            return []
         x = self.plant.x
         fb = self.sensors.feedback_sample(x)
         sig = feedback_signals(x, fb, self.gear, self.ecu, self.ecu.driver(t_ns))

@@ -87,6 +87,8 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     driver_event: Literal["none", "override", "brake", "steer"] = "none"
     driver_event_at_s: float = 0.0
     driver_steer_torque_nm: float = 5.0
+    # fault injection: the ECU's feedback cycle stops from this simulated time on (0: never)
+    feedback_dropout_at_s: float = 0.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -185,6 +187,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.feedback_offset_ms": (0, 9),
     "sim.driver_event_at_s": (0.0, 3600.0),
     "sim.driver_steer_torque_nm": (-327.68, 327.67),
+    "sim.feedback_dropout_at_s": (0.0, 3600.0),
     "plant.uncertainty.random_frac": (0.0, 0.3),
 }
 

@@ -56,6 +56,31 @@ def test_a_gap_in_the_ins_stream_aborts(world):
     assert c.step(_ins(0.2, x0, y0, psi0), fb).mode == Mode.ABORT  # 200 ms without a state
 
 
+def test_invalid_vehicle_feedback_for_longer_than_50_ms_aborts(world):
+    """The gateway marks vehicle/feedback invalid when a frame timed out: 50 ms of it (the INS's
+    staleness bound) and the controller stops; a shorter hiccup is ridden out."""
+    sc, w = world
+    c = make_controller(w.mission)
+    x0, y0, psi0 = w.traj.start_pose
+    good, bad = VehicleFeedback(drift_mode=2), VehicleFeedback(valid=False, drift_mode=2)  # the car is ACTIVE
+    c.reset(_ins(0.0, x0, y0, psi0), good)
+    assert c.step(_ins(0.00, x0, y0, psi0), good).mode == Mode.LAUNCH
+    for k in range(1, 6):  # invalid at 10..50 ms: 40 ms old at the last step
+        assert c.step(_ins(0.01 * k, x0, y0, psi0), bad).mode == Mode.LAUNCH
+    assert c.step(_ins(0.06, x0, y0, psi0), good).mode == Mode.LAUNCH  # valid again: the count restarts
+    for k in range(7, 13):  # invalid from 70 ms: 50 ms old at 120 ms, not yet beyond the bound
+        assert c.step(_ins(0.01 * k, x0, y0, psi0), bad).mode == Mode.LAUNCH
+    cmd = c.step(_ins(0.13, x0, y0, psi0), bad)
+    assert cmd.mode == Mode.ABORT and cmd.engine_torque_nm == 0.0  # 60 ms of invalid feedback
+    assert c.step(_ins(0.14, x0, y0, psi0), good).mode == Mode.ABORT  # latched
+    # before the hand-over (the car not in drift mode: no feedback yet, or the ECU's fallback) the
+    # controller only runs in the shadow: no feedback is no reason to abort
+    c = make_controller(w.mission)
+    c.reset(_ins(0.0, x0, y0, psi0), good)
+    for k in range(30):
+        assert c.step(_ins(0.01 * k, x0, y0, psi0), VehicleFeedback(valid=False)).mode == Mode.LAUNCH
+
+
 def test_spin_out_aborts_the_drift(world):
     sc, w = world
     c = make_controller(w.mission)
@@ -153,3 +178,26 @@ def test_ablation_switches_reach_the_controller(world):
     assert c.predictor.horizon_s == pytest.approx(0.1)
     c0 = make_controller(build_world(msgspec.structs.replace(sc)).mission)
     assert c0.predictor.enabled and c0.use_brake and c0.dw_constraint
+
+
+def test_an_abort_in_the_shadow_run_clears_and_one_in_control_latches(world):
+    """Before the hand-over the node runs the core in the shadow: a start-up gap in the INS makes
+    it ABORT once, then it is cleared (the gateway takes a commanded ABORT for a safe stop). Once
+    the car applies ACTIVE, an ABORT stays, invalid feedback or not."""
+    from driftgate.bus import messages as bm
+    from driftgate.controller.node import ControllerNode
+
+    sc, w = world
+    node = ControllerNode(make_controller(w.mission))
+    x0, y0, psi0 = w.traj.start_pose
+    node.on_feedback(VehicleFeedback(drift_mode=bm.MODE_OFF))  # the ECU's fallback: not ours
+    assert node.on_ins(_ins(0.00, x0, y0, psi0))[0].mode == Mode.LAUNCH
+    assert node.on_ins(_ins(0.08, x0, y0, psi0))[0].mode == Mode.ABORT  # an 80 ms gap
+    assert node.on_ins(_ins(0.09, x0, y0, psi0))[0].mode == Mode.LAUNCH and node.shadow_aborts == 1
+    node.on_feedback(VehicleFeedback(drift_mode=bm.MODE_ACTIVE))  # handed over
+    assert node.on_ins(_ins(0.10, x0, y0, psi0))[0].mode == Mode.LAUNCH
+    assert node.on_ins(_ins(0.20, x0, y0, psi0))[0].mode == Mode.ABORT
+    node.on_feedback(VehicleFeedback(drift_mode=bm.MODE_ACTIVE, valid=False))  # a frame timed out
+    assert node.on_ins(_ins(0.21, x0, y0, psi0))[0].mode == Mode.ABORT
+    node.on_feedback(VehicleFeedback(drift_mode=bm.MODE_SAFE_STOP))  # the gateway's safe stop
+    assert node.on_ins(_ins(0.22, x0, y0, psi0))[0].mode == Mode.ABORT and node.shadow_aborts == 1

@@ -166,3 +166,20 @@ def test_core_operator_disarm_while_active_is_a_safe_stop():
     assert g.counters.watchdog_trips == 0
     g.on_operator(OperatorArm(request=OFF), 30 * MS)
     assert g.state == OFF and g.tick(40 * MS) is None
+
+
+def test_core_a_controller_abort_is_the_gateways_latched_safe_stop():
+    from driftgate.bus.messages import ControllerMode
+
+    g = GatewayCore()
+    g.on_operator(OperatorArm(request=ARMED), 0)
+    g.on_command(ControlCommand(seq=1, mode=ControllerMode.ABORT), 0)  # ARMED: nothing to stop
+    assert g.state == ARMED
+    g.on_operator(OperatorArm(request=ACTIVE), 0)
+    g.on_command(ControlCommand(seq=2, engine_torque_nm=500.0, mode=ControllerMode.DRIFT), 10 * MS)
+    out = g.on_command(ControlCommand(seq=3, engine_torque_nm=0.0, brake_torque_nm=2000.0,
+                                      mode=ControllerMode.ABORT), 20 * MS)
+    assert g.state == STOP and g.arming.safe_stop_reason == "controller_abort"
+    assert out.mode == STOP and g.counters.controller_aborts == 1 and g.counters.watchdog_trips == 0
+    out = g.on_command(ControlCommand(seq=4, engine_torque_nm=400.0, mode=ControllerMode.DRIFT), 30 * MS)
+    assert out.mode == STOP and out.engine_torque_nm == 0.0  # latched: the controller cannot undo it

@@ -176,3 +176,26 @@ def test_a_driver_taking_over_mid_drift_in_the_whole_chain(event, reason):
     assert abs(log["V"][-1]) < 0.1 and not res.metrics["spun_out"]
     assert np.max(np.abs(log["beta"][after])) < 1.0
     assert t[-1] < 45.0  # the stop ended the run (the figure-eight alone takes 51 s)
+
+
+def test_a_feedback_dropout_mid_drift_ends_in_the_gateways_safe_stop():
+    """Fault injection in the whole chain: the ECU's feedback cycle stops mid-drift. The gateway's
+    50 ms frame timeout marks vehicle/feedback invalid, the controller aborts 50 ms later, the
+    gateway safe-stops (controller_abort) and brakes the car to rest; no spin-out."""
+    from driftgate.bus.messages import ControllerMode
+    from driftgate.simulator import runner
+    from driftgate.simulator.scenario import apply_overrides, load_scenario
+
+    at = 20.0
+    res = runner.run(apply_overrides(load_scenario("figure8"), [f"sim.feedback_dropout_at_s={at}"]))
+    log = res.log
+    t = log["t"]
+    k = int(np.searchsorted(t, at))
+    assert log["in_drift_phase"][k] and log["gateway_mode"][k] == ACTIVE
+    abort = t[np.argmax(log["mode"] == ControllerMode.ABORT)]
+    stop = t[np.argmax(log["gateway_mode"] == STOP)]
+    assert at + 0.05 < abort <= at + 0.12, abort  # the frame timeout, then the 50 ms bound
+    assert abort <= stop <= abort + 0.011, (abort, stop)  # the ECU sees it in the next period
+    assert np.all(log["gateway_mode"][t >= stop] == STOP)
+    assert abs(log["V"][-1]) < 0.1 and not res.metrics["spun_out"]
+    assert t[-1] < 45.0  # at rest: the run ended there

@@ -394,7 +394,7 @@ def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
     run = json.loads((out / "run.json").read_text())
     if "at rest" in run["reason"]:  # else the 12 s ended first, the car still braking
         assert "SAFE_STOP" in run["reason"] and abs(log["V"][-1]) < 0.1, (run, log["V"][-5:])
-    else:
-        assert log["V"][-1] < log["V"][first], run
+    elif log["t"][-1] - log["t"][first] > 0.5:  # braking (its dead time and ramp) for a while
+        assert log["V"][-1] < log["V"][first], (run, log["V"][first], log["V"][-1])
     print(f"watchdog trip at t={t} s (last command {age} ms old): on a measured machine stall: "
           f"{coincides(int(float(t) * 1e9), probes.stalls())}")
