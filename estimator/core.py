@@ -8,6 +8,10 @@ known. `tick(t_ns)` is the service's timer: when no packet arrived for
 `stale_after_ns` it re-publishes the last state with `valid=False` and its age.
 Nothing here raises on bad input: garbage is counted (`stats`) and dropped.
 
+The INS's lever arm (`EstimatorConfig.lever_arm_x_m`, `_y_m`: where the INS sits relative to
+the CG, ISO body axes) is taken out before anything is published: position, body velocity (so
+V and beta) and the centripetal part of the accelerations are the CG's (frames.ins_to_cg).
+
 Validity = navigation status 4 (locked) and both batches fresher than the
 staleness limit. `t_ns` of the output is the receive time of the packet (the
 system's time base; GPS time is kept separately in `gps_time_s`). `seq` counts
@@ -46,6 +50,14 @@ class EstimatorConfig:
     stale_after_ns: int = 50_000_000  # 5 missed 100 Hz packets
     feedback_stale_after_ns: int = 50_000_000
     min_speed_for_beta_mps: float = 0.5
+    lever_arm_x_m: float = 0.0  # the INS relative to the CG, forward (the car's calibration)
+    lever_arm_y_m: float = 0.0  # ... to the left
+
+    def __post_init__(self) -> None:
+        for name in ("lever_arm_x_m", "lever_arm_y_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and abs(v) <= 5.0):
+                raise ValueError(f"{name}={v}: expected a finite offset within 5 m of the CG")
 
 
 class FusedState(msgspec.Struct, frozen=True, kw_only=True):
@@ -183,7 +195,12 @@ class EstimatorCore:
         x, y, _z = frames.geodetic_to_track(b.lat_rad, b.lon_rad, b.alt_m, self.origin)
         ve, vn, _vu = frames.ned_to_enu(b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
         vx, vy = frames.enu_to_body(ve, vn, iso.psi_rad)
-        speed, beta = frames.speed_and_sideslip(vx, vy, self.cfg.min_speed_for_beta_mps)
+        ax, ay = iso.acc_x_mps2, iso.acc_y_mps2
+        cfg = self.cfg
+        if cfg.lever_arm_x_m or cfg.lever_arm_y_m:
+            x, y, vx, vy, ax, ay = frames.ins_to_cg(x, y, iso.psi_rad, vx, vy, iso.rate_z_radps, ax, ay,
+                                                    cfg.lever_arm_x_m, cfg.lever_arm_y_m)
+        speed, beta = frames.speed_and_sideslip(vx, vy, cfg.min_speed_for_beta_mps)
         nav = a.nav_status
         w, w_ok, w_age = self._wheel_tuple(t_ns)
         self._seq += 1
@@ -196,8 +213,8 @@ class EstimatorCore:
             vx_mps=vx,
             vy_mps=vy,
             yaw_rate_radps=iso.rate_z_radps,
-            ax_mps2=iso.acc_x_mps2,
-            ay_mps2=iso.acc_y_mps2,
+            ax_mps2=ax,
+            ay_mps2=ay,
             speed_mps=speed,
             beta_rad=beta,
             nav_status=nav,

@@ -212,3 +212,27 @@ def speed_and_sideslip(vx: float, vy: float, min_speed_mps: float = 0.5) -> tupl
     v = math.hypot(vx, vy)
     beta = math.atan2(vy, vx) if v > min_speed_mps else 0.0
     return v, beta
+
+
+def ins_to_cg(x_m: float, y_m: float, psi_rad: float, vx_mps: float, vy_mps: float, r_radps: float,
+              ax_mps2: float, ay_mps2: float, lx_m: float, ly_m: float) -> tuple[float, float, float, float, float, float]:
+    """The INS's kinematics at its mount -> the CG's (planar). (lx, ly): the INS's position
+    relative to the CG in ISO body axes (x forward, y left). Position p_cg = p_ins - R(psi) l;
+    body velocity v_cg = v_ins - r x l = (vx + r ly, vy - r lx); acceleration without the
+    centripetal part r x (r x l) = -r^2 l: a_cg = a_ins + r^2 l (the yaw-acceleration term r_dot x l
+    needs r_dot, which one sample does not give: neither emulated nor corrected).
+    Returns (x, y, vx, vy, ax, ay) at the CG."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    r2 = r_radps * r_radps
+    return (x_m - (lx_m * c - ly_m * s), y_m - (lx_m * s + ly_m * c), vx_mps + r_radps * ly_m,
+            vy_mps - r_radps * lx_m, ax_mps2 + r2 * lx_m, ay_mps2 + r2 * ly_m)
+
+
+def cg_to_ins(x_m: float, y_m: float, psi_rad: float, vx_mps: float, vy_mps: float, r_radps: float,
+              ax_mps2: float, ay_mps2: float, lx_m: float, ly_m: float) -> tuple[float, float, float, float, float, float]:
+    """The inverse of `ins_to_cg`: what an INS mounted at (lx, ly) from the CG measures."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    r2 = r_radps * r_radps
+    return (x_m + (lx_m * c - ly_m * s), y_m + (lx_m * s + ly_m * c), vx_mps - r_radps * ly_m,
+            vy_mps + r_radps * lx_m, ax_mps2 - r2 * lx_m, ay_mps2 - r2 * ly_m)
+

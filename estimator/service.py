@@ -13,7 +13,6 @@ health/estimator with the decoder's counters.
 from __future__ import annotations
 
 import socket
-import threading
 
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
@@ -27,7 +26,6 @@ from driftgate.bus.service import (
     ServiceConfig,
     Shell,
     check_config,
-    now_ns,
     service_main,
 )
 
@@ -42,6 +40,8 @@ class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=T
     origin_lat_deg: float = DEFAULT_ORIGIN_LAT_DEG
     origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
+    lever_arm_x_m: float = 0.0  # the INS's mount relative to the CG, ISO body axes (measured on the car)
+    lever_arm_y_m: float = 0.0
 
 
 def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -> None:
@@ -54,6 +54,17 @@ def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -
         raise ConfigFileError(f"{where}: ncom_host: {exc}") from None
     if not 0 < cfg.stale_after_s <= 1.0:
         raise ConfigFileError(f"{where}: stale_after_s={cfg.stale_after_s}: expected (0, 1]")
+    try:
+        estimator_config(cfg)
+    except ValueError as exc:
+        raise ConfigFileError(f"{where}: {exc}") from None
+
+
+def estimator_config(cfg: EstimatorServiceConfig):
+    from driftgate.estimator.core import EstimatorConfig
+
+    return EstimatorConfig(stale_after_ns=int(cfg.stale_after_s * 1e9), lever_arm_x_m=cfg.lever_arm_x_m,
+                           lever_arm_y_m=cfg.lever_arm_y_m)
 
 
 def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
@@ -61,11 +72,11 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
     import time
 
     from driftgate.bus.clock import NCOM_KEY
-    from driftgate.estimator.core import EstimatorConfig, EstimatorCore
+    from driftgate.estimator.core import EstimatorCore
     from driftgate.estimator.frames import GeodeticOrigin
 
     core = EstimatorCore(GeodeticOrigin(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m),
-                         EstimatorConfig(stale_after_ns=int(cfg.stale_after_s * 1e9)))
+                         estimator_config(cfg))
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

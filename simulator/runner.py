@@ -193,7 +193,9 @@ def run(
     car = SimCar(world, codec=codec)
     core = controller or make_controller(world.mission)
     node = ControllerNode(core, debug_every=debug_every)
-    est = EstimatorCore(DEFAULT_ORIGIN, EstimatorConfig())
+    sens = sc.plant.sensors  # the INS's mount: the car's calibration, given to its estimator
+    est = EstimatorCore(DEFAULT_ORIGIN, EstimatorConfig(lever_arm_x_m=sens.ins_lever_arm_x_m,
+                                                        lever_arm_y_m=sens.ins_lever_arm_y_m))
     gw = GatewayNode(GatewayNodeConfig(), codec)
     period_ns = int(round(1e9 / sc.sim.control_rate_hz))
     t_max = sc.sim.max_time_s if sc.sim.max_time_s > 0 else expected_duration_s(traj)

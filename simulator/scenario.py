@@ -50,6 +50,10 @@ class SensorConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     yaw_noise_rad: float = 0.0017  # 0.1 deg
     rate_noise_radps: float = 0.0005
     acc_noise_mps2: float = 0.05
+    # where the INS sits relative to the CG (ISO body axes): the emulated RT3000 measures there, and
+    # the estimator is configured with the same calibration (a car's is measured, not estimated)
+    ins_lever_arm_x_m: float = 0.0
+    ins_lever_arm_y_m: float = 0.0
     wheel_speed_delay_s: float = 0.03  # rear wheel speed over the vehicle CAN
     wheel_speed_lsb_radps: float = 0.01
 
@@ -188,6 +192,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.driver_event_at_s": (0.0, 3600.0),
     "sim.driver_steer_torque_nm": (-327.68, 327.67),
     "sim.feedback_dropout_at_s": (0.0, 3600.0),
+    "plant.sensors.ins_lever_arm_x_m": (-5.0, 5.0),
+    "plant.sensors.ins_lever_arm_y_m": (-5.0, 5.0),
     "plant.uncertainty.random_frac": (0.0, 0.3),
 }
 

@@ -20,6 +20,7 @@ from collections import deque
 import numpy as np
 
 from driftgate.bus.messages import InsState, VehicleFeedback
+from driftgate.estimator.frames import cg_to_ins
 from driftgate.vehicle import two_track as tt
 
 from .scenario import SensorConfig
@@ -62,14 +63,18 @@ class Sensors:
         c = self.cfg
         g = self.rng.standard_normal(8)
         psi = x[tt.S_PSI]
-        vx, vy = x[tt.S_VX], x[tt.S_VY]
+        px, py, vx, vy, r = x[tt.S_X], x[tt.S_Y], x[tt.S_VX], x[tt.S_VY], x[tt.S_R]
+        ax, ay = aux[tt.A_AX], aux[tt.A_AY]
+        if c.ins_lever_arm_x_m or c.ins_lever_arm_y_m:  # the INS measures at its mount
+            px, py, vx, vy, ax, ay = cg_to_ins(float(px), float(py), float(psi), float(vx), float(vy), float(r),
+                                               float(ax), float(ay), c.ins_lever_arm_x_m, c.ins_lever_arm_y_m)
         cs, sn = math.cos(psi), math.sin(psi)
         self._seq += 1
-        return (float(x[tt.S_X] + c.pos_noise_m * g[3]), float(x[tt.S_Y] + c.pos_noise_m * g[4]),
+        return (float(px + c.pos_noise_m * g[3]), float(py + c.pos_noise_m * g[4]),
                 wrap_angle(psi + c.yaw_noise_rad * g[2]),
                 float(vx * cs - vy * sn + c.vel_noise_mps * g[0]), float(vx * sn + vy * cs + c.vel_noise_mps * g[1]),
-                float(x[tt.S_R] + c.rate_noise_radps * g[5]), float(aux[tt.A_AX] + c.acc_noise_mps2 * g[6]),
-                float(aux[tt.A_AY] + c.acc_noise_mps2 * g[7]))
+                float(r + c.rate_noise_radps * g[5]), float(ax + c.acc_noise_mps2 * g[6]),
+                float(ay + c.acc_noise_mps2 * g[7]))
 
     def ins(self, t: float, x: np.ndarray, aux: np.ndarray) -> InsState:
         c = self.cfg

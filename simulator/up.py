@@ -109,10 +109,11 @@ def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSectio
 def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[str], mission_file: str,
                     vehicle: str = keys.DEFAULT_VEHICLE, peer_endpoints: dict[str, str] | None = None,
                     realtime: dict[str, RealtimeSection] | None = None, clock: str = "sim",
-                    participants: list[str] | None = None):
+                    participants: list[str] | None = None, ins_lever_arm_m: tuple[float, float] = (0.0, 0.0)):
     """One config per service: mesh peers (`mesh_sections`; `peer_endpoints`: service -> its
     listen endpoint, the supervisor's too in sim-clock mode), `realtime`: service -> [realtime]
-    section (default: normal scheduling); `clock`: every service's clock mode."""
+    section (default: normal scheduling); `clock`: every service's clock mode; `ins_lever_arm_m`:
+    the INS's mount from the CG, the estimator's calibration (the emulated INS sits there)."""
     from driftgate.controller.service import ControllerServiceConfig
     from driftgate.estimator.service import EstimatorServiceConfig
     from driftgate.gateway.service import GatewayServiceConfig
@@ -126,7 +127,8 @@ def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[s
         "gateway": GatewayServiceConfig(vehicle=vehicle, zenoh=z["gateway"], realtime=rt["gateway"], clock=ck,
                                         can_interface="zenoh", can_channel="vehicle"),
         "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z["estimator"], realtime=rt["estimator"], clock=ck,
-                                            ncom_port=ncom_port),
+                                            ncom_port=ncom_port, lever_arm_x_m=ins_lever_arm_m[0],
+                                            lever_arm_y_m=ins_lever_arm_m[1]),
         "controller": ControllerServiceConfig(vehicle=vehicle, zenoh=z["controller"], realtime=rt["controller"],
                                               clock=ck, mission=mission_file),
         "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z["simulator"], realtime=rt["simulator"], clock=ck,
@@ -353,7 +355,8 @@ def main(args, probe=None) -> int:
         write_config(sc.mission(), mission_file)
         participants = ["gateway", "estimator", "controller", OPERATOR]
         cfgs = service_configs(relay_ep, ncom_port, args.scenario, overrides, str(mission_file), peer_endpoints=peers,
-                               realtime=rt, clock=clock, participants=participants)
+                               realtime=rt, clock=clock, participants=participants,
+                               ins_lever_arm_m=(sc.plant.sensors.ins_lever_arm_x_m, sc.plant.sensors.ins_lever_arm_y_m))
         if rt is not None:
             _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}"
                                             for n, r in rt.items())

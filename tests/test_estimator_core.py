@@ -120,6 +120,53 @@ def test_round_trip_within_quantisation(tr):
     assert math.isclose(s.speed_mps, math.hypot(s.vx_mps, s.vy_mps))
 
 
+def test_lever_arm_by_hand():
+    # heading along x; the INS 0.5 m ahead of the CG; yawing left at 1.2 rad/s
+    x, y, vx, vy, ax, ay = frames.cg_to_ins(10.0, 20.0, 0.0, 12.0, -6.0, 1.2, 0.5, 8.0, 0.5, 0.0)
+    assert (x, y) == pytest.approx((10.5, 20.0))
+    assert (vx, vy) == pytest.approx((12.0, -6.0 + 1.2 * 0.5))  # v + r x l: (-r ly, r lx)
+    assert (ax, ay) == pytest.approx((0.5 - 1.44 * 0.5, 8.0))  # the centripetal -r^2 l
+    # heading along y (psi = 90 deg), the INS 0.3 m to the left: its offset points to -x
+    x, y, vx, vy, _ax, _ay = frames.cg_to_ins(0.0, 0.0, math.pi / 2, 10.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.3)
+    assert (x, y) == pytest.approx((-0.3, 0.0)) and (vx, vy) == pytest.approx((10.0 + 0.3, 0.0))
+
+
+@settings(max_examples=100, deadline=None)
+@given(truth, st.floats(-2.0, 2.0), st.floats(-1.0, 1.0))
+def test_lever_arm_round_trip(tr, lx, ly):
+    x, y, psi, vx, vy, r, ax, ay = tr
+    ix, iy, ivx, ivy, iax, iay = frames.cg_to_ins(x, y, psi, vx, vy, r, ax, ay, lx, ly)
+    out = frames.ins_to_cg(ix, iy, psi, ivx, ivy, r, iax, iay, lx, ly)
+    assert out == pytest.approx((x, y, vx, vy, ax, ay), abs=1e-9)
+
+
+@pytest.mark.parametrize("corrected", [True, False])
+def test_the_estimator_publishes_the_cg_of_an_ins_mounted_off_it(corrected):
+    """The issue's case: the INS 0.5 m ahead of the CG in a drift at r = 1.2 rad/s. Uncorrected,
+    the state reads 0.5 m off and beta off by about r lx / V; with the calibration, the CG to the
+    LSBs."""
+    lx = 0.5
+    x, y, psi, V, beta, r = 5.0, -8.0, 0.8, 10.5, -0.6, 1.2
+    vx, vy = V * math.cos(beta), V * math.sin(beta)
+    ix, iy, ivx, ivy, iax, iay = frames.cg_to_ins(x, y, psi, vx, vy, r, 0.2, 9.0, lx, 0.0)
+    em = NcomEmulator(ORIGIN)
+    es = EstimatorCore(ORIGIN, EstimatorConfig(lever_arm_x_m=lx if corrected else 0.0))
+    s = es.on_ncom(em.packet(0, ix, iy, psi, ivx, ivy, r, iax, iay), 0)
+    err_pos, err_beta = math.hypot(s.x_m - x, s.y_m - y), s.beta_rad - beta
+    if corrected:
+        assert err_pos < 1e-3 and abs(err_beta) < 1e-5 and s.ax_mps2 == pytest.approx(0.2, abs=1e-4)
+    else:
+        assert err_pos == pytest.approx(0.5, abs=1e-3)
+        # the INS's beta: its lateral velocity is r lx = 0.6 m/s higher (+2.8 deg here)
+        assert err_beta == pytest.approx(math.atan2(vy + r * lx, vx) - beta, abs=1e-5) and err_beta > 0.04
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 6.0, -5.5, float("inf")])
+def test_a_lever_arm_off_the_car_is_refused(bad):
+    with pytest.raises(ValueError):
+        EstimatorConfig(lever_arm_x_m=bad)
+
+
 def test_round_trip_from_plant_vectors_and_a_drift():
     x = np.zeros(tt.N_STATE)
     aux = np.zeros(tt.N_AUX)

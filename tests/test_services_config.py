@@ -231,3 +231,18 @@ def test_command_frames_carry_the_control_command_seq():
     assert shaped.seq == 2  # the gateway's own counter is something else
     fid, data = FrameSender(codec).encode(*command_frames(shaped)[-1])
     assert FrameReceiver(codec).receive(fid, data)[1]["CmdSeq"] == 70_001 % 65536
+
+
+def test_up_gives_the_estimator_the_ins_mount_and_a_bad_one_is_a_config_error(tmp_path):
+    from driftgate.bus.service import ConfigFileError, write_config
+    from driftgate.estimator.service import EstimatorServiceConfig, check_estimator_config
+    from driftgate.simulator.up import service_configs
+
+    cfgs = service_configs("tcp/127.0.0.1:7449", 3000, "figure8", [], "mission.toml", ins_lever_arm_m=(0.5, -0.1))
+    assert (cfgs["estimator"].lever_arm_x_m, cfgs["estimator"].lever_arm_y_m) == (0.5, -0.1)
+    with pytest.raises(ConfigFileError, match="lever_arm_x_m"):
+        check_estimator_config(EstimatorServiceConfig(lever_arm_x_m=7.0))
+    write_config(EstimatorServiceConfig(lever_arm_y_m=float("nan")), tmp_path / "e.toml")
+    r = subprocess.run([sys.executable, "-m", "driftgate", "estimator", "--config", str(tmp_path / "e.toml")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "lever_arm_y_m" in r.stderr, r.stderr
