@@ -42,6 +42,10 @@ class InsState(_Msg, frozen=True):
     beta_rad: float = 0.0
     nav_status: int = 4  # NCOM: 4 = locked
     valid: bool = True
+    # the solution's quality (NCOM status channel 0): position mode (6 RTK integer, 5 RTK float,
+    # 3 SPS, ...) and satellites in use; -1 = not known (no channel 0 seen yet)
+    position_mode: int = -1
+    satellites: int = -1
     age_s: float = 0.0
     seq: int = 0
     # rear wheel speed joined by the estimator from `vehicle/feedback` (locked rear axle, as

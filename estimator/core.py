@@ -12,8 +12,11 @@ The INS's lever arm (`EstimatorConfig.lever_arm_x_m`, `_y_m`: where the INS sits
 the CG, ISO body axes) is taken out before anything is published: position, body velocity (so
 V and beta) and the centripetal part of the accelerations are the CG's (frames.ins_to_cg).
 
-Validity = navigation status 4 (locked) and both batches fresher than the
-staleness limit. `t_ns` of the output is the receive time of the packet (the
+Validity = navigation status 4 (locked), both batches fresher than the staleness limit, and
+the solution's quality from status channel 0 (no older than `quality_stale_after_ns`): a
+position mode among `accepted_position_modes` (default RTK float or integer: a drift at 1 m of
+lateral error cannot use SPS's metres) and at least `min_satellites`. Until channel 0 has been
+seen the quality is unknown: not valid. The state carries the mode and satellite count. `t_ns` of the output is the receive time of the packet (the
 system's time base; GPS time is kept separately in `gps_time_s`). `seq` counts
 published states.
 
@@ -36,11 +39,13 @@ from driftgate.bus.messages import InsState, VehicleFeedback
 from . import frames
 from .ncom import (
     NAV_LOCKED,
+    POSITION_MODES,
     NAV_STATUS_ONLY,
     NAV_TRIGGER_INIT,
     NAV_TRIGGER_LOCKED,
     NcomDecoder,
     NcomPacket,
+    channel0_quality,
     gps_minutes_from_channel0,
 )
 
@@ -52,12 +57,21 @@ class EstimatorConfig:
     min_speed_for_beta_mps: float = 0.5
     lever_arm_x_m: float = 0.0  # the INS relative to the CG, forward (the car's calibration)
     lever_arm_y_m: float = 0.0  # ... to the left
+    accepted_position_modes: tuple[str, ...] = ("rtk_float", "rtk_integer")
+    min_satellites: int = 5
+    quality_stale_after_ns: int = 5_000_000_000  # channel 0 comes every 0.1 s from an RT3000
 
     def __post_init__(self) -> None:
         for name in ("lever_arm_x_m", "lever_arm_y_m"):
             v = getattr(self, name)
             if not (math.isfinite(v) and abs(v) <= 5.0):
                 raise ValueError(f"{name}={v}: expected a finite offset within 5 m of the CG")
+        unknown = [m for m in self.accepted_position_modes if m not in POSITION_MODES]
+        if unknown or not self.accepted_position_modes:
+            raise ValueError(f"accepted_position_modes={list(self.accepted_position_modes)}: expected some of "
+                             f"{list(POSITION_MODES)}")
+        if not 0 <= self.min_satellites <= 64:
+            raise ValueError(f"min_satellites={self.min_satellites}: expected 0..64")
 
 
 class FusedState(msgspec.Struct, frozen=True, kw_only=True):
@@ -76,6 +90,7 @@ class EstimatorStats:
         self.trigger_ignored = 0  # OxTS trigger packets (nav status 20..22): not periodic samples
         self.nonfinite_batches = 0  # a batch with an INS-invalid field, not used
         self.time_gaps = 0  # consecutive packets whose GPS ms did not advance by 10 ms
+        self.rejected_quality = 0  # states published invalid: position mode, satellites, or no channel 0
         self.feedback_received = 0
 
 
@@ -92,6 +107,9 @@ class EstimatorCore:
         self._last: InsState | None = None
         self._seq = 0
         self._gps_minutes: int | None = None
+        self._quality: tuple[int, int, int] | None = None  # (satellites, position mode, velocity mode)
+        self._quality_t_ns = 0
+        self._accepted_modes = frozenset(POSITION_MODES[m] for m in self.cfg.accepted_position_modes)
         self._prev_time_ms: int | None = None
         self.gps_time_s: float | None = None  # seconds since the GPS epoch, once channel 0 was seen
         self._wheel: float = 0.0
@@ -106,13 +124,16 @@ class EstimatorCore:
         if NAV_TRIGGER_INIT <= p.nav_status <= NAV_TRIGGER_LOCKED:
             self.stats.trigger_ignored += 1
             return None
+        minute_from_channel0 = False
         if p.valid_s and p.channel == 0:
             self._gps_minutes = gps_minutes_from_channel0(p.status)
+            self._quality, self._quality_t_ns = channel0_quality(p.status), t_rx_ns
+            minute_from_channel0 = True
         if p.nav_status == NAV_STATUS_ONLY:
             return None  # only the status channel carries data
         if _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps,
                    p.rate_z_radps):
-            self._update_time(p.time_ms)
+            self._update_time(p.time_ms, minute_from_channel0)
             self._a, self._a_t_ns = p, t_rx_ns
         else:
             self.stats.nonfinite_batches += 1
@@ -160,12 +181,14 @@ class EstimatorCore:
 
     # --- internals ------------------------------------------------------------------------
 
-    def _update_time(self, time_ms: int) -> None:
+    def _update_time(self, time_ms: int, minute_from_channel0: bool = False) -> None:
         prev = self._prev_time_ms
         if prev is not None and (time_ms - prev) % 60000 != 10:
             self.stats.time_gaps += 1
-        if self._gps_minutes is not None and prev is not None and time_ms < prev:
-            self._gps_minutes += 1  # the millisecond field wrapped into the next minute
+        if self._gps_minutes is not None and prev is not None and time_ms < prev and not minute_from_channel0:
+            # the millisecond field wrapped into the next minute; a channel-0 packet that opens the
+            # minute already carries the new one (counted twice before: +60 s)
+            self._gps_minutes += 1
         self._prev_time_ms = time_ms
         if self._gps_minutes is not None:
             self.gps_time_s = self._gps_minutes * 60.0 + time_ms * 1e-3
@@ -202,6 +225,12 @@ class EstimatorCore:
                                                     cfg.lever_arm_x_m, cfg.lever_arm_y_m)
         speed, beta = frames.speed_and_sideslip(vx, vy, cfg.min_speed_for_beta_mps)
         nav = a.nav_status
+        q = self._quality if self._quality is not None and t_ns - self._quality_t_ns <= cfg.quality_stale_after_ns \
+            else None
+        quality_ok = q is not None and q[1] in self._accepted_modes and q[0] >= cfg.min_satellites
+        valid = nav == NAV_LOCKED and not self._stale(t_ns)
+        if valid and not quality_ok:
+            self.stats.rejected_quality += 1
         w, w_ok, w_age = self._wheel_tuple(t_ns)
         self._seq += 1
         self.stats.published += 1
@@ -218,7 +247,9 @@ class EstimatorCore:
             speed_mps=speed,
             beta_rad=beta,
             nav_status=nav,
-            valid=nav == NAV_LOCKED and not self._stale(t_ns),
+            valid=valid and quality_ok,
+            position_mode=-1 if q is None else q[1],
+            satellites=-1 if q is None else q[0],
             age_s=self._age_s(t_ns),
             seq=self._seq,
             wheel_speed_rear_radps=w, wheel_speed_valid=w_ok, wheel_speed_age_s=w_age,

@@ -67,6 +67,10 @@ NAV_TRIGGER_INIT = 20
 NAV_TRIGGER_LOCKING = 21
 NAV_TRIGGER_LOCKED = 22
 
+# position / velocity modes of status channel 0 (OxTS's published NCOM description)
+POSITION_MODES = {"none": 0, "search": 1, "doppler": 2, "sps": 3, "differential": 4, "rtk_float": 5,
+                  "rtk_integer": 6}
+
 # byte offsets
 I_SYNC = 0
 I_TIME = 1
@@ -338,3 +342,10 @@ class NcomDecoder:
             s.partial += 1
             s.errors["checksum2" if not p.valid_b else "checksum3"] += 1
         return p
+
+
+def channel0_quality(status: bytes) -> tuple[int, int, int]:
+    """(satellites, position mode, velocity mode) from status channel 0's data bytes."""
+    _minutes, sats, pos_mode, vel_mode, _att = _CH0.unpack(bytes(status))
+    return sats, pos_mode, vel_mode
+

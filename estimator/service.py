@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import socket
 
+import msgspec
+
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.bus.service import (
@@ -42,6 +44,9 @@ class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=T
     origin_alt_m: float = DEFAULT_ORIGIN_ALT_M
     lever_arm_x_m: float = 0.0  # the INS's mount relative to the CG, ISO body axes (measured on the car)
     lever_arm_y_m: float = 0.0
+    # the INS solution's quality the state needs to be valid (NCOM status channel 0)
+    accepted_position_modes: list[str] = msgspec.field(default_factory=lambda: ["rtk_float", "rtk_integer"])
+    min_satellites: int = 5
 
 
 def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -> None:
@@ -64,7 +69,9 @@ def estimator_config(cfg: EstimatorServiceConfig):
     from driftgate.estimator.core import EstimatorConfig
 
     return EstimatorConfig(stale_after_ns=int(cfg.stale_after_s * 1e9), lever_arm_x_m=cfg.lever_arm_x_m,
-                           lever_arm_y_m=cfg.lever_arm_y_m)
+                           lever_arm_y_m=cfg.lever_arm_y_m,
+                           accepted_position_modes=tuple(cfg.accepted_position_modes),
+                           min_satellites=cfg.min_satellites)
 
 
 def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:

@@ -34,7 +34,7 @@ from driftgate.estimator.frames import GeodeticOrigin
 from driftgate.gateway.codec import Codec, FrameError, FrameReceiver, FrameSender
 from driftgate.vehicle import two_track as tt
 
-from .ncom_emulator import NcomEmulator
+from .ncom_emulator import NcomEmulator, NcomEmulatorConfig
 from .plant import Plant
 from .sensors import Sensors
 
@@ -166,7 +166,8 @@ class SimCar:
         x0, cmd0 = initial_plant_state(world)
         self.plant.reset(x0, cmd0)
         self.sensors.reset(float(self.plant.x[tt.S_W_R]))
-        self.ncom = NcomEmulator(origin)
+        degrade = int(round(sc.sim.ins_degrade_at_s * 1e9)) if sc.sim.ins_degrade_at_s > 0 else -1
+        self.ncom = NcomEmulator(origin, NcomEmulatorConfig(degrade_at_ns=degrade))
         self.codec = codec or Codec()
         self.sender = FrameSender(self.codec)
         self.ecu = EcuEmulation(self.codec, command_timeout_ns, driver_brake_nm, driver_event=sc.sim.driver_event,

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from driftgate.estimator import frames
-from driftgate.estimator.ncom import NAV_LOCKED, encode_ncom_fields, status_channel0
+from driftgate.estimator.ncom import NAV_LOCKED, POSITION_MODES, encode_ncom_fields, status_channel0
 from driftgate.vehicle import two_track as tt
 
 # 2026-01-05 00:00 GPS time is about GPS week 2399: any fixed minute will do for the sim.
@@ -33,6 +33,9 @@ class NcomEmulatorConfig:
     nav_status: int = NAV_LOCKED
     channel0_every: int = 10  # status channel 0 (GPS minutes) every N packets, channel 1 otherwise
     num_sats: int = 14
+    position_mode: int = 6  # RTK integer (status channel 0), as a locked RT3000 with RTK reports
+    velocity_mode: int = 6
+    degrade_at_ns: int = -1  # fault injection: from then on position/velocity mode SPS, 4 satellites
 
 
 _NO_STATUS = bytes(8)
@@ -62,7 +65,11 @@ class NcomEmulator:
         # ISO -> OxTS axes: frames.iso_to_oxts for a planar car (pitch = roll = 0, a_z = 0, only r)
         heading = frames.wrap_angle(0.5 * math.pi - psi_rad)
         if self._count % max(c.channel0_every, 1) == 0:
-            channel, status = 0, status_channel0(minutes, c.num_sats)
+            if 0 <= c.degrade_at_ns <= t_ns:
+                status = status_channel0(minutes, 4, POSITION_MODES["sps"], POSITION_MODES["sps"])
+            else:
+                status = status_channel0(minutes, c.num_sats, c.position_mode, c.velocity_mode)
+            channel = 0
         else:
             channel, status = 1, _NO_STATUS  # innovations, all flagged "not valid"
         self._count += 1

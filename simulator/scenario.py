@@ -93,6 +93,8 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     driver_steer_torque_nm: float = 5.0
     # fault injection: the ECU's feedback cycle stops from this simulated time on (0: never)
     feedback_dropout_at_s: float = 0.0
+    # fault injection: the INS solution degrades to SPS with 4 satellites from then on (0: never)
+    ins_degrade_at_s: float = 0.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -192,6 +194,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.driver_event_at_s": (0.0, 3600.0),
     "sim.driver_steer_torque_nm": (-327.68, 327.67),
     "sim.feedback_dropout_at_s": (0.0, 3600.0),
+    "sim.ins_degrade_at_s": (0.0, 3600.0),
     "plant.sensors.ins_lever_arm_x_m": (-5.0, 5.0),
     "plant.sensors.ins_lever_arm_y_m": (-5.0, 5.0),
     "plant.uncertainty.random_frac": (0.0, 0.3),

@@ -310,3 +310,82 @@ def test_rear_wheel_speed_joined_into_ins_state():
     es.on_feedback(VehicleFeedback(t_ns=205 * MS, wheel_speed_rear_radps=40.0))
     s = es.on_ncom(*_stream(1, start=210 * MS)[0])  # packets again; feedback 5 ms old
     assert s.valid and s.wheel_speed_valid and s.wheel_speed_rear_radps == 40.0
+
+
+# --- NCOM built byte by byte from the published layout (DESIGN.md), not from our encoder ----------
+def _i24(v: float, lsb: float) -> bytes:
+    return int(round(v / lsb)).to_bytes(3, "little", signed=True)
+
+
+def _ncom_by_hand(time_ms: int, *, nav: int = 4, channel: int = 1, data: bytes = bytes(8), lat_deg: float = 48.1351,
+                  lon_deg: float = 11.5820, vel_n: float = 10.0) -> bytes:
+    import struct
+
+    b = bytearray(72)
+    b[0] = 0xE7
+    b[1:3] = struct.pack("<H", time_ms)
+    b[3:12] = _i24(0.1, 1e-4) + _i24(0.0, 1e-4) + _i24(-9.81, 1e-4)
+    b[12:21] = _i24(0.0, 1e-5) * 3
+    b[21] = nav
+    b[22] = sum(b[1:22]) & 0xFF
+    b[23:31] = struct.pack("<d", math.radians(lat_deg))
+    b[31:39] = struct.pack("<d", math.radians(lon_deg))
+    b[39:43] = struct.pack("<f", 520.0)
+    b[43:52] = _i24(vel_n, 1e-4) + _i24(0.0, 1e-4) + _i24(0.0, 1e-4)
+    b[52:61] = _i24(0.0, 1e-6) * 3  # heading north
+    b[61] = sum(b[1:61]) & 0xFF
+    b[62] = channel
+    b[63:71] = data
+    b[71] = sum(b[1:71]) & 0xFF
+    return bytes(b)
+
+
+def _channel0(minutes: int, sats: int, pos_mode: int, vel_mode: int = 6) -> bytes:
+    import struct
+
+    return struct.pack("<IBBBB", minutes, sats, pos_mode, vel_mode, 0)
+
+
+@pytest.mark.parametrize("sats,pos_mode,valid", [(14, 6, True), (9, 5, True), (14, 3, False), (14, 4, False),
+                                                 (14, 0, False), (4, 6, False)])
+def test_the_state_is_valid_only_with_an_rtk_solution_and_enough_satellites(sats, pos_mode, valid):
+    es = EstimatorCore(ORIGIN)
+    s = es.on_ncom(_ncom_by_hand(1000, channel=0, data=_channel0(100, sats, pos_mode)), 0)
+    assert s.valid is valid and s.position_mode == pos_mode and s.satellites == sats and s.nav_status == 4
+    assert es.stats.rejected_quality == int(not valid)
+
+
+def test_no_quality_known_yet_or_too_old_is_not_valid():
+    es = EstimatorCore(ORIGIN)
+    s = es.on_ncom(_ncom_by_hand(1000), 0)  # channel 1 only: the solution's quality unknown
+    assert not s.valid and s.position_mode == -1 and s.satellites == -1
+    s = es.on_ncom(_ncom_by_hand(1010, channel=0, data=_channel0(100, 12, 6)), 10 * MS)
+    assert s.valid
+    s = es.on_ncom(_ncom_by_hand(1020), int(5.02e9))  # the last channel 0 is 5.01 s old
+    assert not s.valid
+
+
+def test_the_quality_gate_is_configurable():
+    es = EstimatorCore(ORIGIN, EstimatorConfig(accepted_position_modes=("sps", "differential", "rtk_float",
+                                                                        "rtk_integer"), min_satellites=4))
+    assert es.on_ncom(_ncom_by_hand(1000, channel=0, data=_channel0(100, 4, 3)), 0).valid
+    with pytest.raises(ValueError):
+        EstimatorConfig(accepted_position_modes=("rtk_fixed",))
+
+
+def test_a_channel_0_packet_that_opens_the_minute_does_not_count_the_minute_twice():
+    """GPS time across the minute: the packet at ms 0 of minute 101 carries channel 0 with minute
+    101. The time must advance by 10 ms per packet, with no +60 s jump (OxTS's decoder adds the
+    minute once)."""
+    es = EstimatorCore(ORIGIN)
+    times = []
+    seq = [(59980, 100), (59990, None), (0, 101), (10, None), (20, None)]
+    for k, (ms, minute) in enumerate(seq):
+        pkt = _ncom_by_hand(ms, channel=0, data=_channel0(minute, 12, 6)) if minute is not None else _ncom_by_hand(ms)
+        es.on_ncom(pkt, k * 10 * MS)
+        times.append(es.gps_time_s)
+    assert np.diff(times) == pytest.approx([0.01] * 4, abs=1e-9), times
+    # and a minute wrap without channel 0 is still counted once
+    es.on_ncom(_ncom_by_hand(59990 + 0, channel=0, data=_channel0(101, 12, 6)), 60 * MS)
+    es.on_ncom(_ncom_by_hand(0), 70 * MS)
+    assert es.gps_time_s == pytest.approx(102 * 60.0)
