@@ -348,9 +348,11 @@ def test_the_safety_driver_braking_mid_drift_takes_the_car_back_over_the_real_pr
 
 @pytest.mark.slow
 def test_observers_see_everything_on_the_wall_clock(tmp_path):
-    """The same observers in real time: joined before the services, and mid-run."""
-    rc, _pids_, _out, _port = _run_with_observers(tmp_path, "driving the scenario",
-                                                  ("--clock", "wall", "--duration", "16"), delay_s=3.0)
+    """The same observers in real time: joined before the services, and mid-run (once every service
+    publishes, before the arming: a watchdog trip on this machine's wall clock, which ends the run
+    once the car is at rest, then still leaves the late observer seconds of traffic)."""
+    rc, _pids_, _out, _port = _run_with_observers(tmp_path, "all services up",
+                                                  ("--clock", "wall", "--duration", "16"), delay_s=1.0)
     assert rc == 0, _text(tmp_path)
     _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
     _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-run")
