@@ -105,12 +105,18 @@ def test_an_estop_while_active_is_a_latched_safe_stop():
 # --- through the core ------------------------------------------------------------------------
 
 
-def test_core_estop_while_active_brakes_on_the_safe_stop_profile():
+def _active_core() -> GatewayCore:
+    """A core armed, activated on a fresh stream, and driving (500 Nm) at 10 ms."""
     g = GatewayCore()
     g.on_operator(OperatorArm(request=ARMED), 0)
     g.on_command(ControlCommand(seq=1), 0)
     g.on_operator(OperatorArm(request=ACTIVE), 0)
     g.on_command(ControlCommand(seq=2, engine_torque_nm=500.0), 10 * MS)
+    return g
+
+
+def test_core_estop_while_active_brakes_on_the_safe_stop_profile():
+    g = _active_core()
     g.on_operator(OperatorArm(request=STOP, operator="trackside"), 15 * MS)
     assert g.state == STOP and g.arming.safe_stop_reason == "operator_estop"
     out = g.tick(20 * MS)
@@ -154,11 +160,7 @@ def test_core_activation_starts_steering_from_measured_angle():
 
 
 def test_core_operator_disarm_while_active_is_a_safe_stop():
-    g = GatewayCore()
-    g.on_operator(OperatorArm(request=ARMED), 0)
-    g.on_command(ControlCommand(seq=1), 0)
-    g.on_operator(OperatorArm(request=ACTIVE), 0)
-    g.on_command(ControlCommand(seq=2, engine_torque_nm=500.0), 10 * MS)
+    g = _active_core()
     g.on_operator(OperatorArm(request=OFF), 15 * MS)
     assert g.state == STOP and g.arming.safe_stop_reason == "operator_disarm"
     out = g.tick(20 * MS)
