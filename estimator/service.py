@@ -12,6 +12,7 @@ health/estimator with the decoder's counters.
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 
 import msgspec
@@ -47,6 +48,8 @@ class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=T
     # the INS solution's quality the state needs to be valid (NCOM status channel 0)
     accepted_position_modes: list[str] = msgspec.field(default_factory=lambda: ["rtk_float", "rtk_integer"])
     min_satellites: int = 5
+    # accept NCOM only from this sender: "HOST" or "HOST:PORT" (the INS's address); "" = any sender
+    ncom_source: str = ""
 
 
 def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -> None:
@@ -61,8 +64,26 @@ def check_estimator_config(cfg: EstimatorServiceConfig, where: str = "config") -
         raise ConfigFileError(f"{where}: stale_after_s={cfg.stale_after_s}: expected (0, 1]")
     try:
         estimator_config(cfg)
+        ncom_source(cfg)
     except ValueError as exc:
         raise ConfigFileError(f"{where}: {exc}") from None
+
+
+def ncom_source(cfg: EstimatorServiceConfig) -> tuple[str, int | None] | None:
+    """The accepted NCOM sender (host, port or None for any port), None for any sender."""
+    if not cfg.ncom_source:
+        return None
+    host, sep, port = cfg.ncom_source.rpartition(":")
+    if not sep:
+        host, port = cfg.ncom_source, ""
+    try:
+        ipaddress.IPv4Address(host)
+        p = int(port) if port else None
+    except (OSError, ValueError):
+        raise ValueError(f"ncom_source={cfg.ncom_source!r}: expected an IPv4 address, optionally :port") from None
+    if p is not None and not 0 < p <= 65535:
+        raise ValueError(f"ncom_source={cfg.ncom_source!r}: port outside 1..65535")
+    return host, p
 
 
 def estimator_config(cfg: EstimatorServiceConfig):
@@ -94,6 +115,8 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
         shell.subscribe("vehicle/feedback", lambda fb, _t: core.on_feedback(fb))
         print(f"estimator: NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}, {cfg.clock.mode} clock", flush=True)
         rx_errors = [0]
+        foreign = [0]  # datagrams from another sender than ncom_source: dropped, counted
+        source = ncom_source(cfg)
         lat = LatencyWindow()
         ncom_in = shell.input(NCOM_KEY)  # declared before ready(): the count exists from the start
         gaps = InputGapLog(SERVICE, "NCOM packet", not shell.simulated)  # where a late chain was late
@@ -101,12 +124,12 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
         def note() -> str:
             st = core.decoder.stats if hasattr(core.decoder, "stats") else None
             return (f"published={core.stats.published} stale={core.stats.stale_published} "
-                    f"decoder={_stats_text(st)} rx_errors={rx_errors[0]} {lat.text()}")
+                    f"decoder={_stats_text(st)} rx_errors={rx_errors[0]} foreign={foreign[0]} {lat.text()}")
 
         def rx() -> None:
             while not shell.stop.is_set():
                 try:
-                    data = sock.recv(2048)
+                    data, sender = sock.recvfrom(2048)
                 except socket.timeout:
                     continue
                 except OSError:
@@ -114,6 +137,12 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
                         return
                     rx_errors[0] += 1
                     shell.stop.wait(0.01)
+                    continue
+                if source is not None and (sender[0] != source[0] or (source[1] is not None and sender[1] != source[1])):
+                    foreign[0] += 1  # not the INS: never decoded, never a state
+                    if foreign[0] in (1, 10, 100, 1000) or foreign[0] % 10000 == 0:
+                        print(f"estimator: {foreign[0]} datagram(s) from {sender[0]}:{sender[1]}, not the INS "
+                              f"({cfg.ncom_source}): dropped", flush=True)
                     continue
                 w0 = time.monotonic_ns()
                 gaps.arrived(w0, f" (packet {core.decoder.stats.received + 1})")
