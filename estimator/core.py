@@ -38,6 +38,7 @@ from driftgate.bus.messages import InsState, VehicleFeedback
 
 from . import frames
 from .ncom import (
+    NAV_EXPIRED,
     NAV_LOCKED,
     POSITION_MODES,
     NAV_STATUS_ONLY,
@@ -88,6 +89,7 @@ class EstimatorStats:
         self.published = 0
         self.stale_published = 0
         self.trigger_ignored = 0  # OxTS trigger packets (nav status 20..22): not periodic samples
+        self.layout_ignored = 0  # nav status 7..9, 11..19, 23..: another internal layout, never decoded as ours
         self.nonfinite_batches = 0  # a batch with an INS-invalid field, not used
         self.time_gaps = 0  # consecutive packets whose GPS ms did not advance by 10 ms
         self.rejected_quality = 0  # states published invalid: position mode, satellites, or no channel 0
@@ -123,6 +125,12 @@ class EstimatorCore:
             return None
         if NAV_TRIGGER_INIT <= p.nav_status <= NAV_TRIGGER_LOCKED:
             self.stats.trigger_ignored += 1
+            return None
+        if p.nav_status > NAV_EXPIRED and p.nav_status != NAV_STATUS_ONLY:
+            # e.g. 11 ("internal"): the bytes after the status byte follow another layout; its
+            # "batch B" must never stand in for a position (a locked packet failing checksum 2
+            # next would publish it)
+            self.stats.layout_ignored += 1
             return None
         minute_from_channel0 = False
         if p.valid_s and p.channel == 0:

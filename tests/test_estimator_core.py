@@ -389,3 +389,21 @@ def test_a_channel_0_packet_that_opens_the_minute_does_not_count_the_minute_twic
     es.on_ncom(_ncom_by_hand(59990 + 0, channel=0, data=_channel0(101, 12, 6)), 60 * MS)
     es.on_ncom(_ncom_by_hand(0), 70 * MS)
     assert es.gps_time_s == pytest.approx(102 * 60.0)
+
+
+def test_a_packet_of_another_layout_never_stands_in_for_a_position():
+    """Navigation status 11 (OxTS internal use) lays its bytes out otherwise: its "batch B" is not a
+    position. The constructed case of the issue: locked at 10 m, a status-11 packet whose bytes read
+    as a position 5 km away, then a locked packet whose checksum 2 fails: the state must still be
+    the last real position (or stale), never the 5 km one."""
+    es = EstimatorCore(ORIGIN)
+    ch0 = _channel0(100, 12, 6)
+    s = es.on_ncom(_ncom_by_hand(1000, channel=0, data=ch0, vel_n=1.0, lat_deg=48.1351 + 10.0 / 111_200.0), 0)
+    assert s.valid and s.y_m == pytest.approx(10.0, abs=0.05)
+    s11 = es.on_ncom(_ncom_by_hand(1010, nav=11, lat_deg=48.1351 + 5000.0 / 111_200.0), 10 * MS)
+    bad = bytearray(_ncom_by_hand(1020, channel=0, data=ch0))
+    bad[61] ^= 0xFF  # checksum 2 fails: batch B of this packet not trusted
+    bad[71] = sum(bad[1:71]) & 0xFF
+    s = es.on_ncom(bytes(bad), 20 * MS)
+    assert s is not None and abs(s.y_m - 10.0) < 0.1, s.y_m  # the last trusted position, 10 ms old
+    assert s11 is None and es.stats.layout_ignored == 1
