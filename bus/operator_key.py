@@ -54,7 +54,7 @@ class GatewayView:
     def on_sample(self, sample) -> None:
         try:
             st = m.decode(sample.payload.to_bytes(), m.GatewayStatus)
-        except Exception:
+        except m.MessageError:
             self.decode_errors += 1
             return
         with self.lock:

@@ -598,13 +598,6 @@ def _drive_wall(args, stop, reason, children, shell, sup, arm_pub, probe, dead_s
             return 1
         if _end_check(args, sup, shell, children, dead_services, reason):
             break
-        if t_active is not None and st is not None and st.state == m.MODE_SAFE_STOP:
-            with shell.lock:
-                rest = sup.rest_since_t
-                last_t = sup.log.last.get("t", 0.0) if sup.log.n else 0.0
-            if rest is not None and last_t - rest >= REST_AFTER_FAULT_S:
-                reason["why"] = f"gateway SAFE_STOP ({st.safe_stop_reason}), car at rest"
-                break
         active_s = getattr(args, "active_duration_s", 0.0)
         if t_active is not None and active_s > 0 and now - t_active >= active_s:
             reason["why"] = f"{active_s:.0f} s after the gateway went ACTIVE"
