@@ -23,7 +23,9 @@ Every form shows the gateway's state live (`gateway/status`: each change, with i
 exits 0 when the gateway reached what was asked (ARMED or ACTIVE for `arm`, OFF for `disarm`,
 SAFE_STOP or OFF for `estop`), 1 when it did not (no gateway heard from, a refused request), 2
 on bad arguments. It joins with Zenoh's default transport, as any outside tool does; the router
-passes the operator's keys, and only those, into the car.
+passes the operator's keys, and only those, into the car. On the car's secure router (bus/acl.py)
+`--secrets DIR` authenticates as the operator identity with `DIR/operator.key` (the only file of
+the directory it reads): the only identity whose `operator/arm` the router accepts.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ class GatewayView:
 
 def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, activate: bool = False,
         hold_s: float | None = None, name: str = "operator", allow_non_loopback: bool = False,
-        connect_timeout_s: float = 10.0, say=None) -> int:
+        connect_timeout_s: float = 10.0, say=None, secrets: str = "") -> int:
     """The key for `action` (see the module docstring); returns the exit status."""
     say = say or (lambda line: print(f"operator: {line}", flush=True))
     if action not in ACTIONS:
@@ -79,17 +81,28 @@ def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, acti
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     hold = hold_s if hold_s is not None else (None if action == "arm" else 0.5)
+    security = {}
+    if secrets:
+        from driftgate.bus import acl
+
+        try:
+            security = {"auth": acl.auth_section(acl.Secrets(secrets), "operator", None)}
+        except acl.SecretsError as exc:
+            say(f"error: --secrets: {exc}")
+            return 2
     view = GatewayView(say)
     deadline = time.monotonic() + connect_timeout_s
     session = None
     while session is None:
         try:
             session = zs.open_session("client", connect=endpoint, allow_non_loopback=allow_non_loopback,
-                                      lowlatency=False)
+                                      lowlatency=False, **security)
         except Exception as exc:  # the router is not there (yet)
             if time.monotonic() > deadline or stop.is_set():
                 first = str(exc).split("!")[0].split(" at /")[0]
-                say(f"no Zenoh router at {endpoint} within {connect_timeout_s:.0f} s ({first})")
+                hint = ("it refused the operator's credentials, or is not running" if secrets else
+                        "not running, or a secure router that wants credentials (--secrets)")
+                say(f"could not join the Zenoh router at {endpoint} within {connect_timeout_s:.0f} s: {hint} ({first})")
                 return 1
             time.sleep(0.2)
     try:
@@ -140,6 +153,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="seconds to hold the key (arm: until Ctrl-C; disarm, estop: 0.5)")
     p.add_argument("--name", default="operator", help="who holds the key (gateway/status armed_by)")
     p.add_argument("--allow-non-loopback", action="store_true", help="permit a router off 127.0.0.1 (the car)")
+    p.add_argument("--secrets", default="", metavar="DIR",
+                   help="authenticate as the operator with DIR/operator.key (the car's secure router; "
+                        "`up --sim --secure` writes OUT/secrets)")
     args = p.parse_args(argv)
     if args.hold is not None and not 0 < args.hold <= 3600:
         p.error(f"--hold {args.hold}: expected seconds in (0, 3600]")
@@ -149,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, zs.ConfigError) as exc:
         p.error(str(exc))
     return run(args.action, args.endpoint, args.vehicle, activate=args.activate, hold_s=args.hold, name=args.name,
-               allow_non_loopback=args.allow_non_loopback)
+               allow_non_loopback=args.allow_non_loopback, secrets=args.secrets)
 
 
 if __name__ == "__main__":

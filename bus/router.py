@@ -41,7 +41,7 @@ import threading
 
 import zenoh
 
-from driftgate.bus import keys
+from driftgate.bus import acl, keys
 from driftgate.bus import session as zs
 from driftgate.bus.service import die_with_parent
 
@@ -148,6 +148,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="endpoint the services' low-latency mesh links to, e.g. tcp/127.0.0.1:7449 (repeatable; "
                         "none: a plain router)")
     p.add_argument("--allow-non-loopback", action="store_true", help="permit endpoints off 127.0.0.1 (the car)")
+    p.add_argument("--secrets", default="", metavar="DIR",
+                   help="credentials directory (bus/acl.py, `driftgate secrets`): clients must authenticate "
+                        "against router.users, the mesh against mesh.users, and both sessions apply the ACL "
+                        "derived from the key table (the car; without it the router is open)")
+    p.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="vehicle key chunk the ACL is written for")
     p.add_argument("--sched-priority", type=int, default=0,
                    help="SCHED_FIFO priority (0: normal), so the mesh's links are drained at once")
     p.add_argument("--cpus", default="", help="CPU affinity, e.g. 0 or 0,1")
@@ -157,6 +162,19 @@ def main(argv: list[str] | None = None) -> int:
             zs.check_endpoint(ep, allow_non_loopback=args.allow_non_loopback)
         except zs.ConfigError as exc:
             print(f"driftgate: error: {exc}", file=sys.stderr)
+            return 2
+    router_sec: dict = {}
+    mesh_sec: dict = {}
+    if args.secrets:
+        try:
+            keys.key(args.vehicle, "ins/state")
+            sec = acl.Secrets(args.secrets)
+            router_sec = {"auth": acl.auth_section(sec, acl.RELAY, "router"),
+                          "access_control": acl.router_access_control(args.vehicle)}
+            mesh_sec = {"zid": acl.zid(acl.RELAY), "auth": acl.auth_section(sec, acl.RELAY, "mesh"),
+                        "access_control": acl.mesh_access_control(acl.RELAY, args.vehicle)}
+        except (acl.SecretsError, ValueError) as exc:
+            print(f"driftgate: error: router: --secrets: {exc}", file=sys.stderr)
             return 2
     stop = threading.Event()
     die_with_parent()
@@ -175,10 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         # a client that does not keep up: drop at once rather than hold the relay's sender
         router = zs.open_session("router", listen=args.listen, allow_non_loopback=args.allow_non_loopback,
-                                 lowlatency=False, drop_wait_us=0)
+                                 lowlatency=False, drop_wait_us=0, **router_sec)
         if args.mesh:
             mesh = zs.open_session("peer", listen=args.mesh, allow_non_loopback=args.allow_non_loopback,
-                                   lowlatency=True)
+                                   lowlatency=True, **mesh_sec)
     except Exception as exc:  # e.g. the port is taken
         print(f"driftgate: error: router: {exc}", file=sys.stderr)
         return 1
@@ -187,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     gc.collect()
     gc.freeze()
     print(f"router: listening on {', '.join(args.listen)}"
-          + (f"; relaying the mesh on {', '.join(args.mesh)}" if args.mesh else ""), flush=True)
+          + (f"; relaying the mesh on {', '.join(args.mesh)}" if args.mesh else "")
+          + ("; authentication and access control on" if args.secrets else ""), flush=True)
     try:
         while not stop.wait(0.5):
             pass

@@ -46,7 +46,7 @@ from typing import Any, Callable, Literal, TypeVar
 
 import msgspec
 
-from driftgate.bus import keys
+from driftgate.bus import acl, keys
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.bus.clock import CLOCK_KEY, Counts, MonotonicClock, PeriodicTimer, SimClock
@@ -75,6 +75,11 @@ class ZenohSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # Zenoh's low-latency unicast transport (bus/session.py): on for the services' mesh, off
     # (Zenoh's default) for anything that connects to the router
     lowlatency: bool = False
+    # authentication and access control (bus/acl.py): the identity this session proves (a mesh
+    # identity for a peer, a router identity for a client) and the credentials directory; both
+    # empty: an open session (simulation tools only; the deploy configurations set them)
+    identity: str = ""
+    secrets: str = ""
 
 
 class RealtimeSection(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -98,6 +103,29 @@ class ServiceConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True, kw_
     zenoh: ZenohSection = ZenohSection()
     realtime: RealtimeSection = RealtimeSection()
     clock: ClockSection = ClockSection()
+
+
+def zenoh_security(z: ZenohSection, vehicle: str) -> dict[str, Any]:
+    """`session.open_session` keywords (zid, auth, access_control) for a secure section; {} for an
+    open one. A peer is a mesh member (its links are checked against `mesh.users`, its ACL is the
+    mesh's), a client a router identity (the router checks it; it accepts no links)."""
+    if not z.identity and not z.secrets:
+        return {}
+    _check_identity(z)
+    sec = acl.Secrets(z.secrets)
+    if z.mode == "client":
+        return {"auth": acl.auth_section(sec, z.identity, None)}
+    return {"zid": acl.zid(z.identity), "auth": acl.auth_section(sec, z.identity, "mesh"),
+            "access_control": acl.mesh_access_control(z.identity, vehicle)}
+
+
+def _check_identity(z: ZenohSection) -> None:
+    if not z.identity or not z.secrets:
+        raise ValueError("set both (the identity to prove and the credentials directory), or neither")
+    if z.mode == "client" and z.identity not in acl.ROUTER:
+        raise ValueError(f"a client's identity {z.identity!r}: expected one of {acl.ROUTER}")
+    if z.mode != "client" and z.identity not in acl.MESH:
+        raise ValueError(f"a peer's identity {z.identity!r}: expected one of {acl.MESH}")
 
 
 def load_config(path: str | Path, typ: type[C]) -> C:
@@ -130,6 +158,11 @@ def check_config(cfg: ServiceConfig, where: str | Path = "config") -> None:
                 raise ConfigFileError(f"{where}: zenoh.{field}: {exc}") from None
     if z.mode == "client" and not z.connect:
         raise ConfigFileError(f"{where}: zenoh.connect: a client needs at least one endpoint")
+    if z.identity or z.secrets:
+        try:
+            _check_identity(z)
+        except ValueError as exc:
+            raise ConfigFileError(f"{where}: zenoh.identity/secrets: {exc}") from None
     rt = cfg.realtime
     if not 0 <= rt.sched_priority <= MAX_SCHED_PRIORITY:
         raise ConfigFileError(f"{where}: realtime.sched_priority={rt.sched_priority}: expected 0 (normal) or "
@@ -186,6 +219,10 @@ def service_main(config_path: str, typ: type[C], check: Callable[[C, str], None]
     try:
         cfg = load_config(config_path, typ)
         check(cfg, f"config {config_path}")
+        try:  # the credentials are read when the session opens: check them now, as config errors
+            zenoh_security(cfg.zenoh, cfg.vehicle)
+        except acl.SecretsError as exc:
+            raise ConfigFileError(f"config {config_path}: zenoh.secrets: {exc}") from None
     except ConfigFileError as exc:
         print(f"driftgate: error: {exc}", file=sys.stderr)
         return 2
@@ -321,7 +358,8 @@ class Shell:
                 print(f"{name}: {apply_realtime(cfg.realtime)}", flush=True)
         z = cfg.zenoh
         self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None,
-                                       allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency)
+                                       allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency,
+                                       **zenoh_security(z, cfg.vehicle))
         self._entities: list[Any] = []
         self.heartbeat = HeartbeatPublisher(self.session, cfg.vehicle, name)
         self._hb_next = 0

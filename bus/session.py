@@ -97,6 +97,9 @@ def config_dict(
     connect_timeout_ms: int | None = None,
     lowlatency: bool = False,
     drop_wait_us: int | None = None,
+    zid: str | None = None,
+    auth: dict[str, Any] | None = None,
+    access_control: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The configuration as a plain dict (what `make_config` feeds to zenoh as JSON5).
 
@@ -116,6 +119,10 @@ def config_dict(
     Without it, the transmit queues are `TX_QUEUE_BATCHES` deep instead of Zenoh's 2: a burst of
     nine CAN frames and five messages then never meets a full queue (measured: 0.1-0.4 % of such
     bursts dropped with the default depth, none with 16).
+
+    Secure sessions (bus/acl.py): `zid` fixes the session's Zenoh id, `auth` is Zenoh's
+    `transport/auth` (user/password, and the dictionary that links accepted must match), and
+    `access_control` Zenoh's ACL.
     """
     if mode not in MODES:
         raise ConfigError(f"mode {mode!r}: expected one of {MODES}")
@@ -157,6 +164,12 @@ def config_dict(
         if drop_wait_us is not None:  # how long a put waits for a full queue before it drops
             queue["congestion_control"] = {"drop": {"wait_before_drop": int(drop_wait_us)}}
         cfg["transport"] = {"link": {"tx": {"queue": queue}}}
+    if zid is not None:
+        cfg["id"] = zid
+    if auth is not None:
+        cfg["transport"]["auth"] = auth
+    if access_control is not None:
+        cfg["access_control"] = access_control
     return cfg
 
 
@@ -164,27 +177,10 @@ def make_config(
     mode: str = "peer",
     listen: str | Iterable[str] | None = None,
     connect: str | Iterable[str] | None = None,
-    *,
-    multicast_scouting: bool = False,
-    gossip_scouting: bool = False,
-    allow_non_loopback: bool = False,
-    connect_timeout_ms: int | None = None,
-    lowlatency: bool = False,
-    drop_wait_us: int | None = None,
+    **kwargs: Any,
 ) -> zenoh.Config:
-    """A zenoh.Config that uses only the given endpoints (see `config_dict`)."""
-    d = config_dict(
-        mode,
-        listen,
-        connect,
-        multicast_scouting=multicast_scouting,
-        gossip_scouting=gossip_scouting,
-        allow_non_loopback=allow_non_loopback,
-        connect_timeout_ms=connect_timeout_ms,
-        lowlatency=lowlatency,
-        drop_wait_us=drop_wait_us,
-    )
-    return zenoh.Config.from_json5(json.dumps(d))
+    """A zenoh.Config that uses only the given endpoints (see `config_dict` for the keywords)."""
+    return zenoh.Config.from_json5(json.dumps(config_dict(mode, listen, connect, **kwargs)))
 
 
 def open_session(

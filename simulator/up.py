@@ -65,7 +65,7 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def mesh_sections(relay: str, peer_endpoints: dict[str, str]) -> dict[str, ZenohSection]:
+def mesh_sections(relay: str, peer_endpoints: dict[str, str], secrets: str = "") -> dict[str, ZenohSection]:
     """The mesh members' Zenoh sections: low-latency peers in a full mesh, each also linked to the
     router's relay.
 
@@ -73,10 +73,13 @@ def mesh_sections(relay: str, peer_endpoints: dict[str, str]) -> dict[str, Zenoh
     it in `peer_endpoints` (one link per pair; a peer not up yet is retried). So the latency path
     (estimator -> controller -> gateway -> the emulated ECU) is one direct hop per stage; the relay
     re-publishes everything for the router's clients (the monitor, a trackside laptop, any stock
-    Zenoh tool), whose default transport cannot share a link with the mesh's (bus/router.py)."""
+    Zenoh tool), whose default transport cannot share a link with the mesh's (bus/router.py).
+    `secrets`: a credentials directory (bus/acl.py): each member then proves its own identity
+    and applies the mesh's access control."""
     names = list(peer_endpoints)
     return {name: ZenohSection(mode="peer", listen=[peer_endpoints[name]],
-                               connect=[relay] + [peer_endpoints[n] for n in names[:i]], lowlatency=True)
+                               connect=[relay] + [peer_endpoints[n] for n in names[:i]], lowlatency=True,
+                               identity=name if secrets else "", secrets=secrets)
             for i, name in enumerate(names)}
 
 
@@ -109,7 +112,8 @@ def realtime_sections(cpus: list[int] | None = None) -> dict[str, RealtimeSectio
 def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[str], mission_file: str,
                     vehicle: str = keys.DEFAULT_VEHICLE, peer_endpoints: dict[str, str] | None = None,
                     realtime: dict[str, RealtimeSection] | None = None, clock: str = "sim",
-                    participants: list[str] | None = None, ins_lever_arm_m: tuple[float, float] = (0.0, 0.0)):
+                    participants: list[str] | None = None, ins_lever_arm_m: tuple[float, float] = (0.0, 0.0),
+                    secrets: str = ""):
     """One config per service: mesh peers (`mesh_sections`; `peer_endpoints`: service -> its
     listen endpoint, the supervisor's too in sim-clock mode), `realtime`: service -> [realtime]
     section (default: normal scheduling); `clock`: every service's clock mode; `ins_lever_arm_m`:
@@ -120,7 +124,7 @@ def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[s
     from driftgate.simulator.service import DEFAULT_PARTICIPANTS, SimulatorConfig
 
     peers = peer_endpoints or {n: zs.loopback_endpoint(zs.free_tcp_port()) for n in SERVICES}
-    z = mesh_sections(relay, peers)
+    z = mesh_sections(relay, peers, secrets)
     rt = realtime or dict.fromkeys(SERVICES, RealtimeSection())
     ck = ClockSection(mode=clock)
     return {
@@ -341,14 +345,26 @@ def main(args, probe=None) -> int:
         router_rt = []
         if rt is not None:  # the relay drains the mesh's links at once: above the plant, beside it
             router_rt = ["--sched-priority", str(ROUTER_PRIORITY), "--cpus", ",".join(map(str, rt["simulator"].cpus))]
+        secrets = ""
+        if getattr(args, "secure", False):
+            from driftgate.bus import acl
+
+            secrets = str(acl.Secrets.create(out / "secrets", overwrite=True).dir)
+            router_rt += ["--secrets", secrets]
         rp = children.start_cmd("router", [sys.executable, "-m", "driftgate.bus.router", "--listen", endpoint,
                                            "--mesh", relay_ep, *router_rt], out / "router.log")
         _say(f"started router pid {rp.pid}")
         if not _wait_listening(endpoint, rp, args.startup_timeout) or not _wait_listening(relay_ep, rp, 10.0):
             reason["why"] = f"the Zenoh router did not come up on {endpoint} (see {out / 'router.log'})"
             raise _StartupFailed(reason["why"])
-        _say(f"Zenoh router on {endpoint} — outside clients join it with Zenoh's default configuration "
-             f"(mode client, connect={endpoint}), keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
+        if secrets:
+            _say(f"Zenoh router on {endpoint}, authentication and access control on (credentials in {secrets}): "
+                 f"clients prove a router identity (mode client, connect={endpoint}, transport/auth/usrpwd user "
+                 f"trackside, password in {secrets}/trackside.key: subscribe only), keys "
+                 f"{keys.wildcard(keys.DEFAULT_VEHICLE)}")
+        else:
+            _say(f"Zenoh router on {endpoint} — outside clients join it with Zenoh's default configuration "
+                 f"(mode client, connect={endpoint}), keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
         names = list(SERVICES) + ([OPERATOR] if simulated else [])
         peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in names}
         mission_file = out / "mission.toml"
@@ -356,7 +372,8 @@ def main(args, probe=None) -> int:
         participants = ["gateway", "estimator", "controller", OPERATOR]
         cfgs = service_configs(relay_ep, ncom_port, args.scenario, overrides, str(mission_file), peer_endpoints=peers,
                                realtime=rt, clock=clock, participants=participants,
-                               ins_lever_arm_m=(sc.plant.sensors.ins_lever_arm_x_m, sc.plant.sensors.ins_lever_arm_y_m))
+                               ins_lever_arm_m=(sc.plant.sensors.ins_lever_arm_x_m, sc.plant.sensors.ins_lever_arm_y_m),
+                               secrets=secrets)
         if rt is not None:
             _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}"
                                             for n, r in rt.items())
@@ -376,9 +393,10 @@ def main(args, probe=None) -> int:
         start_xy = (float(world.traj.x[0]), float(world.traj.y[0]))
 
         if simulated:
-            zsec = mesh_sections(relay_ep, peers)[OPERATOR]
+            zsec = mesh_sections(relay_ep, peers, secrets)[OPERATOR]
         else:
-            zsec = ZenohSection(mode="client", connect=[endpoint], lowlatency=False)
+            zsec = ZenohSection(mode="client", connect=[endpoint], lowlatency=False,
+                                identity=OPERATOR if secrets else "", secrets=secrets)
         shell = Shell(OPERATOR, ServiceConfig(zenoh=zsec, clock=ClockSection(mode=clock)), install_signals=False)
         shell.subscribe("sim/truth", sup.on_truth)
         shell.subscribe("gateway/status", sup.on_status)

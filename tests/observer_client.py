@@ -1,12 +1,14 @@
 """A plain outside observer of a running system (what a trackside laptop with stock Zenoh tools is):
-`python tests/observer_client.py ENDPOINT OUT.json`.
+`python tests/observer_client.py ENDPOINT OUT.json [PASSWORD_FILE]`.
 
 Zenoh's default configuration, as `zenoh.Config()` gives it, with only the mode (client), the
 endpoint and multicast scouting off (this machine's rule: nothing leaves the loopback) set. It
 connects as soon as the router listens (retrying until then), subscribes `drift/amg/**` and counts
 what it receives: the sequence numbers of ins/state, control/command and vehicle/feedback, and,
 per CAN frame id, the frames and the alive counters they skip (a frame the observer missed shows
-as a gap of its E2E counter). On SIGTERM it writes the counts as JSON and exits.
+as a gap of its E2E counter). On SIGTERM it writes the counts as JSON and exits. With a
+PASSWORD_FILE (a secure router, `up --sim --secure`) it authenticates as the trackside: Zenoh's
+`transport/auth/usrpwd` with user "trackside" and that password.
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ def main() -> int:
     cfg.insert_json5("mode", '"client"')
     cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    if len(sys.argv) > 3:
+        password = open(sys.argv[3]).read().strip()
+        cfg.insert_json5("transport/auth/usrpwd", json.dumps({"user": "trackside", "password": password}))
     session = None
     t_start = time.monotonic()
     while session is None and not stop.is_set():

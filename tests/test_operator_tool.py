@@ -4,6 +4,7 @@ e-stop latched against a new arm, disarm clears it."""
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import time
@@ -21,15 +22,18 @@ def _tool(port: int, *args: str) -> subprocess.CompletedProcess:
                            f"tcp/127.0.0.1:{port}", "--name", "test"], capture_output=True, text=True, timeout=120)
 
 
-@pytest.fixture()
-def car(tmp_path):
-    """A router with its relay and a gateway (no controller, no ECU: it stays OFF or ARMED)."""
+@contextlib.contextmanager
+def _car(tmp_path, secrets: str = ""):
+    """A router with its relay and a gateway (no controller, no ECU: it stays OFF or ARMED);
+    `secrets`: both with authentication and access control (bus/acl.py)."""
     port, mesh = zs.free_tcp_port(), zs.free_tcp_port()
     logs = [open(tmp_path / n, "wb") for n in ("router.log", "gateway.log")]
     procs = [subprocess.Popen([sys.executable, "-m", "driftgate", "router", "--listen", f"tcp/127.0.0.1:{port}",
-                               "--mesh", f"tcp/127.0.0.1:{mesh}"], stdout=logs[0], stderr=subprocess.STDOUT)]
+                               "--mesh", f"tcp/127.0.0.1:{mesh}", *(["--secrets", secrets] if secrets else [])],
+                              stdout=logs[0], stderr=subprocess.STDOUT)]
     cfg = GatewayServiceConfig(zenoh=ZenohSection(mode="peer", connect=[f"tcp/127.0.0.1:{mesh}"],
-                                                  listen=[zs.loopback_endpoint(zs.free_tcp_port())], lowlatency=True),
+                                                  listen=[zs.loopback_endpoint(zs.free_tcp_port())], lowlatency=True,
+                                                  identity="gateway" if secrets else "", secrets=secrets),
                                clock=ClockSection(mode="wall"), can_interface="zenoh", can_channel="vehicle")
     write_config(cfg, tmp_path / "gateway.toml")
     time.sleep(1.0)
@@ -46,6 +50,34 @@ def car(tmp_path):
             terminate(p)
         for f in logs:
             f.close()
+
+
+@pytest.fixture()
+def car(tmp_path):
+    with _car(tmp_path) as c:
+        yield c
+
+
+def test_on_the_secure_router_only_the_operator_identity_arms(tmp_path):
+    """The car's configuration (router and gateway with credentials and access control): the
+    operator tool without credentials cannot even join, nor with another identity's password
+    under the operator's name; with the operator's credentials it arms the gateway."""
+    import shutil
+
+    from driftgate.bus import acl
+
+    sec = acl.Secrets.create(tmp_path / "sec")
+    forged = tmp_path / "forged"
+    forged.mkdir(mode=0o700)
+    shutil.copy(sec.dir / "trackside.key", forged / "operator.key")  # the trackside's password, the operator's name
+    with _car(tmp_path, str(sec.dir)) as (port, procs):
+        r = _tool(port, "arm", "--hold", "1")
+        assert r.returncode == 1 and "could not join the Zenoh router" in r.stdout, r.stdout + r.stderr
+        r = _tool(port, "arm", "--hold", "1", "--secrets", str(forged))
+        assert r.returncode == 1 and "refused the operator's credentials" in r.stdout, r.stdout + r.stderr
+        r = _tool(port, "arm", "--hold", "1.5", "--secrets", str(sec.dir))
+        assert r.returncode == 0 and "gateway ARMED" in r.stdout, r.stdout + r.stderr + (tmp_path / "gateway.log").read_text()
+        assert all(p.poll() is None for p in procs)
 
 
 def test_the_operator_key_arms_estops_latched_and_disarms_over_the_router(car, tmp_path):
@@ -71,4 +103,4 @@ def test_the_operator_tool_without_a_router_says_so_and_fails():
     port = zs.free_tcp_port()
     r = subprocess.run([sys.executable, "-m", "driftgate", "operator", "estop", "--endpoint",
                         f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1 and f"no Zenoh router at tcp/127.0.0.1:{port}" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 1 and f"could not join the Zenoh router at tcp/127.0.0.1:{port}" in r.stdout, r.stdout + r.stderr

@@ -400,3 +400,82 @@ def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
         assert log["V"][-1] < log["V"][first], (run, log["V"][first], log["V"][-1])
     print(f"watchdog trip at t={t} s (last command {age} ms old): on a measured machine stall: "
           f"{coincides(int(float(t) * 1e9), probes.stalls())}")
+
+
+@pytest.mark.slow
+def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockstep(tmp_path):
+    """`up --sim --secure` (issue 10, access control): for the whole figure-eight an outside
+    session with the trackside's valid credentials publishes, at 100 Hz each, the controller's key
+    (0.5 rad, 900 Nm, sequence numbers ahead of the controller's), an e-stop on the operator's key
+    and a forged INS state, and sessions without credentials (or with a guessed password) try to
+    join. The router refuses them all: the run writes the same log.parquet and metrics as `driftgate
+    sim` (so neither the gateway nor the controller ever saw one of those messages: one e-stop
+    latches SAFE_STOP, one command moves the steering), while a read-only trackside observer
+    still receives every message."""
+    import threading
+
+    import zenoh
+
+    from driftgate.bus import acl
+    from driftgate.bus import messages as m
+
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    proc, port, out = _start(tmp_path, "--secure")
+    endpoint = f"tcp/127.0.0.1:{port}"
+    pids: list[int] = []
+    observer = None
+    stop = threading.Event()
+    counts = {"puts": 0, "refused": 0, "joined": 0}
+
+    def attack() -> None:
+        sec = acl.Secrets(out / "secrets")
+        s = zs.open_session("client", connect=[endpoint], auth=acl.auth_section(sec, "trackside", None))
+        try:
+            seq = 10_000
+            while not stop.is_set():
+                seq += 1
+                s.put("drift/amg/control/command", m.encode(m.ControlCommand(
+                    t_ns=0, seq=seq, steer_angle_rad=0.5, engine_torque_nm=900.0, mode=2)))
+                s.put("drift/amg/operator/arm", m.encode(m.OperatorArm(t_ns=0, request=3, operator="x", seq=seq)))
+                s.put("drift/amg/ins/state", m.encode(m.InsState(t_ns=0, seq=seq, x_m=5000.0)))
+                counts["puts"] += 3
+                if seq % 100 == 0:  # strangers: no credentials, a guessed password
+                    for kw in ({}, {"auth": {"usrpwd": {"user": "operator", "password": "letmein"}}}):
+                        try:
+                            zs.open_session("client", connect=[endpoint], connect_timeout_ms=300, **kw).close()
+                            counts["joined"] += 1
+                        except zenoh.ZError:
+                            counts["refused"] += 1
+                time.sleep(0.01)
+        finally:
+            s.close()
+
+    attacker = threading.Thread(target=attack, daemon=True)
+    try:
+        assert _wait_for(tmp_path, proc, "authentication and access control on", 300), _text(tmp_path)
+        observer = subprocess.Popen([sys.executable, str(HERE / "observer_client.py"), endpoint,
+                                     str(tmp_path / "trackside.json"), str(out / "secrets" / "trackside.key")],
+                                    stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        attacker.start()
+        rc = proc.wait(timeout=900)
+        pids = _pids(tmp_path)
+    finally:
+        stop.set()
+        attacker.join(timeout=30)
+        stop_all(proc, pids or _pids(tmp_path))
+        if observer is not None:
+            terminate(observer)
+    text = _text(tmp_path)
+    assert rc == 0, text
+    assert "SAFE_STOP" not in text, text
+    assert counts["puts"] > 3000 and counts["refused"] > 20 and counts["joined"] == 0, counts
+    a = pq.read_table(ref / "log.parquet").to_pydict()
+    b = pq.read_table(out / "log.parquet").to_pydict()
+    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > 4000
+    for col in a:
+        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
+                                   err_msg=col)
+    _assert_saw_everything(_observer_result(tmp_path / "trackside.json"), False, "trackside (authenticated)")

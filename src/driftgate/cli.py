@@ -214,7 +214,24 @@ def cmd_router(args) -> int:
     argv = [a for ep in args.listen for a in ("--listen", ep)] + [a for ep in args.mesh or [] for a in ("--mesh", ep)]
     if args.allow_non_loopback:
         argv.append("--allow-non-loopback")
+    if args.secrets:
+        argv += ["--secrets", args.secrets]
+    if args.vehicle:
+        argv += ["--vehicle", args.vehicle]
     return router_main(argv)
+
+
+def cmd_secrets(args) -> int:
+    from driftgate.bus import acl
+
+    try:
+        sec = acl.Secrets.create(args.dir, overwrite=args.force)
+    except (acl.SecretsError, OSError) as exc:
+        print(f"driftgate: error: secrets: {exc}", file=sys.stderr)
+        return 2
+    print(f"secrets: credentials of {', '.join(acl.IDENTITIES)} in {sec.dir} (mesh: {', '.join(acl.MESH)}; "
+          f"router: {', '.join(acl.ROUTER)})")
+    return 0
 
 
 def cmd_operator(args) -> int:
@@ -325,6 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-realtime", dest="realtime", action="store_false",
                     help="run every service on the normal scheduler (default: SCHED_FIFO and a CPU of its own for "
                          "the estimator -> controller -> gateway path, where permitted)")
+    sp.add_argument("--secure", action="store_true",
+                    help="authentication and access control as on the car (bus/acl.py): fresh credentials in "
+                         "OUT/secrets; outside clients then need one (e.g. trackside: OUT/secrets/trackside.key)")
     sp.set_defaults(func=cmd_up)
 
     sp = sub.add_parser("router", help="the car's Zenoh router and the relay to the services' mesh (bus/router.py)")
@@ -333,7 +353,17 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--mesh", action="append", metavar="ENDPOINT",
                     help="endpoint the services' low-latency mesh links to, e.g. tcp/127.0.0.1:7449 (repeatable)")
     sp.add_argument("--allow-non-loopback", action="store_true", help="permit endpoints off 127.0.0.1 (the car)")
+    sp.add_argument("--secrets", default="", metavar="DIR",
+                    help="credentials directory (`driftgate secrets`): authentication and access control on both "
+                         "sessions (the car); without it the router is open")
+    sp.add_argument("--vehicle", default=None, help="vehicle key chunk the access control is written for (default amg)")
     sp.set_defaults(func=cmd_router)
+
+    sp = sub.add_parser("secrets", help="create the credentials of every Zenoh identity (bus/acl.py)")
+    sp.add_argument("dir", metavar="DIR", help="directory to create (0700; one 0600 password file per identity and "
+                                               "the mesh's and the router's dictionaries)")
+    sp.add_argument("--force", action="store_true", help="replace existing credentials")
+    sp.set_defaults(func=cmd_secrets)
 
     # listed for --help; `main` hands its arguments to bus/operator_key.py's own parser
     sub.add_parser("operator", help="the operator's arming key: arm (held), disarm, estop (bus/operator_key.py)")
