@@ -1,12 +1,26 @@
 """Estimator core: NCOM bytes (+ vehicle feedback) -> `ins/state` (pure, clock-free).
 
 `EstimatorCore.on_ncom(packet_bytes, t_rx_ns)` decodes one UDP payload, keeps the
-last trusted batch A (time, accelerations, rates, nav status) and batch B
+last trusted batch A (time, specific force, inertial rates, nav status) and batch B
 (position, NED velocity, attitude), converts them to the track frame and ISO
-body axes (estimator/frames.py) and returns an `InsState` once both batches are
-known. `tick(t_ns)` is the service's timer: when no packet arrived for
+axes (estimator/frames.py) and returns an `InsState` for a packet whose batches A and B are
+both trusted and usable. `tick(t_ns)` is the service's timer: when no packet arrived for
 `stale_after_ns` it re-publishes the last state with `valid=False` and its age.
 Nothing here raises on bad input: garbage is counted (`stats`) and dropped.
+
+Accelerations and yaw rate: NCOM's batch A is the IMU's specific force (gravity included) and
+inertial rate; `frames.oxts_to_level` turns them, with the same packet's heading, pitch, roll,
+position and velocity, into the kinematic acceleration and the angular velocity relative to the
+earth in the level frame (ISO intermediate system: the frame vx, vy are in), as OxTS's decoder's
+IsoAhX / IsoAhY / IsoWhZ. With 4 deg of roll in a turn the body-axis reading is off by
+g sin(4 deg) = 0.68 m/s^2 in ay; this is not.
+
+Partial packets (the policy and OxTS's decoder's behaviour: estimator/ncom.py): batch A only
+(checksum 2 failed) advances the GPS time and keeps the accelerations, never position, velocity
+or attitude, and publishes nothing (`partial_a_only`); batches A and B without the status
+channel (checksum 3 failed) publish the state, the status channel unread (`partial_no_status`).
+A batch B outside the earth (|lat| > 90 deg, |lon| > 180 deg, height outside -11..50 km) is
+garbage that passed checksum 2: dropped and counted (`implausible_batches`).
 
 The INS's lever arm (`EstimatorConfig.lever_arm_x_m`, `_y_m`: where the INS sits relative to
 the CG, ISO body axes) is taken out before anything is published: position, body velocity (so
@@ -39,6 +53,7 @@ from driftgate.bus.messages import InsState, VehicleFeedback
 from . import frames
 from .ncom import (
     NAV_EXPIRED,
+    NAV_INITIALISING,
     NAV_LOCKED,
     POSITION_MODES,
     NAV_STATUS_ONLY,
@@ -91,6 +106,9 @@ class EstimatorStats:
         self.trigger_ignored = 0  # OxTS trigger packets (nav status 20..22): not periodic samples
         self.layout_ignored = 0  # nav status 7..9, 11..19, 23..: another internal layout, never decoded as ours
         self.nonfinite_batches = 0  # a batch with an INS-invalid field, not used
+        self.implausible_batches = 0  # a batch B off the earth (garbage that passed checksum 2)
+        self.partial_a_only = 0  # checksum 2 failed: time and accelerations kept, no state published
+        self.partial_no_status = 0  # checksum 3 failed: state from batches A and B, status channel unread
         self.time_gaps = 0  # consecutive packets whose GPS ms did not advance by 10 ms
         self.rejected_quality = 0  # states published invalid: position mode, satellites, or no channel 0
         self.feedback_received = 0
@@ -132,27 +150,42 @@ class EstimatorCore:
             # next would publish it)
             self.stats.layout_ignored += 1
             return None
+        st = self.stats
+        # GPS time only from status 2 (initialising) up, as OxTS's decoder: before, the INS's clock
+        # is not yet GPS time
+        timed = p.nav_status >= NAV_INITIALISING
         minute_from_channel0 = False
-        if p.valid_s and p.channel == 0:
-            self._gps_minutes = gps_minutes_from_channel0(p.status)
-            self._quality, self._quality_t_ns = channel0_quality(p.status), t_rx_ns
-            minute_from_channel0 = True
+        if p.valid_s:
+            if p.channel == 0:
+                if timed:
+                    self._gps_minutes = gps_minutes_from_channel0(p.status)
+                    minute_from_channel0 = True
+                self._quality, self._quality_t_ns = channel0_quality(p.status), t_rx_ns
+        elif p.valid_b:
+            st.partial_no_status += 1  # checksum 3 failed: the status channel is not read
+        else:
+            st.partial_a_only += 1  # checksum 2 failed: batch A only, no state from this packet
         if p.nav_status == NAV_STATUS_ONLY:
             return None  # only the status channel carries data
-        if _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps,
-                   p.rate_z_radps):
-            self._update_time(p.time_ms, minute_from_channel0)
+        a_ok = _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps, p.rate_z_radps)
+        if a_ok:
+            if timed:
+                self._update_time(p.time_ms, minute_from_channel0)
             self._a, self._a_t_ns = p, t_rx_ns
         else:
-            self.stats.nonfinite_batches += 1
-        if p.valid_b:
-            if _finite(p.lat_rad, p.lon_rad, p.alt_m, p.vel_n_mps, p.vel_e_mps, p.vel_d_mps,
+            st.nonfinite_batches += 1
+        if not p.valid_b:
+            return None  # never position, velocity or attitude from it, never a fresh state
+        if not _finite(p.lat_rad, p.lon_rad, p.alt_m, p.vel_n_mps, p.vel_e_mps, p.vel_d_mps,
                        p.heading_rad, p.pitch_rad, p.roll_rad):
-                self._b, self._b_t_ns = p, t_rx_ns
-            else:
-                self.stats.nonfinite_batches += 1
-        if self._a is None or self._b is None:
+            st.nonfinite_batches += 1
             return None
+        if not (abs(p.lat_rad) <= _HALF_PI and abs(p.lon_rad) <= math.pi and _ALT_MIN_M <= p.alt_m <= _ALT_MAX_M):
+            st.implausible_batches += 1
+            return None
+        self._b, self._b_t_ns = p, t_rx_ns
+        if not a_ok:
+            return None  # this packet's accelerations / rates are INS-invalid: no full solution
         return self._publish(t_rx_ns)
 
     def on_feedback(self, fb: VehicleFeedback) -> None:
@@ -193,9 +226,10 @@ class EstimatorCore:
         prev = self._prev_time_ms
         if prev is not None and (time_ms - prev) % 60000 != 10:
             self.stats.time_gaps += 1
-        if self._gps_minutes is not None and prev is not None and time_ms < prev and not minute_from_channel0:
-            # the millisecond field wrapped into the next minute; a channel-0 packet that opens the
-            # minute already carries the new one (counted twice before: +60 s)
+        if self._gps_minutes is not None and prev is not None and prev - time_ms > 30000 and not minute_from_channel0:
+            # the millisecond field wrapped into the next minute (it went back by more than half a
+            # minute: a late or repeated packet, a few ms back, is not a new minute); a channel-0
+            # packet that opens the minute already carries the new one (counted twice before: +60 s)
             self._gps_minutes += 1
         self._prev_time_ms = time_ms
         if self._gps_minutes is not None:
@@ -220,9 +254,11 @@ class EstimatorCore:
     def _publish(self, t_ns: int) -> InsState:
         a, b = self._a, self._b
         assert a is not None and b is not None
-        iso = frames.oxts_to_iso(b.heading_rad, b.pitch_rad, b.roll_rad,
-                                 a.acc_x_mps2, a.acc_y_mps2, a.acc_z_mps2,
-                                 a.rate_x_radps, a.rate_y_radps, a.rate_z_radps)
+        # specific force and inertial rates -> level-frame kinematics, with this packet's attitude
+        iso = frames.oxts_to_level(b.heading_rad, b.pitch_rad, b.roll_rad,
+                                   a.acc_x_mps2, a.acc_y_mps2, a.acc_z_mps2,
+                                   a.rate_x_radps, a.rate_y_radps, a.rate_z_radps,
+                                   b.lat_rad, b.alt_m, b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
         x, y, _z = frames.geodetic_to_track(b.lat_rad, b.lon_rad, b.alt_m, self.origin)
         ve, vn, _vu = frames.ned_to_enu(b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
         vx, vy = frames.enu_to_body(ve, vn, iso.psi_rad)
@@ -263,6 +299,11 @@ class EstimatorCore:
             wheel_speed_rear_radps=w, wheel_speed_valid=w_ok, wheel_speed_age_s=w_age,
         )
         return self._last
+
+
+_HALF_PI = 0.5 * math.pi
+_ALT_MIN_M = -11_000.0  # below the deepest point of the earth's surface
+_ALT_MAX_M = 50_000.0
 
 
 def _finite(*values: float) -> bool:

@@ -10,8 +10,13 @@ frame ENU; yaw psi counter-clockwise from east (track x).
 
 `oxts_to_iso` is the ONE place where the axis flip happens (y and z negate,
 psi = pi/2 - heading, wrapped to [-pi, pi)); everything else works in ISO.
-The same rotation is its own inverse, used by the NCOM emulator through
-`iso_to_oxts`.
+The same rotation is its own inverse, `iso_to_oxts`.
+
+What NCOM's batch A holds is the IMU's specific force (gravity included) and inertial rate:
+`oxts_to_level` turns them into the car's kinematics in the level frame with the packet's
+attitude, position and velocity (gravity, Coriolis, earth and transport rate removed, as OxTS's
+decoder's ISO intermediate-system outputs); `level_to_oxts`, its inverse, is what the NCOM
+emulator sends (see the section at the end).
 
 Track-frame projection
 ----------------------
@@ -236,3 +241,101 @@ def cg_to_ins(x_m: float, y_m: float, psi_rad: float, vx_mps: float, vy_mps: flo
     return (x_m + (lx_m * c - ly_m * s), y_m + (lx_m * s + ly_m * c), vx_mps - r_radps * ly_m,
             vy_mps + r_radps * lx_m, ax_mps2 - r2 * lx_m, ay_mps2 - r2 * ly_m)
 
+
+
+# --- what the IMU measures: specific force and inertial rates ------------------------------------
+#
+# NCOM's batch A carries the IMU's specific force f (the acceleration the accelerometers feel: the
+# kinematic acceleration minus gravity, so a unit at rest and level reads z = -g in OxTS's z-down
+# axes) and its inertial angular rate (the earth's rotation included), both in OxTS body axes.
+# OxTS's decoder (NComRxC.c, Iso8855OutputsCompute with Lib__compute_imu_b2n_corrections /
+# Lib__apply_imu_b2n_corrections_a/_w) takes them to the car's kinematics in the navigation frame:
+# a_n = C_bn f + g_n - (2 w_ie + w_en) x v_n and w_nb = w_ib - w_in, with g_n = (0, 0, g) down
+# from the normal-gravity formula below. Its "level frame" outputs (Af, Al, Ad: f rotated by pitch
+# and roll only) still hold gravity in the down component; its ISO intermediate-system outputs
+# (IsoAhX/Y, IsoWhZ) are what the planar car model needs. `oxts_to_level` computes those (written
+# from the formulas, not from OxTS's code) and `level_to_oxts` is its exact inverse, for the
+# emulator.
+
+G_EQUATOR_MPS2 = 9.780318  # normal gravity at the equator (Steiler & Winter; Titterton & Weston 3.89)
+G_K1 = 5.3024e-3  # sin^2(lat) coefficient
+G_K2 = -5.9e-6  # sin^2(2 lat) coefficient
+G_EARTH_RADIUS_M = 6367435.68  # the mean radius the height term uses (as OxTS's decoder)
+EARTH_RATE_RADPS = 7.2921151467e-5  # the earth's rotation rate (WGS-84 / IERS)
+
+
+def normal_gravity(lat_rad: float, alt_m: float) -> float:
+    """Gravity magnitude [m/s^2] at a latitude and ellipsoidal height: g0(lat) / (1 + h/R)^2 above
+    the ellipsoid, g0(lat) (1 + h/R)^3 below it (the model of OxTS's decoder). 9.8077 m/s^2 at
+    48.1351 deg, 520 m."""
+    s = math.sin(lat_rad)
+    s2 = math.sin(2.0 * lat_rad)
+    g0 = G_EQUATOR_MPS2 * (1.0 + G_K1 * s * s + G_K2 * s2 * s2)
+    k = 1.0 + alt_m / G_EARTH_RADIUS_M
+    return g0 / (k * k) if alt_m >= 0.0 else g0 * k * k * k
+
+
+def _nav_terms(heading: float, lat: float, alt: float, vn: float, ve: float, vd: float):
+    """In the level frame (OxTS forward-right-down, heading-aligned): the Coriolis and transport
+    acceleration (2 w_ie + w_en) x v and the navigation frame's inertial rate w_ie + w_en.
+    w_ie = Omega (cos lat, 0, -sin lat) in NED; the transport rate w_en = (ve / (N + h),
+    -vn / (M + h), -ve tan(lat) / (N + h)) with the WGS-84 radii of curvature N (prime vertical)
+    and M (meridian)."""
+    sl, cl = math.sin(lat), math.cos(lat)
+    q = 1.0 - WGS84_E2 * sl * sl
+    n_h = WGS84_A / math.sqrt(q) + alt
+    m_h = WGS84_A * (1.0 - WGS84_E2) / (q * math.sqrt(q)) + alt
+    win_n, win_e, win_d = EARTH_RATE_RADPS * cl, 0.0, -EARTH_RATE_RADPS * sl
+    ten, tee, ted = ve / n_h, -vn / m_h, -ve * sl / (cl * n_h)
+    cn, ce, cd = 2.0 * win_n + ten, 2.0 * win_e + tee, 2.0 * win_d + ted  # 2 w_ie + w_en
+    # (2 w_ie + w_en) x v
+    kn, ke, kd = ce * vd - cd * ve, cd * vn - cn * vd, cn * ve - ce * vn
+    win_n, win_e, win_d = win_n + ten, win_e + tee, win_d + ted  # w_in = w_ie + w_en
+    sh, ch = math.sin(heading), math.cos(heading)
+    return (ch * kn + sh * ke, -sh * kn + ch * ke, kd,
+            ch * win_n + sh * win_e, -sh * win_n + ch * win_e, win_d)
+
+
+def oxts_to_level(heading_rad: float, pitch_rad: float, roll_rad: float,
+                  f_x: float, f_y: float, f_z: float, w_x: float, w_y: float, w_z: float,
+                  lat_rad: float, alt_m: float, vel_n: float, vel_e: float, vel_d: float) -> IsoKinematics:
+    """NCOM's specific force and inertial rates (OxTS body axes) with the packet's attitude,
+    position and velocity -> the car's kinematic acceleration and angular velocity relative to the
+    earth in the LEVEL frame (ISO intermediate system: x forward and y left in the horizontal
+    plane, z up; the frame of the body velocity `enu_to_body` gives), gravity, Coriolis, earth and
+    transport rate removed. With pitch p and roll r, f_level = Ry(p) Rx(r) f_body:
+      f_fwd = cos p f_x + sin p (sin r f_y + cos r f_z)
+      f_rgt = cos r f_y - sin r f_z
+      f_dn  = -sin p f_x + cos p (sin r f_y + cos r f_z)
+    then a = f_level + (0, 0, g) - (2 w_ie + w_en) x v and w = R w_body - w_in, and the one axis
+    flip (`oxts_to_iso`). At rest and level (f = (0, 0, -g)) this gives a = 0."""
+    sp, cp = math.sin(pitch_rad), math.cos(pitch_rad)
+    sr, cr = math.sin(roll_rad), math.cos(roll_rad)
+    kx, ky, kz, ix, iy, iz = _nav_terms(heading_rad, lat_rad, alt_m, vel_n, vel_e, vel_d)
+    t = sr * f_y + cr * f_z
+    a_f = cp * f_x + sp * t - kx
+    a_r = cr * f_y - sr * f_z - ky
+    a_d = -sp * f_x + cp * t + normal_gravity(lat_rad, alt_m) - kz
+    t = sr * w_y + cr * w_z
+    return oxts_to_iso(heading_rad, pitch_rad, roll_rad, a_f, a_r, a_d,
+                       cp * w_x + sp * t - ix, cr * w_y - sr * w_z - iy, -sp * w_x + cp * t - iz)
+
+
+def level_to_oxts(k: IsoKinematics, lat_rad: float, alt_m: float, vel_n: float, vel_e: float,
+                  vel_d: float) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The inverse of `oxts_to_level`: what an IMU with attitude (k.psi, k.pitch, k.roll) measures
+    for the level-frame kinematics in `k` (ISO, acc and rates relative to the earth). Returns
+    heading, pitch, roll (OxTS) and the specific force and inertial rate in OxTS body axes:
+    f_level = a - (0, 0, g) + (2 w_ie + w_en) x v, f_body = Rx(r)^T Ry(p)^T f_level; rates alike
+    with + w_in."""
+    h, p, r, a_f, a_r, a_d, w_f, w_r, w_d = iso_to_oxts(k)
+    sp, cp = math.sin(p), math.cos(p)
+    sr, cr = math.sin(r), math.cos(r)
+    kx, ky, kz, ix, iy, iz = _nav_terms(h, lat_rad, alt_m, vel_n, vel_e, vel_d)
+    u, v, w = a_f + kx, a_r + ky, a_d - normal_gravity(lat_rad, alt_m) + kz
+    f_x = cp * u - sp * w
+    t = sp * u + cp * w
+    f_y, f_z = cr * v + sr * t, -sr * v + cr * t
+    u, v, w = w_f + ix, w_r + iy, w_d + iz
+    t = sp * u + cp * w
+    return h, p, r, f_x, f_y, f_z, cp * u - sp * w, cr * v + sr * t, -sr * v + cr * t

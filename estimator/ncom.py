@@ -28,11 +28,43 @@ includes the earlier checksums (OxTS's decoder checks checksum 3 over bytes
 1..70 exactly like this). A 24-bit field of 0x800000 (-8388608) is OxTS's
 "invalid" marker: it decodes to NaN here and NaN encodes to it.
 
-Partial validity ("lose nothing that was valid"): batch A is trusted when
-checksum 1 matches, batch B when checksums 1 and 2 match, batch S when all
-three match. A packet whose checksum 1 fails carries nothing trusted and is
-rejected with `NcomError("checksum1")`; a later checksum failure yields the
-packet with `valid_b` / `valid_s` False (or raises in `strict` mode).
+What batch A holds (OxTS's definition; OxTS's decoder NComRxC.c, UpdateNav and
+Iso8855OutputsCompute, reads it so): the IMU's SPECIFIC FORCE, gravity included (a unit at
+rest and level reads z = -g, about -9.81 m/s^2, in these z-down axes), and its INERTIAL angular
+rate (the earth's rotation included), in OxTS body axes. The car's kinematic acceleration comes
+from them only with the attitude of batch B: `frames.oxts_to_level` (a = R(pitch, roll) f + g -
+Coriolis, as the decoder's ISO outputs). This module only decodes the fields as sent.
+
+Checksums. Batch A is trusted when checksum 1 matches, batch B when checksums 1 and 2 match,
+batch S when all three match. A packet whose checksum 1 fails carries nothing trusted and is
+rejected with `NcomError("checksum1")`; a later checksum failure yields the packet with
+`valid_b` / `valid_s` False (or raises in `strict` mode).
+
+OxTS's decoder as the reference (NComRxC.c, PktStatus / NComNewChars): it checks checksum 3
+only, over bytes 1..70 (so over batches A, B and S and the bytes of checksums 1 and 2), and
+a packet whose checksum 3 fails is not a packet at all: the parser moves on one byte looking
+for the next sync. Checksums 1 and 2 are never checked there (the header names their byte
+ranges, nothing uses them); so a packet with only checksum 1, or 1 and 2, valid updates
+nothing, not even time or accelerations, and checksum 3's validity does not depend on checksum
+2's (an error in batch B breaks both, as checksum 3 sums the same bytes). The NCOM
+description adds checksums 1 and 2 so a receiver can use batch A, or A and B, early.
+
+Our decision (estimator/core.py applies it, EstimatorStats counts it):
+- checksum 1 fails: nothing used (counted `checksum1`).
+- only checksum 1 valid (batch A only): the GPS time advances and the latest accelerations /
+  rates are kept; position, velocity and attitude are NOT updated, the status channel is not
+  read, and NO state is published (the packet has no attitude of its own to turn its specific
+  force into an acceleration, and its position would be the previous packet's, 10 ms old:
+  never published as a fresh full solution). Counted `partial_a_only`; the staleness timer
+  turns a run of them into an invalid state after `stale_after_ns`.
+- checksums 1 and 2 valid, 3 not: batches A and B are as trustworthy as in a complete packet
+  (checksum 2 covers every byte of both), so the state is published from them; the status
+  channel is not read (no GPS minute, no solution quality from it). Counted
+  `partial_no_status`. (OxTS's decoder drops such a packet whole; we keep the navigation
+  solution checksum 2 protects.)
+- the status channel is only ever read from a packet whose three checksums are all valid
+  (stricter than OxTS's decoder, which would take it from a packet whose checksum 3 passes even
+  with a wrong checksum 1 or 2).
 
 Navigation status values (OxTS): 0 nothing, 1 raw IMU, 2 initialising,
 3 locking, 4 locked, 5 unlocked, 6 expired, 10 status only, 11 internal,
@@ -345,7 +377,9 @@ class NcomDecoder:
 
 
 def channel0_quality(status: bytes) -> tuple[int, int, int]:
-    """(satellites, position mode, velocity mode) from status channel 0's data bytes."""
+    """(satellites, position mode, velocity mode) from status channel 0's data bytes (bytes 4, 5,
+    6). A byte with bit 7 set is OxTS's "not valid" for that field: -1 (not known) here."""
     _minutes, sats, pos_mode, vel_mode, _att = _CH0.unpack(bytes(status))
-    return sats, pos_mode, vel_mode
+    return (-1 if sats & 0x80 else sats, -1 if pos_mode & 0x80 else pos_mode,
+            -1 if vel_mode & 0x80 else vel_mode)
 

@@ -124,7 +124,8 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
         def note() -> str:
             st = core.decoder.stats if hasattr(core.decoder, "stats") else None
             return (f"published={core.stats.published} stale={core.stats.stale_published} "
-                    f"decoder={_stats_text(st)} rx_errors={rx_errors[0]} foreign={foreign[0]} {lat.text()}")
+                    f"decoder={_stats_text(st)} estimator={_stats_text(core.stats)} rx_errors={rx_errors[0]} "
+                    f"foreign={foreign[0]} {lat.text()}")
 
         def rx() -> None:
             while not shell.stop.is_set():

@@ -7,14 +7,20 @@ NCOM encoding itself (estimator/ncom.py). So estimator(emulator(truth)) equals
 truth to within the NCOM LSBs. No noise here: sensor noise belongs to
 simulator/sensors.py (the lockstep model); the UDP shell only sends these bytes.
 
-Assumptions: the plant is planar (pitch = roll = 0, vertical velocity 0, height
-= origin height); accelerations are kinematic body accelerations with gravity
-removed (ISO a_z = 0).
+What it sends is what an RT3000 sends (OxTS's NCOM definition, checked against OxTS's
+decoder NComRxC.c): batch A holds the IMU's specific force (gravity included: level and at
+rest, z reads -g, 9.8074 m/s^2 at the default origin) and its inertial angular rate (the earth's
+rotation included), in OxTS body axes; `frames.level_to_oxts` turns the plant's kinematics into
+those, with the attitude the caller gives (`roll_rad`, `pitch_rad`, ISO; the estimator removes
+it again with the packet's own attitude, `frames.oxts_to_level`).
+
+Assumptions: the plant is planar (pitch = roll = 0 unless the caller passes them, held
+constant: no roll or pitch rate; vertical velocity and acceleration 0, height = origin height);
+its accelerations are the kinematic ones in the level frame (ISO intermediate system).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,20 +56,26 @@ class NcomEmulator:
 
     def packet(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, vx_mps: float,
                vy_mps: float, yaw_rate_radps: float, ax_mps2: float = 0.0,
-               ay_mps2: float = 0.0) -> bytes:
-        """One 72-byte NCOM packet for the truth state at time t_ns (track frame, ISO axes)."""
+               ay_mps2: float = 0.0, *, roll_rad: float = 0.0, pitch_rad: float = 0.0) -> bytes:
+        """One 72-byte NCOM packet for the truth state at time t_ns (track frame, ISO axes; body
+        velocity, yaw rate and accelerations in the level frame; roll and pitch ISO 8855: roll
+        right side down positive, pitch nose down positive)."""
         ve, vn = frames.body_to_enu(vx_mps, vy_mps, psi_rad)
-        return self.packet_enu(t_ns, x_m, y_m, psi_rad, ve, vn, yaw_rate_radps, ax_mps2, ay_mps2)
+        return self.packet_enu(t_ns, x_m, y_m, psi_rad, ve, vn, yaw_rate_radps, ax_mps2, ay_mps2,
+                               roll_rad=roll_rad, pitch_rad=pitch_rad)
 
     def packet_enu(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, ve_mps: float, vn_mps: float,
-                   yaw_rate_radps: float, ax_mps2: float = 0.0, ay_mps2: float = 0.0) -> bytes:
+                   yaw_rate_radps: float, ax_mps2: float = 0.0, ay_mps2: float = 0.0, *,
+                   roll_rad: float = 0.0, pitch_rad: float = 0.0) -> bytes:
         """The same from the velocity in the track frame (east, north), as an INS measures it."""
         c = self.cfg
         gps_ms = c.gps_start_minutes * 60_000 + t_ns // 1_000_000
         minutes, time_ms = divmod(gps_ms, 60_000)
         lat, lon, alt = self._plane.to_geodetic(x_m, y_m, 0.0)
-        # ISO -> OxTS axes: frames.iso_to_oxts for a planar car (pitch = roll = 0, a_z = 0, only r)
-        heading = frames.wrap_angle(0.5 * math.pi - psi_rad)
+        # the plant's level-frame kinematics -> the IMU's specific force and inertial rate (OxTS axes)
+        heading, pitch, roll, fx, fy, fz, wx, wy, wz = frames.level_to_oxts(
+            frames.IsoKinematics(psi_rad, pitch_rad, roll_rad, ax_mps2, ay_mps2, 0.0, 0.0, 0.0, yaw_rate_radps),
+            lat, alt, vn_mps, ve_mps, 0.0)
         if self._count % max(c.channel0_every, 1) == 0:
             if 0 <= c.degrade_at_ns <= t_ns:
                 status = status_channel0(minutes, 4, POSITION_MODES["sps"], POSITION_MODES["sps"])
@@ -73,8 +85,8 @@ class NcomEmulator:
         else:
             channel, status = 1, _NO_STATUS  # innovations, all flagged "not valid"
         self._count += 1
-        return encode_ncom_fields(time_ms, ax_mps2, -ay_mps2, -0.0, 0.0, -0.0, -yaw_rate_radps, c.nav_status,
-                                  lat, lon, alt, vn_mps, ve_mps, -0.0, heading, -0.0, 0.0, channel, status)
+        return encode_ncom_fields(time_ms, fx, fy, fz, wx, wy, wz, c.nav_status,
+                                  lat, lon, alt, vn_mps, ve_mps, 0.0, heading, pitch, roll, channel, status)
 
     def from_plant(self, t_ns: int, x: np.ndarray, aux: np.ndarray) -> bytes:
         """Packet from the two-track plant's state and auxiliary vectors (vehicle/two_track.py)."""

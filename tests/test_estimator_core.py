@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from driftgate.bus.messages import VehicleFeedback
-from driftgate.estimator import frames
+from driftgate.estimator import frames, ncom
 from driftgate.estimator.core import EstimatorConfig, EstimatorCore
 from driftgate.estimator.ncom import NcomPacket, decode_ncom, encode_ncom
 from driftgate.simulator.ncom_emulator import NcomEmulator, NcomEmulatorConfig
@@ -115,8 +115,10 @@ def test_round_trip_within_quantisation(tr):
     # body velocity: 0.5e-4 per NED component plus the heading LSB times speed
     v_tol = 0.5e-4 * math.sqrt(2) + 0.5e-6 * math.hypot(vx, vy) + 1e-9
     assert abs(s.vx_mps - vx) <= v_tol and abs(s.vy_mps - vy) <= v_tol
-    assert abs(s.yaw_rate_radps - r) <= 0.5e-5 + 1e-12
-    assert abs(s.ax_mps2 - ax) <= 0.5e-4 + 1e-12 and abs(s.ay_mps2 - ay) <= 0.5e-4 + 1e-12
+    assert abs(s.yaw_rate_radps - r) <= 0.5e-5 + 1e-10  # + the earth's and transport rate, removed again
+    # half an LSB, plus the Coriolis term (2 Omega V, ~2e-3 m/s^2) recomputed from the quantised
+    # velocity and heading (<1e-8): the emulator adds gravity and Coriolis, the estimator removes them
+    assert abs(s.ax_mps2 - ax) <= 0.5e-4 + 1e-7 and abs(s.ay_mps2 - ay) <= 0.5e-4 + 1e-7
     assert math.isclose(s.speed_mps, math.hypot(s.vx_mps, s.vy_mps))
 
 
@@ -214,9 +216,11 @@ def test_old_batch_b_makes_state_stale_even_with_fresh_batch_a():
     for b, t in pkts[1:]:
         bad = bytearray(b)
         bad[40] ^= 0xFF  # batch B corrupted, batch A intact
-        s = es.on_ncom(bytes(bad), t)
+        assert es.on_ncom(bytes(bad), t) is None  # batch A only: never a fresh state
+    assert es.decoder.stats.errors["checksum2"] == 9 and es.stats.partial_a_only == 9
+    s = es.tick(90 * MS)  # the position is 90 ms old: re-published invalid
     assert s is not None and not s.valid and s.age_s == pytest.approx(0.09)
-    assert es.decoder.stats.errors["checksum2"] == 9
+    assert es.gps_time_s == pytest.approx(NcomEmulatorConfig().gps_start_minutes * 60.0 + 0.09)  # time went on
 
 
 @pytest.mark.parametrize("nav", [0, 1, 2, 3, 5, 6])
@@ -247,8 +251,8 @@ def test_ins_invalid_field_marker_drops_the_batch():
     es.on_ncom(*_stream(1)[0])
     p = decode_ncom(_stream(1, start=10 * MS)[0][0])
     nan_b = encode_ncom(NcomPacket(**{**{f: getattr(p, f) for f in p.__struct_fields__}, "heading_rad": math.nan}))
-    s = es.on_ncom(nan_b, 10 * MS)
-    assert s is not None and math.isfinite(s.psi_rad) and es.stats.nonfinite_batches == 1
+    assert es.on_ncom(nan_b, 10 * MS) is None  # no attitude of its own: no fresh state
+    assert es.last.seq == 1 and math.isfinite(es.last.psi_rad) and es.stats.nonfinite_batches == 1
 
 
 @settings(max_examples=300, deadline=None)
@@ -312,32 +316,71 @@ def test_rear_wheel_speed_joined_into_ins_state():
     assert s.valid and s.wheel_speed_valid and s.wheel_speed_rear_radps == 40.0
 
 
-# --- NCOM built byte by byte from the published layout (DESIGN.md), not from our encoder ----------
+# --- NCOM built byte by byte from the published layout (DESIGN.md, OxTS's NCOM description and the
+# packet indexes of OxTS's NComRxC.h), not from our encoder -------------------------------------------
+# byte 0 sync 0xE7; 1-2 u16 ms in the GPS minute; 3-11 acc x,y,z i24 LE 1e-4 m/s^2; 12-20 rate x,y,z
+# i24 1e-5 rad/s; 21 nav status; 22 checksum 1 = sum(1..21) mod 256; 23-30 lat f64 rad; 31-38 lon f64
+# rad; 39-42 alt f32 m; 43-51 vel N,E,D i24 1e-4 m/s; 52-60 heading, pitch, roll i24 1e-6 rad;
+# 61 checksum 2 = sum(1..60); 62 status channel; 63-70 its data; 71 checksum 3 = sum(1..70).
 def _i24(v: float, lsb: float) -> bytes:
     return int(round(v / lsb)).to_bytes(3, "little", signed=True)
 
 
-def _ncom_by_hand(time_ms: int, *, nav: int = 4, channel: int = 1, data: bytes = bytes(8), lat_deg: float = 48.1351,
-                  lon_deg: float = 11.5820, vel_n: float = 10.0) -> bytes:
+def _raw24(*counts: int) -> bytes:
+    return b"".join(int(c).to_bytes(3, "little", signed=True) for c in counts)
+
+
+def _ncom_raw(time_ms: int, *, acc: tuple = (1000, 0, -98100), rate: tuple = (0, 0, 0), nav: int = 4,
+              lat_deg: float = 48.1351, lon_deg: float = 11.5820, alt_m: float = 520.0,
+              vel: tuple = (100000, 0, 0), hpr: tuple = (0, 0, 0), channel: int = 1,
+              data: bytes = bytes(8)) -> bytearray:
+    """One packet from raw field counts (acc in 1e-4 m/s^2, rate 1e-5 rad/s, vel 1e-4 m/s, angles
+    1e-6 rad), all three checksums right."""
     import struct
 
     b = bytearray(72)
     b[0] = 0xE7
     b[1:3] = struct.pack("<H", time_ms)
-    b[3:12] = _i24(0.1, 1e-4) + _i24(0.0, 1e-4) + _i24(-9.81, 1e-4)
-    b[12:21] = _i24(0.0, 1e-5) * 3
+    b[3:12] = _raw24(*acc)
+    b[12:21] = _raw24(*rate)
     b[21] = nav
     b[22] = sum(b[1:22]) & 0xFF
     b[23:31] = struct.pack("<d", math.radians(lat_deg))
     b[31:39] = struct.pack("<d", math.radians(lon_deg))
-    b[39:43] = struct.pack("<f", 520.0)
-    b[43:52] = _i24(vel_n, 1e-4) + _i24(0.0, 1e-4) + _i24(0.0, 1e-4)
-    b[52:61] = _i24(0.0, 1e-6) * 3  # heading north
+    b[39:43] = struct.pack("<f", alt_m)
+    b[43:52] = _raw24(*vel)
+    b[52:61] = _raw24(*hpr)
     b[61] = sum(b[1:61]) & 0xFF
     b[62] = channel
     b[63:71] = data
     b[71] = sum(b[1:71]) & 0xFF
-    return bytes(b)
+    return b
+
+
+def _ncom_by_hand(time_ms: int, *, nav: int = 4, channel: int = 1, data: bytes = bytes(8), lat_deg: float = 48.1351,
+                  lon_deg: float = 11.5820, vel_n: float = 10.0) -> bytes:
+    """At rest-ish and level, heading north: acc (0.1, 0, -9.81), rates 0, v north `vel_n`."""
+    return bytes(_ncom_raw(time_ms, nav=nav, channel=channel, data=data, lat_deg=lat_deg, lon_deg=lon_deg,
+                           vel=(int(round(vel_n / 1e-4)), 0, 0)))
+
+
+def _parse(b: bytes) -> dict:
+    """The test's own reading of a packet by the same table (raw counts), checksums checked."""
+    import struct
+
+    assert len(b) == 72 and b[0] == 0xE7
+    for i in (22, 61, 71):
+        assert b[i] == sum(b[1:i]) & 0xFF, f"checksum at byte {i}"
+
+    def i24(o):
+        return int.from_bytes(b[o:o + 3], "little", signed=True)
+
+    return {"time_ms": struct.unpack_from("<H", b, 1)[0], "acc": tuple(i24(o) for o in (3, 6, 9)),
+            "rate": tuple(i24(o) for o in (12, 15, 18)), "nav": b[21],
+            "lat": struct.unpack_from("<d", b, 23)[0], "alt": struct.unpack_from("<f", b, 39)[0],
+            "vel": tuple(i24(o) for o in (43, 46, 49)), "hpr": tuple(i24(o) for o in (52, 55, 58)),
+            "channel": b[62], "minutes": struct.unpack_from("<I", b, 63)[0], "sats": b[67], "pos_mode": b[68],
+            "vel_mode": b[69]}
 
 
 def _channel0(minutes: int, sats: int, pos_mode: int, vel_mode: int = 6) -> bytes:
@@ -404,6 +447,186 @@ def test_a_packet_of_another_layout_never_stands_in_for_a_position():
     bad = bytearray(_ncom_by_hand(1020, channel=0, data=ch0))
     bad[61] ^= 0xFF  # checksum 2 fails: batch B of this packet not trusted
     bad[71] = sum(bad[1:71]) & 0xFF
-    s = es.on_ncom(bytes(bad), 20 * MS)
-    assert s is not None and abs(s.y_m - 10.0) < 0.1, s.y_m  # the last trusted position, 10 ms old
+    # batch A only: no state from it (ncom.py's partial-checksum policy); the last state is the real one
+    assert es.on_ncom(bytes(bad), 20 * MS) is None and es.stats.partial_a_only == 1
+    assert es.last.seq == 1 and abs(es.last.y_m - 10.0) < 0.1, es.last.y_m
+    s = es.tick(60 * MS)  # no full packet since 0 ms: re-published invalid, still at 10 m
+    assert s is not None and not s.valid and abs(s.y_m - 10.0) < 0.1
     assert s11 is None and es.stats.layout_ignored == 1
+
+
+# --- conformance with OxTS's NCOM definition (issue 10; OxTS's decoder NComRxC.c as the reference) ----
+# (a) batch A is specific force. The hand case: heading north (0), v = 10 m/s north, a left turn at
+# r = 0.8 rad/s, so the kinematic lateral acceleration is ay = V r = 8 m/s^2 (ISO, left), ax = 0;
+# the body rolls out of the turn, right side down: roll = +4 deg (OxTS and ISO alike). At 48.1351 deg,
+# 520 m: sin(lat) = 0.744721, sin(2 lat) = 0.994018,
+#   g0 = 9.780318 (1 + 5.3024e-3 * 0.744721^2 - 5.9e-6 * 0.994018^2) = 9.809023 m/s^2,
+#   g  = g0 / (1 + 520 / 6367435.68)^2 = 9.807421 m/s^2.
+# Coriolis (2 w_ie + w_en) x v for v = (10, 0, 0) NED: w = (2 W cos lat, -10 / (M + h), -2 W sin lat),
+# W = 7.2921151e-5 rad/s, M + h = 6371406.7 m: (0, -2 W sin(lat) 10, 100 / (M + h))
+#   = (0, -1.08612e-3, +1.5695e-5) m/s^2.
+# Level-frame specific force f = a - g + Coriolis (forward, right, down):
+#   (0, -8 - 0.00108612, -9.807421 + 0.0000157) = (0, -8.0010861, -9.8074049).
+# Body axes: f_b = Rx(4 deg)^T f, cos 4 deg = 0.99756405, sin 4 deg = 0.06975647:
+#   f_y = cos * -8.0010861 + sin * -9.8074049 = -8.6657259 -> -86657 LSB
+#   f_z = -sin * -8.0010861 + cos * -9.8074049 = -9.2253870 -> -92254 LSB
+# Rates: level (0, 0, -0.8) (z down: a left turn is negative) plus the navigation frame's inertial
+# rate W (cos lat, 0, -sin lat) + (0, -10 / (M + h), 0) = (4.8666e-5, -1.5695e-6, -0.8000543);
+# in body axes: x 4.8666e-5 -> 5 LSB, y = cos * -1.5695e-6 + sin * -0.8000543 = -0.0558105 -> -5581,
+# z = -sin * -1.5695e-6 + cos * -0.8000543 = -0.7981053 -> -79811. Roll 4 deg = 0.06981317 rad -> 69813.
+# Read as body axes without gravity (the old reading), ay = +8.6657: 0.666 m/s^2 off.
+ROLL4_ACC = (0, -86657, -92254)
+ROLL4_RATE = (5, -5581, -79811)
+ROLL4_HPR = (0, 0, 69813)
+
+
+def test_batch_a_is_specific_force_4_deg_of_roll_in_a_turn():
+    es = EstimatorCore(ORIGIN)
+    b = bytes(_ncom_raw(1000, acc=ROLL4_ACC, rate=ROLL4_RATE, hpr=ROLL4_HPR, channel=0, data=_channel0(100, 12, 6)))
+    s = es.on_ncom(b, 0)
+    assert s is not None and s.valid
+    assert decode_ncom(b).acc_y_mps2 == pytest.approx(-8.6657)  # what the body-axis reading took for -ay
+    # quantisation: half an LSB on f_y, f_z each, rotated: 0.5e-4 (cos 4 + sin 4) = 0.54e-4
+    assert s.ay_mps2 == pytest.approx(8.0, abs=0.54e-4) and s.ax_mps2 == pytest.approx(0.0, abs=0.54e-4)
+    assert s.yaw_rate_radps == pytest.approx(0.8, abs=0.54e-5)
+    assert s.vx_mps == pytest.approx(10.0, abs=1e-9) and s.speed_mps == pytest.approx(10.0, abs=1e-9)
+
+
+def test_the_emulator_sends_specific_force_like_a_real_unit():
+    """The same turn through the emulator (roll 4 deg given): the hand-derived raw counts (+-1 LSB for
+    the float path), and at rest on the flat plant z = -g = -9.807421 m/s^2 -> -98074 LSB with the
+    earth's rate W sin(lat) = 5.43e-5 rad/s -> -5 LSB about z (down), W cos(lat) = 4.87e-5 -> 5 LSB
+    on x when facing north."""
+    em = NcomEmulator(ORIGIN)
+    b = em.packet(0, 0.0, 0.0, math.pi / 2, 10.0, 0.0, 0.8, 0.0, 8.0, roll_rad=math.radians(4.0))
+    q = _parse(b)
+    assert q["hpr"] == ROLL4_HPR and q["vel"] == (100000, 0, 0) and q["nav"] == 4
+    assert all(abs(x - y) <= 1 for x, y in zip(q["acc"] + q["rate"], ROLL4_ACC + ROLL4_RATE)), (q["acc"], q["rate"])
+    s = EstimatorCore(ORIGIN).on_ncom(b, 0)
+    assert s.ay_mps2 == pytest.approx(8.0, abs=0.54e-4) and s.yaw_rate_radps == pytest.approx(0.8, abs=0.54e-5)
+    rest = _parse(NcomEmulator(ORIGIN).packet(0, 0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0))
+    assert rest["acc"] == (0, 0, -98074) and rest["rate"] == (5, 0, -5)
+
+
+@pytest.mark.parametrize("roll_deg,pitch_deg", [(4.0, 0.0), (-3.0, 2.0), (0.0, -5.0)])
+def test_roll_and_pitch_round_trip_through_emulator_and_estimator(roll_deg, pitch_deg):
+    """Kinematic accelerations and yaw rate come back to the quantisation with any roll / pitch (the
+    old body-axis reading was off by g sin(angle): 0.68 m/s^2 at 4 deg)."""
+    em, es = NcomEmulator(ORIGIN), EstimatorCore(ORIGIN)
+    x, y, psi, vx, vy, r, ax, ay = 12.0, -30.0, 2.5, 13.8 * math.cos(-0.7), 13.8 * math.sin(-0.7), 0.6, 0.3, 8.2
+    s = es.on_ncom(em.packet(0, x, y, psi, vx, vy, r, ax, ay, roll_rad=math.radians(roll_deg),
+                             pitch_rad=math.radians(pitch_deg)), 0)
+    tol = 0.5e-4 * 3 ** 0.5 + 1e-7  # three quantised body components rotated into one level axis
+    assert s.ax_mps2 == pytest.approx(ax, abs=tol) and s.ay_mps2 == pytest.approx(ay, abs=tol)
+    assert s.yaw_rate_radps == pytest.approx(r, abs=0.5e-5 * 3 ** 0.5 + 1e-9)
+    assert s.beta_rad == pytest.approx(-0.7, abs=1e-5) and s.speed_mps == pytest.approx(13.8, abs=1e-4)
+
+
+def test_normal_gravity_by_hand():
+    assert frames.normal_gravity(0.0, 0.0) == pytest.approx(9.780318, abs=1e-9)
+    # at the pole sin(2 lat) = 0: 9.780318 * 1.0053024
+    assert frames.normal_gravity(math.pi / 2, 0.0) == pytest.approx(9.780318 * 1.0053024, abs=1e-9)
+    assert frames.normal_gravity(math.radians(48.1351), 520.0) == pytest.approx(9.807421, abs=1e-6)
+    # below the ellipsoid the cube law: 100 m down at the equator, 9.780318 (1 - 100 / 6367435.68)^3
+    assert frames.normal_gravity(0.0, -100.0) == pytest.approx(9.780318 * (1 - 100 / 6367435.68) ** 3, abs=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-math.pi, math.pi), st.floats(-0.3, 0.3), st.floats(-0.3, 0.3), st.floats(-12.0, 12.0),
+       st.floats(-12.0, 12.0), st.floats(-2.0, 2.0), st.floats(-40.0, 40.0), st.floats(-40.0, 40.0),
+       st.floats(-1.4, 1.4), st.floats(-400.0, 4000.0))
+def test_level_to_oxts_inverts_oxts_to_level(psi, pitch, roll, ax, ay, r, vn, ve, lat, alt):
+    k = frames.IsoKinematics(psi, pitch, roll, ax, ay, 0.1, 0.02, -0.03, r)
+    h, p, rl, fx, fy, fz, wx, wy, wz = frames.level_to_oxts(k, lat, alt, vn, ve, 0.5)
+    back = frames.oxts_to_level(h, p, rl, fx, fy, fz, wx, wy, wz, lat, alt, vn, ve, 0.5)
+    assert abs(frames.wrap_angle(back.psi_rad - psi)) < 1e-12
+    got = (back.acc_x_mps2, back.acc_y_mps2, back.acc_z_mps2, back.rate_x_radps, back.rate_y_radps, back.rate_z_radps)
+    assert got == pytest.approx((ax, ay, 0.1, 0.02, -0.03, r), abs=1e-12)
+
+
+# (b) GPS time across the minute: test_a_channel_0_packet_that_opens_the_minute_does_not_count_the_minute_twice
+# above (bytes by hand). A late or repeated packet, a few ms back, is not a new minute either:
+def test_a_late_packet_is_not_a_new_minute():
+    es = EstimatorCore(ORIGIN)
+    es.on_ncom(_ncom_by_hand(30000, channel=0, data=_channel0(100, 12, 6)), 0)
+    es.on_ncom(_ncom_by_hand(30010), 10 * MS)
+    es.on_ncom(_ncom_by_hand(30000), 11 * MS)  # the 30000 ms packet again, late
+    assert es.gps_time_s == pytest.approx(100 * 60.0 + 30.0)  # no +60 s
+    es.on_ncom(_ncom_by_hand(30020), 20 * MS)
+    assert es.gps_time_s == pytest.approx(100 * 60.0 + 30.02)
+
+
+# (c) status 11 then a locked packet failing checksum 2:
+# test_a_packet_of_another_layout_never_stands_in_for_a_position above (bytes by hand).
+
+
+# (d) the status channel's position / velocity modes
+def test_channel_0_modes_and_satellites_read_from_the_bytes():
+    # channel 0: bytes 63-66 u32 GPS minutes, 67 satellites, 68 position mode, 69 velocity mode, 70
+    # orientation mode; bit 7 of 67..70 = "not valid" (OxTS)
+    b = bytes(_ncom_raw(1000, channel=0, data=bytes.fromhex("64000000" "0c" "06" "05" "00")))
+    p = decode_ncom(b)
+    assert ncom.gps_minutes_from_channel0(p.status) == 100
+    assert ncom.channel0_quality(p.status) == (12, 6, 5)  # 12 satellites, RTK integer, RTK float velocity
+    es = EstimatorCore(ORIGIN)
+    s = es.on_ncom(b, 0)
+    assert s.valid and s.position_mode == 6 and s.satellites == 12
+    # satellites 0x8C: bit 7 set, not valid (it would read 140): the quality is unknown, not valid
+    s = EstimatorCore(ORIGIN).on_ncom(bytes(_ncom_raw(1000, channel=0, data=bytes.fromhex("64000000" "8c" "06" "06" "00"))), 0)
+    assert not s.valid and s.satellites == -1 and s.position_mode == 6
+    s = EstimatorCore(ORIGIN).on_ncom(bytes(_ncom_raw(1000, channel=0, data=bytes.fromhex("64000000" "0c" "86" "06" "00"))), 0)
+    assert not s.valid and s.position_mode == -1
+
+
+def test_the_emulator_sends_status_4_with_rtk_integer_on_channel_0():
+    em = NcomEmulator(ORIGIN)
+    cfg = em.cfg
+    qs = [_parse(em.packet(k * 10 * MS, 1.0 * k, 0.0, 0.0, 10.0, 0.0, 0.0)) for k in range(20)]
+    assert all(q["nav"] == 4 for q in qs)
+    ch0 = [q for q in qs if q["channel"] == 0]
+    assert len(ch0) == 2  # every 10th packet
+    for q in ch0:
+        assert (q["sats"], q["pos_mode"], q["vel_mode"]) == (14, 6, 6)  # RTK integer position and velocity
+        assert q["minutes"] == cfg.gps_start_minutes
+    es = EstimatorCore(ORIGIN)
+    s = es.on_ncom(em.packet(200 * MS, 0.0, 0.0, 0.0, 10.0, 0.0, 0.0), 200 * MS)  # packet 20: channel 0
+    assert s.valid and s.position_mode == 6 and s.satellites == 14
+
+
+# the partial-checksum policy (estimator/ncom.py)
+def test_what_a_packet_with_only_some_checksums_valid_may_update():
+    es = EstimatorCore(ORIGIN)
+    north = 1.0 / 111_200.0  # about 1 m of latitude, in degrees
+    s = es.on_ncom(bytes(_ncom_raw(1000, channel=0, data=_channel0(100, 12, 6))), 0)
+    assert s.valid and s.seq == 1 and s.y_m == pytest.approx(0.0, abs=1e-6)
+    g0 = es.gps_time_s
+    # 1. checksum 1 wrong: nothing (not even time)
+    b = _ncom_raw(1010, acc=(50000, 0, -98100))
+    b[22] ^= 0x01
+    assert es.on_ncom(bytes(b), 10 * MS) is None and es.gps_time_s == g0
+    assert es.decoder.stats.errors["checksum1"] == 1
+    # 2. only checksum 1 valid: time advances, position / velocity / attitude never, no state
+    b = _ncom_raw(1020, lat_deg=48.1351 + 5000 * north, hpr=(1_000_000, 0, 0))
+    b[61] ^= 0x01  # checksum 2 wrong (and checksum 3, over it, fixed up: still not trusted)
+    b[71] = sum(b[1:71]) & 0xFF
+    assert es.on_ncom(bytes(b), 20 * MS) is None and es.stats.partial_a_only == 1
+    assert es.gps_time_s == pytest.approx(g0 + 0.02) and es.last.seq == 1
+    # 3. checksums 1 and 2 valid, 3 not: the state is published from batches A and B; its status channel
+    # (here SPS, 4 satellites, a new minute) is not read
+    b = _ncom_raw(1030, lat_deg=48.1351 + 2 * north, channel=0, data=_channel0(200, 4, 3))
+    b[71] ^= 0x01
+    s = es.on_ncom(bytes(b), 30 * MS)
+    assert s is not None and s.seq == 2 and s.y_m == pytest.approx(2.0, abs=0.05)
+    assert s.valid and s.position_mode == 6 and s.satellites == 12  # the quality of the last trusted channel 0
+    assert es.gps_time_s == pytest.approx(100 * 60.0 + 1.03) and es.stats.partial_no_status == 1
+    # a status-only packet failing checksum 3: nothing
+    b = _ncom_raw(1040, nav=10, channel=0, data=_channel0(300, 4, 3))
+    b[71] ^= 0x01
+    assert es.on_ncom(bytes(b), 40 * MS) is None and es.stats.partial_no_status == 2 and es.last.satellites == 12
+    # 4. a batch B off the earth that passed checksum 2 (garbage): counted, not a state
+    assert es.on_ncom(bytes(_ncom_raw(1050, alt_m=-7.0e6)), 50 * MS) is None and es.stats.implausible_batches == 1
+    assert es.on_ncom(bytes(_ncom_raw(1060, lat_deg=91.0)), 60 * MS) is None and es.stats.implausible_batches == 2
+    s = es.on_ncom(bytes(_ncom_raw(1070)), 70 * MS)
+    assert s.valid and s.seq == 3
+    d = es.decoder.stats
+    assert (d.complete, d.partial, d.rejected) == (4, 3, 1)
