@@ -14,6 +14,13 @@
   watchdog would trip); `source_seq` is the ins/state seq it was computed from.
 - `control/debug` every `debug_every` steps (0: never): tangent space, prediction, references
   (`debug_message`, also what `driftgate sim --rrd` draws).
+- The INS watch (`on_timer`, every 10 ms of the service's clock): in control, with no `ins/state`
+  at all for longer than `ins_timeout_ns` (40 ms: on the 10 ms ticks, the ABORT goes out at most
+  50 ms after the last state; the estimator dead, its process or its link: nothing else makes
+  the controller step), it commands ABORT (zero torque, no brake: the gateway's safe
+  stop brakes) every tick until states arrive again; the core then sees the gap in time and
+  latches its own ABORT. A silent INS with a live estimator is caught earlier: the estimator
+  publishes its last state as invalid and the core aborts on it.
 
 The service (controller/service.py) is this node plus Zenoh; the lockstep simulator calls it
 directly.
@@ -28,12 +35,13 @@ import numpy as np
 
 from driftgate.bus import messages as m
 
+TIMER_PERIOD_NS = 10_000_000  # the INS watch (`ControllerNode.on_timer`)
 DRIFT_MODES = frozenset(int(x) for x in (m.ControllerMode.DRIFT_ENTRY, m.ControllerMode.DRIFT, m.ControllerMode.EXIT))
 
 
 class ControllerNode:
     def __init__(self, core: Any, *, reset_on_activate: bool = True, debug_every: int = 0,
-                 debug_tangent_space: bool = True):
+                 debug_tangent_space: bool = True, ins_timeout_ns: int = 40_000_000):
         self.core = core
         self.reset_on_activate = reset_on_activate
         self.debug_every = int(debug_every)
@@ -48,6 +56,25 @@ class ControllerNode:
         self._was_handed_over = False
         self._in_control = False  # the last valid feedback: ACTIVE or SAFE_STOP applied
         self.shadow_aborts = 0
+        self.ins_timeout_ns = int(ins_timeout_ns)
+        self.last_ins_ns: int | None = None
+        self.last_ins_seq = 0
+        self.ins_lost_aborts = 0  # ABORT commands sent by the INS watch
+        self.ins_lost_at_ns: int | None = None  # when the watch first found the INS gone (this outage)
+
+    def on_timer(self, t_ns: int) -> m.ControlCommand | None:
+        """The INS watch (see the module docstring): an ABORT command, or None."""
+        last = self.last_ins_ns
+        if not self._in_control or last is None or t_ns - last <= self.ins_timeout_ns:
+            return None
+        if self.ins_lost_at_ns is None:
+            self.ins_lost_at_ns = t_ns
+        self.seq += 1
+        self.ins_lost_aborts += 1
+        self.mode = int(m.ControllerMode.ABORT)
+        steer = self.fb.steer_angle_rad if self.fb is not None and self.fb.valid else 0.0  # hold the wheel
+        return m.ControlCommand(t_ns=int(t_ns), seq=self.seq, steer_angle_rad=steer, engine_torque_nm=0.0,
+                                brake_torque_nm=0.0, mode=int(m.ControllerMode.ABORT), source_seq=self.last_ins_seq)
 
     def on_feedback(self, fb: m.VehicleFeedback) -> None:
         self.fb = fb
@@ -57,6 +84,8 @@ class ControllerNode:
 
     def on_ins(self, ins: m.InsState) -> tuple[m.ControlCommand, m.ControlDebug | None]:
         fb = self.fb or m.VehicleFeedback(t_ns=ins.t_ns, valid=False)
+        self.last_ins_ns, self.last_ins_seq = int(ins.t_ns), int(ins.seq)
+        self.ins_lost_at_ns = None
         core = self.core
         if not self._initialised or (self.reset_on_activate and self._handed_over and not self._was_handed_over):
             core.reset(ins, fb)

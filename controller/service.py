@@ -82,7 +82,7 @@ def warm_up(mission) -> None:
 
 def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
     from driftgate.controller.base import make_controller
-    from driftgate.controller.node import ControllerNode
+    from driftgate.controller.node import TIMER_PERIOD_NS, ControllerNode
     from driftgate.mission.build import build_mission
     from driftgate.mission.config import mission_with_overrides
 
@@ -139,9 +139,21 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
             else:
                 shell.beat(t, note=note)
 
+        def ins_watch(t: int) -> None:
+            """No ins/state for 50 ms while in control (the estimator dead): ABORT (node.on_timer)."""
+            cmd = node.on_timer(t)
+            if cmd is not None:
+                if node.ins_lost_at_ns == t:  # the first tick of this outage
+                    age = (t - node.last_ins_ns) * 1e-6 if node.last_ins_ns is not None else float("nan")
+                    print(f"controller: ABORT at t={t * 1e-9:.3f} s: no ins/state for {age:.1f} ms (the INS watch)",
+                          flush=True)
+                cmd_pub.put(m.encode(cmd))
+
         shell.subscribe("ins/state", on_ins)
         shell.subscribe("vehicle/feedback", lambda fb, _t: node.on_feedback(fb))
         shell.every(100_000_000, heartbeat, counted=False)
+        # publishes only when the INS is gone (then the lockstep's counts carry the commands)
+        shell.every(TIMER_PERIOD_NS, ins_watch, counted=False)
         print(f"controller: mission {mission.config.name}, core {type(node.core).__name__}, {cfg.clock.mode} clock",
               flush=True)
         shell.ready()

@@ -66,6 +66,10 @@ from .ncom import (
 )
 
 
+# a packet time that moves this much more (or less) than the arrival times: a time jump
+TIME_JUMP_MS = 100.0
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     stale_after_ns: int = 50_000_000  # 5 missed 100 Hz packets
@@ -110,6 +114,7 @@ class EstimatorStats:
         self.partial_a_only = 0  # checksum 2 failed: time and accelerations kept, no state published
         self.partial_no_status = 0  # checksum 3 failed: state from batches A and B, status channel unread
         self.time_gaps = 0  # consecutive packets whose GPS ms did not advance by 10 ms
+        self.time_jumps = 0  # packet time moved against the arrival times by > TIME_JUMP_MS: invalid
         self.rejected_quality = 0  # states published invalid: position mode, satellites, or no channel 0
         self.feedback_received = 0
 
@@ -131,6 +136,8 @@ class EstimatorCore:
         self._quality_t_ns = 0
         self._accepted_modes = frozenset(POSITION_MODES[m] for m in self.cfg.accepted_position_modes)
         self._prev_time_ms: int | None = None
+        self._prev_time_rx_ns: int | None = None
+        self._time_jump = False  # the current batch A's packet time jumped (see _update_time)
         self.gps_time_s: float | None = None  # seconds since the GPS epoch, once channel 0 was seen
         self._wheel: float = 0.0
         self._wheel_t_ns: int | None = None
@@ -170,7 +177,7 @@ class EstimatorCore:
         a_ok = _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps, p.rate_z_radps)
         if a_ok:
             if timed:
-                self._update_time(p.time_ms, minute_from_channel0)
+                self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
             self._a, self._a_t_ns = p, t_rx_ns
         else:
             st.nonfinite_batches += 1
@@ -222,10 +229,24 @@ class EstimatorCore:
 
     # --- internals ------------------------------------------------------------------------
 
-    def _update_time(self, time_ms: int, minute_from_channel0: bool = False) -> None:
+    def _update_time(self, time_ms: int, minute_from_channel0: bool = False, t_rx_ns: int | None = None) -> None:
         prev = self._prev_time_ms
         if prev is not None and (time_ms - prev) % 60000 != 10:
             self.stats.time_gaps += 1
+        # a packet-time jump: the INS's time moved (either way, mod the minute) by more than
+        # TIME_JUMP_MS beyond what the arrival times moved. Arrival jitter, a lost or a late packet
+        # stay far below it; a reset INS clock, a replayed or a forged packet do not. The state of
+        # that packet is published invalid (the controller aborts on it); the next consistent
+        # packet is valid again
+        self._time_jump = False
+        if prev is not None and t_rx_ns is not None and self._prev_time_rx_ns is not None:
+            moved = (time_ms - prev) % 60000
+            moved = moved - 60000 if moved > 30000 else moved
+            if abs(moved - (t_rx_ns - self._prev_time_rx_ns) * 1e-6) > TIME_JUMP_MS:
+                self._time_jump = True
+                self.stats.time_jumps += 1
+        if t_rx_ns is not None:
+            self._prev_time_rx_ns = t_rx_ns
         if self._gps_minutes is not None and prev is not None and prev - time_ms > 30000 and not minute_from_channel0:
             # the millisecond field wrapped into the next minute (it went back by more than half a
             # minute: a late or repeated packet, a few ms back, is not a new minute); a channel-0
@@ -272,7 +293,7 @@ class EstimatorCore:
         q = self._quality if self._quality is not None and t_ns - self._quality_t_ns <= cfg.quality_stale_after_ns \
             else None
         quality_ok = q is not None and q[1] in self._accepted_modes and q[0] >= cfg.min_satellites
-        valid = nav == NAV_LOCKED and not self._stale(t_ns)
+        valid = nav == NAV_LOCKED and not self._stale(t_ns) and not self._time_jump
         if valid and not quality_ok:
             self.stats.rejected_quality += 1
         w, w_ok, w_age = self._wheel_tuple(t_ns)

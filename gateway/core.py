@@ -6,6 +6,10 @@
          abort          the controller's own ABORT (mode 7: spin-out, stale or invalid input)
                         -> SAFE_STOP: the gateway's profile, latched, is the safe state
       2. finite         any NaN/inf field -> command dropped, last valid held (filters.all_finite)
+         plausible      a field beyond 1.5x its limit (|delta| > 0.89 rad, torque outside
+                        [-150, 1350] Nm, brake outside [-1, 3000] Nm): a broken controller, not a
+                        demand to saturate -> dropped like NaN (the controller itself never
+                        commands beyond the limits: measured on figure8 seeds 0-7)
       3. steer lock     |delta| <= 34 deg = 0.5934 rad                        (filters.saturate)
       4. steer rate     |d delta/dt| <= 3 rad/s on the gateway's t_ns        (filters.RateLimiter)
       5. engine torque  [-100, 900] Nm                                        (filters.saturate)
@@ -99,6 +103,10 @@ class GatewayConfig:
             raise ValueError("safe-stop rates must be positive and the hold non-negative")
 
 
+# a command field beyond this multiple of its limit is implausible: dropped, not saturated
+PLAUSIBLE_FACTOR = 1.5
+
+
 class ShapedCommand(msgspec.Struct, frozen=True, kw_only=True):
     """What the gateway sends to the car: limited set-points and the drift-mode state."""
 
@@ -116,6 +124,7 @@ class GatewayCounters:
     def __init__(self) -> None:
         self.commands_rx = 0
         self.rejected_nonfinite = 0
+        self.rejected_range = 0  # beyond the plausibility envelope (PLAUSIBLE_FACTOR x the limits)
         self.rejected_sequence = 0
         self.ignored_not_active = 0
         self.clipped = dict.fromkeys(LIMITS, 0)
@@ -129,7 +138,7 @@ class GatewayCounters:
 
     @property
     def commands_rejected(self) -> int:
-        return self.rejected_nonfinite + self.rejected_sequence + self.ignored_not_active
+        return self.rejected_nonfinite + self.rejected_range + self.rejected_sequence + self.ignored_not_active
 
 
 class GatewayCore:
@@ -194,14 +203,21 @@ class GatewayCore:
 
     # --- the chain ----------------------------------------------------------------------------
 
+    def _plausible(self, cmd: ControlCommand) -> bool:
+        c, k = self.cfg, PLAUSIBLE_FACTOR
+        return (abs(cmd.steer_angle_rad) <= k * c.steer_lock_rad
+                and k * c.engine_torque_min_nm <= cmd.engine_torque_nm <= k * c.engine_torque_max_nm
+                and -1.0 <= cmd.brake_torque_nm <= k * c.brake_max_nm)
+
     def on_command(self, cmd: ControlCommand, t_ns: int) -> ShapedCommand:
         n = self.counters
         n.commands_rx += 1
         c = self.cfg
         finite = all_finite(cmd.steer_angle_rad, cmd.engine_torque_nm, cmd.brake_torque_nm)
+        plausible = finite and self._plausible(cmd)
 
-        # 1. watchdog: sequence and freshness
-        trip = self.watchdog.on_command(cmd.seq, t_ns, payload_ok=finite)
+        # 1. watchdog: sequence and freshness (a dropped command is no sign of life)
+        trip = self.watchdog.on_command(cmd.seq, t_ns, payload_ok=plausible)
         if trip is not None:
             if trip != "timeout":
                 n.rejected_sequence += 1
@@ -214,9 +230,12 @@ class GatewayCore:
             n.controller_aborts += 1
             self._enter_safe_stop(t_ns)
 
-        # 2. NaN / inf: drop, hold the last valid set-points
+        # 2. NaN / inf, or beyond the plausibility envelope: drop, hold the last valid set-points
         if not finite:
             n.rejected_nonfinite += 1
+            return self._frame(t_ns)
+        if not plausible:
+            n.rejected_range += 1
             return self._frame(t_ns)
 
         # 3.-6. limits, in order

@@ -175,6 +175,7 @@ class SimCar:
                                 driver_steer_torque_nm=sc.sim.driver_steer_torque_nm)
         self.gear = world.vp_plant.drivetrain.drift_gear_ratio
         self.feedback_dropout_ns = int(round(sc.sim.feedback_dropout_at_s * 1e9))
+        self.ins_dropout_ns = int(round(sc.sim.ins_dropout_at_s * 1e9))
         self.set_points = (float(x0[tt.S_DELTA]), 0.0, float(driver_brake_nm))
         self.wheel_meas = 0.0  # rear wheel speed of the last feedback cycle
         self.encode_errors = 0
@@ -187,9 +188,11 @@ class SimCar:
 
     # --- the INS --------------------------------------------------------------------------------
     def ncom_packet(self, t_ns: int) -> bytes:
-        """The INS sample at t_ns as the 72 NCOM bytes the RT3000 would send."""
+        """The INS sample at t_ns as the 72 NCOM bytes the RT3000 would send; b"" (nothing sent)
+        once the scenario's INS dropout began (`sim.ins_dropout_at_s`)."""
         p = self.plant
-        return self.ncom.packet_enu(t_ns, *self.sensors.ins_sample(p.x, p.aux))
+        pkt = self.ncom.packet_enu(t_ns, *self.sensors.ins_sample(p.x, p.aux))
+        return b"" if self.ins_dropout_ns and t_ns >= self.ins_dropout_ns else pkt
 
     # --- the ECU --------------------------------------------------------------------------------
     def feedback_frames(self, t_ns: int) -> list[tuple[int, bytes]]:

@@ -68,7 +68,9 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
             if kind == FEEDBACK:
                 port.feedback(car.feedback_frames(t), t)
             else:
-                port.ncom(car.ncom_packet(t), t)
+                pkt = car.ncom_packet(t)
+                if pkt:  # b"": the INS is silent (fault injection)
+                    port.ncom(pkt, t)
             car.apply(port.ecu_time(t), t)
             if kind == INS:
                 port.truth(car.truth(t))

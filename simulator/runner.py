@@ -32,6 +32,7 @@ from driftgate.controller.base import ControllerCore, make_controller
 from driftgate.controller.node import ControllerNode
 from driftgate.estimator.core import EstimatorConfig, EstimatorCore
 from driftgate.gateway.codec import Codec
+from driftgate.controller.node import TIMER_PERIOD_NS as CONTROLLER_TIMER_NS
 from driftgate.gateway.node import TIMER_PERIOD_NS, GatewayNode, GatewayNodeConfig
 from driftgate.vehicle import two_track as tt
 
@@ -44,6 +45,7 @@ from .truthlog import LOG_BOOL_COLUMNS, LOG_FLOAT_COLUMNS, LOG_INT_COLUMNS, Trut
 from .world import World, build_world, expected_duration_s
 
 ESTIMATOR_TICK_NS = 10_000_000  # the estimator service's staleness check
+CONTROLLER_TICK_NS = CONTROLLER_TIMER_NS  # the controller service's INS watch
 PRE_ROLL_NS = 500_000_000  # a drift start: the hand-over runs this long before time 0
 
 
@@ -95,6 +97,7 @@ class Chain:
         self.gw_timer = PeriodicTimer(TIMER_PERIOD_NS)
         self.est_timer = PeriodicTimer(ESTIMATOR_TICK_NS)
         self.op_timer = PeriodicTimer(op.PERIOD_NS, op.PHASE_NS)
+        self.ctrl_timer = PeriodicTimer(CONTROLLER_TICK_NS)
         self.events: list[str] = []
 
     def _see(self, name: str, msg) -> None:
@@ -116,6 +119,10 @@ class Chain:
             ins = self.est.tick(t)
             if ins is not None:
                 self._ins_state(ins, t)
+        if self.ctrl_timer.due(t):
+            cmd = self.ctrl.on_timer(t)
+            if cmd is not None:
+                self._command(cmd, t)
         if self.op_timer.due(t):
             arm = self.op.on_timer(t)
             if arm is not None:
@@ -154,6 +161,9 @@ class Chain:
     def _ins_state(self, ins: m.InsState, t: int) -> None:
         self._see("ins/state", ins)
         cmd, debug = self.ctrl.on_ins(ins)
+        self._command(cmd, t, debug)
+
+    def _command(self, cmd: m.ControlCommand, t: int, debug: m.ControlDebug | None = None) -> None:
         self._see("control/command", cmd)
         if debug is not None:
             self._see("control/debug", debug)
@@ -182,10 +192,12 @@ def run(
     progress: Callable[[float, float], None] | None = None,
     observer: Callable[[str, msgspec.Struct], None] | None = None,
     debug_every: int = 0,
+    chain_cls: Callable[..., Chain] | None = None,
 ) -> SimResult:
     """Run one scenario through the whole chain. `observer(name, msg)` sees every wire message
     (see `Chain`); `debug_every` > 0 makes the controller produce control/debug as its service
-    does (for a Rerun recording). `controller` replaces the mission's controller core."""
+    does (for a Rerun recording). `controller` replaces the mission's controller core; `chain_cls`
+    the Chain (with Chain's arguments: the fault injections of simulator/faults.py)."""
     wall0 = time.perf_counter()
     world = world or build_world(sc)
     traj = world.traj
@@ -203,7 +215,7 @@ def run(
     drift_start = sc.sim.start == "drift"
     t0 = -PRE_ROLL_NS if drift_start else 0
     arm_at = t0 + int(round(sc.sim.arm_at_s * 1e9)) if not drift_start else t0
-    chain = Chain(car, est, node, gw, op.OperatorScript(arm_at, name="sim"), truth_log, observer,
+    chain = (chain_cls or Chain)(car, est, node, gw, op.OperatorScript(arm_at, name="sim"), truth_log, observer,
                   progress=None if progress is None else (lambda t: progress(t, t_max)))
     drive(car, chain, period_ns=period_ns, feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000, t0_ns=t0,
           hold_until_ns=0)

@@ -95,6 +95,8 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     feedback_dropout_at_s: float = 0.0
     # fault injection: the INS solution degrades to SPS with 4 satellites from then on (0: never)
     ins_degrade_at_s: float = 0.0
+    # fault injection: the INS stops sending (its NCOM stream, UDP) from then on (0: never)
+    ins_dropout_at_s: float = 0.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -195,6 +197,7 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.driver_steer_torque_nm": (-327.68, 327.67),
     "sim.feedback_dropout_at_s": (0.0, 3600.0),
     "sim.ins_degrade_at_s": (0.0, 3600.0),
+    "sim.ins_dropout_at_s": (0.0, 3600.0),
     "plant.sensors.ins_lever_arm_x_m": (-5.0, 5.0),
     "plant.sensors.ins_lever_arm_y_m": (-5.0, 5.0),
     "plant.uncertainty.random_frac": (0.0, 0.3),

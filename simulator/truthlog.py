@@ -94,8 +94,11 @@ class TruthLog:
         c["path_done"][k] = mt.progress_done
         self.n = k + 1
         self.entered = self.entered or in_drift
-        if self.entered and (abs(beta) > SPIN_BETA_RAD or abs(mt.e) > SPIN_LATERAL_M):
-            self.spun_out = True  # spun out: abort
+        # spun out: the sideslip beyond SPIN_BETA_RAD, or the path lost while the controller drives
+        # (after the gateway left ACTIVE the car stops where it is: its safe stop leaves the path)
+        if self.entered and (abs(beta) > SPIN_BETA_RAD
+                             or (abs(mt.e) > SPIN_LATERAL_M and tr.gateway_mode == MODE_ACTIVE)):
+            self.spun_out = True
         if mt.progress_done and tr.speed_mps < 0.1:
             self.rest_rows += 1
             self.completed = self.rest_rows >= REST_ROWS

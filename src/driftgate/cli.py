@@ -22,6 +22,8 @@ import json
 import math
 import os
 import sys
+
+import msgspec
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -122,6 +124,38 @@ def cmd_scenarios(args) -> int:
     for name, sc in BUILTINS.items():
         print(f"{name:14s} {sc.description}")
     return 0
+
+
+def cmd_faults(args) -> int:
+    import json
+
+    from driftgate.simulator import faults as fl
+
+    names = [n.strip() for n in (args.only or "").split(",") if n.strip()]
+    unknown = [n for n in names if n not in {f.name for f in fl.FAULTS}]
+    if unknown:
+        print(f"driftgate: error: faults: --only {', '.join(unknown)}: expected fault names from: "
+              + ", ".join(f.name for f in fl.FAULTS), file=sys.stderr)
+        return 2
+    if not 5.0 <= args.at <= 40.0:
+        print(f"driftgate: error: faults: --at {args.at}: expected 5..40 s (mid-drift on the figure-eight)",
+              file=sys.stderr)
+        return 2
+    run = fl.run_all(names or None, at_s=args.at,
+                     progress=lambda r: print(f"faults: {r.fault}: {r.outcome}", file=sys.stderr, flush=True))
+    text = fl.table(run.results)
+    print(text, end="")
+    failed = [r.fault for r in run.results if not r.ok]
+    print(f"\n{len(run.results)} faults injected at t={args.at:g} s (mid-drift) in {run.wall_s:.1f} s; "
+          + (f"FAILED: {', '.join(failed)}" if failed else "every one ended in its defined state"))
+    if args.out:
+        from pathlib import Path
+
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "faults.md").write_text(text)
+        (out / "faults.json").write_text(json.dumps([msgspec.to_builtins(r) for r in run.results], indent=2))
+    return 1 if failed else 0
 
 
 def cmd_sweep(args) -> int:
@@ -281,6 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("scenarios", help="list the built-in scenarios")
     sp.add_argument("--keys", action="store_true", help="list every --set key and its type")
     sp.set_defaults(func=cmd_scenarios)
+
+    sp = sub.add_parser("faults", help="inject every fault mid-drift into the one chain; print fault -> detected "
+                                       "after -> reaction -> outcome (simulator/faults.py)")
+    sp.add_argument("--at", type=float, default=20.0, help="injection time, simulated s (default 20: mid-drift)")
+    sp.add_argument("--only", default="", help="comma-separated fault names (default: all)")
+    sp.add_argument("--out", default="out/faults", help="writes faults.md and faults.json here ('' = nowhere)")
+    sp.set_defaults(func=cmd_faults)
 
     sp = sub.add_parser("sweep", help="grid or Monte Carlo over scenario keys, in parallel")
     scenario_args(sp)
