@@ -26,7 +26,10 @@ rather than blocks, on a client that does not keep up (Zenoh's default congestio
 puts); each message carries a `seq`, so such a client sees and counts its own gaps.
 
 Stops on SIGTERM/SIGINT and with its parent under `driftgate up` (PR_SET_PDEATHSIG). On the car
-this is the systemd unit `driftgate-router.service`.
+this is the systemd unit `driftgate-router.service` (Type=notify): READY=1 once both sessions are
+open — listening on every `--listen` and `--mesh` endpoint — and the relay's subscriptions are
+declared; WATCHDOG=1 from the main loop while the relay's sender thread is alive; STOPPING=1 on
+SIGTERM/SIGINT.
 """
 
 from __future__ import annotations
@@ -38,12 +41,17 @@ import os
 import signal
 import sys
 import threading
+import time
 
 import zenoh
 
 from driftgate.bus import keys
+from driftgate.bus import log as _log
+from driftgate.bus import sdnotify
 from driftgate.bus import session as zs
 from driftgate.bus.service import die_with_parent
+
+log = _log.get("router")
 
 
 RELAY_QUEUE = 20_000  # samples between the mesh and the router (~10 s of the car's traffic)
@@ -156,9 +164,10 @@ def main(argv: list[str] | None = None) -> int:
         try:
             zs.check_endpoint(ep, allow_non_loopback=args.allow_non_loopback)
         except zs.ConfigError as exc:
-            print(f"driftgate: error: {exc}", file=sys.stderr)
+            _log.error_line(str(exc))
             return 2
     stop = threading.Event()
+    status_next = [0.0]
     die_with_parent()
     if args.sched_priority or args.cpus:
         from driftgate.bus.service import RealtimeSection, apply_realtime
@@ -166,11 +175,19 @@ def main(argv: list[str] | None = None) -> int:
         try:
             cpus = [int(c) for c in args.cpus.split(",") if c.strip()]
         except ValueError:
-            print(f"driftgate: error: --cpus {args.cpus!r}: expected CPU numbers, e.g. 0,1", file=sys.stderr)
+            _log.error_line(f"--cpus {args.cpus!r}: expected CPU numbers, e.g. 0,1")
             return 2
-        print(f"router: {apply_realtime(RealtimeSection(sched_priority=args.sched_priority, cpus=cpus))}", flush=True)
+        said = apply_realtime(RealtimeSection(sched_priority=args.sched_priority, cpus=cpus))
+        (log.warning if "refused" in said else log.info)("%s", said)
+    notifier = sdnotify.process_notifier()
+    keepalive = sdnotify.Keepalive(notifier)
+
+    def on_signal(signum, _frame) -> None:
+        stop.set()
+        notifier.stopping(f"router: stopping ({signal.Signals(signum).name})")
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, on_signal)
     mesh = relay = None
     try:
         # a client that does not keep up: drop at once rather than hold the relay's sender
@@ -180,21 +197,28 @@ def main(argv: list[str] | None = None) -> int:
             mesh = zs.open_session("peer", listen=args.mesh, allow_non_loopback=args.allow_non_loopback,
                                    lowlatency=True)
     except Exception as exc:  # e.g. the port is taken
-        print(f"driftgate: error: router: {exc}", file=sys.stderr)
+        _log.error_line(f"router: {exc}")
         return 1
     if mesh is not None:
         relay = Relay(mesh, router)
+        keepalive.checks.append(relay._sender.is_alive)
     gc.collect()
     gc.freeze()
-    print(f"router: listening on {', '.join(args.listen)}"
-          + (f"; relaying the mesh on {', '.join(args.mesh)}" if args.mesh else ""), flush=True)
+    said = f"listening on {', '.join(args.listen)}" + (f"; relaying the mesh on {', '.join(args.mesh)}"
+                                                        if args.mesh else "")
+    notifier.ready(f"router: {said}")  # both sessions listen, the relay's subscriptions are declared
+    log.info("%s", said)
     try:
-        while not stop.wait(0.5):
-            pass
+        while not stop.wait(0.5 if not keepalive.enabled else min(0.5, keepalive.period_ns * 1e-9 / 2)):
+            keepalive.tick(time.monotonic_ns())
+            if relay is not None and notifier.enabled and time.monotonic() >= status_next[0]:
+                status_next[0] = time.monotonic() + 5.0
+                notifier.status(f"router: relayed {relay.out} out ({relay.dropped} dropped), {relay.inbound} in")
     finally:
+        notifier.stopping("router: stopping")
         if relay is not None:
             relay.close()
-            print(f"router: relayed {relay.out} messages out ({relay.dropped} dropped), {relay.inbound} in", flush=True)
+            log.info("relayed %d messages out (%d dropped), %d in", relay.out, relay.dropped, relay.inbound)
             mesh.close()
         router.close()
     return 0

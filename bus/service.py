@@ -37,7 +37,6 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
-import sys
 import threading
 import time
 import tomllib
@@ -47,7 +46,9 @@ from typing import Any, Callable, Literal, TypeVar
 import msgspec
 
 from driftgate.bus import keys
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
+from driftgate.bus import sdnotify
 from driftgate.bus import session as zs
 from driftgate.bus.clock import CLOCK_KEY, Counts, MonotonicClock, PeriodicTimer, SimClock
 from driftgate.bus.health import ErrorCounters, HeartbeatPublisher, decode_counted
@@ -180,19 +181,23 @@ def write_config(cfg: msgspec.Struct, path: str | Path) -> Path:
 
 def service_main(config_path: str, typ: type[C], check: Callable[[C, str], None], run: Callable[[C], int]) -> int:
     """What `driftgate <service> --config FILE` runs: load and check the config strictly (one line
-    and exit status 2 on any problem), then `run(cfg)`."""
-    import sys
-
+    `driftgate: error: ...` on standard error and exit status 2 on any problem: the units'
+    RestartPreventExitStatus=2, a broken config is not restarted in a loop), then `run(cfg)`."""
     try:
         cfg = load_config(config_path, typ)
         check(cfg, f"config {config_path}")
     except ConfigFileError as exc:
-        print(f"driftgate: error: {exc}", file=sys.stderr)
+        _log.error_line(str(exc))
         return 2
     return run(cfg)
 
 
 MAX_SCHED_PRIORITY = 49
+
+
+def realtime_refused(said: str) -> bool:
+    """`apply_realtime`'s line says something was refused (logged as a warning)."""
+    return "refused" in said
 
 
 def apply_realtime(rt: RealtimeSection) -> str:
@@ -265,8 +270,8 @@ class CountedPublisher:
             if dt > self.SLOW_NS:
                 self.slow_puts += 1
                 if self.slow_puts <= 50:
-                    print(f"{self.service}: a put of {self._key} held the caller {dt * 1e-6:.1f} ms at monotonic "
-                          f"{w0 * 1e-9:.3f} s", flush=True)
+                    _log.get(self.service).warning("a put of %s held the caller %.1f ms at monotonic %.3f s",
+                                                   self._key, dt * 1e-6, w0 * 1e-9)
         else:
             self._pub.put(payload)
         if self._counts is not None:
@@ -288,9 +293,18 @@ class Shell:
 
     `role`: "participant" (a service or tool on the control path; in sim-clock mode it follows
     the time master's clock and answers its protocol) or "master" (the simulator: it sets the time
-    itself). In wall-clock mode the role does not matter."""
+    itself). In wall-clock mode the role does not matter.
 
-    def __init__(self, name: str, cfg: ServiceConfig, *, install_signals: bool = True, role: str = "participant"):
+    systemd (bus/sdnotify.py; a no-op unless started by a `Type=notify` unit): `ready()` sends
+    READY=1 — the service calls it once its session is open, its subscriptions are declared and
+    its own I/O is set up; from then on the service loop sends WATCHDOG=1 at half of WatchdogSec
+    (`run_timers` on a timer of its own, under the service's lock, so a hung handler or a hung
+    loop stops it; services with a loop of their own call `keepalive_tick`); threads handed to
+    `watch_thread` must be alive for it. SIGTERM/SIGINT and `close` send STOPPING=1. A shell made
+    with `install_signals=False` (a tool inside another process, a test) never notifies."""
+
+    def __init__(self, name: str, cfg: ServiceConfig, *, install_signals: bool = True, role: str = "participant",
+                 notifier: sdnotify.Notifier | None = None):
         self.name = name
         self.cfg = cfg
         self.vehicle = cfg.vehicle
@@ -311,6 +325,12 @@ class Shell:
         self._participants: tuple[str, ...] = ()
         self._seen_ready: set[str] = set()
         self._closed = False
+        self.log = _log.get(name)
+        if notifier is None:
+            notifier = sdnotify.process_notifier() if install_signals else sdnotify.Notifier({})
+        self.notifier = notifier
+        self.keepalive = sdnotify.Keepalive(self.notifier)
+        self._status_next = 0
         if install_signals:
             log_long_gc(name)
         if install_signals and threading.current_thread() is threading.main_thread():
@@ -318,7 +338,8 @@ class Shell:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, self._on_signal)
             if cfg.realtime != RealtimeSection():
-                print(f"{name}: {apply_realtime(cfg.realtime)}", flush=True)
+                said = apply_realtime(cfg.realtime)
+                (self.log.warning if realtime_refused(said) else self.log.info)("%s", said)
         z = cfg.zenoh
         self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None,
                                        allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency)
@@ -372,10 +393,15 @@ class Shell:
 
     def run_timers(self) -> None:
         """The service's main loop until `stop`: fire the timers on the wall clock (a simulated
-        clock fires them from its own callback; then this only waits)."""
+        clock fires them from its own callback; then this only waits, and keeps systemd's watchdog
+        fed while it can take the service's lock)."""
         if self.simulated:
             while not self.stop.wait(0.2):
-                pass
+                if self.keepalive.enabled and self.lock.acquire(timeout=0.5):
+                    try:
+                        self.keepalive_tick()
+                    finally:
+                        self.lock.release()
             return
         while not self.stop.is_set():
             t = self.now()
@@ -460,6 +486,23 @@ class Shell:
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
         self.stop.set()
+        self.notifier.stopping(f"{self.name}: stopping ({signal.Signals(signum).name})")
+
+    # --- systemd --------------------------------------------------------------------------------
+    def keepalive_tick(self) -> None:
+        """From the service's own loop: WATCHDOG=1 when half of WatchdogSec has passed since the
+        last one (and every watched thread is alive). Never raises."""
+        self.keepalive.tick(time.monotonic_ns())
+
+    def _keepalive_timer(self, _t: int) -> None:
+        # on the run_timers grid at the keep-alive period: every firing sends (not rate-limited
+        # again: a timer that fires a little early must not skip a beat)
+        self.keepalive.next_ns = 0
+        self.keepalive_tick()
+
+    def watch_thread(self, thread: threading.Thread) -> None:
+        """systemd's watchdog is fed only while `thread` (a receive loop) is alive."""
+        self.keepalive.checks.append(thread.is_alive)
 
     def fail(self, exc: BaseException) -> None:
         """A fatal error in a callback (e.g. the core raised): print it, remember it, stop. The
@@ -468,21 +511,27 @@ class Shell:
 
         if self.failed is None:
             self.failed = exc
-            print(f"{self.name}: fatal error in a callback:", file=sys.stderr, flush=True)
-            traceback.print_exception(exc, file=sys.stderr)
-            sys.stderr.flush()
+            self.log.error("fatal error in a callback: %r\n%s", exc,
+                           "".join(traceback.format_exception(exc)).rstrip("\n"))
         self.stop.set()
 
-    def ready(self) -> None:
-        """Call once set-up (imports, numba warm-up, world, subscriptions) is done, right before the
-        service loop: see `freeze_heap`. In the lockstep protocol: from now on this participant
-        answers (its subscriptions are declared)."""
+    def ready(self, status: str = "") -> None:
+        """Call once set-up (imports, numba warm-up, world, subscriptions, the service's own I/O:
+        a CAN bus, a UDP socket, a Rerun sink) is done, right before the service loop: see
+        `freeze_heap`. In the lockstep protocol: from now on this participant answers (its
+        subscriptions are declared). Under systemd: READY=1 (with `status` as STATUS=), and the
+        watchdog's keep-alives start (wall clock: a timer of the service loop)."""
         freeze_heap()
         with self.lock:
             self._ready = True
             self._seen_ready.add(self.name)
             self._update_linked()
             self._ack()
+        self.notifier.ready(status or f"{self.name}: running")
+        if self.keepalive.enabled:
+            self.keepalive_tick()
+            if not self.simulated:
+                self.every(self.keepalive.period_ns, self._keepalive_timer, counted=False)
 
     def key(self, name: str) -> str:
         return keys.key(self.vehicle, name)
@@ -515,8 +564,7 @@ class Shell:
                         on_msg(msg, t)
                 except Exception as exc:  # never let a callback raise into zenoh's thread
                     if self.errors.count(f"callback/{name}") == 1:
-                        print(f"{self.name}: callback on {name} raised (counted as callback/{name}): {exc!r}",
-                              file=sys.stderr, flush=True)
+                        self.log.error("callback on %s raised (counted as callback/%s): %r", name, name, exc)
                 if counted:
                     self.counts.consume(name)
                     self._ack()
@@ -531,14 +579,21 @@ class Shell:
         if t_ns < self._hb_next:
             return
         self._hb_next = t_ns + self._hb_period_ns
+        text = note() if callable(note) else note
         self.heartbeat.beat(t_ns, status, decode_errors=self.errors.total,
-                            deadline_misses=self.deadline_misses, note=note() if callable(note) else note)
+                            deadline_misses=self.deadline_misses, note=text)
+        if self.notifier.enabled:  # `systemctl status` shows the heartbeat's note (1 Hz at most)
+            w = time.monotonic_ns()
+            if w >= self._status_next:
+                self._status_next = w + 1_000_000_000
+                self.notifier.status(f"{_HEALTH_WORD.get(status, status)} {text}")
 
     def close(self) -> None:
         self.stop.set()
+        self.notifier.stopping(f"{self.name}: stopping")
         with self.lock:
             self._closed = True
-        print(f"{self.name}: garbage collections while running: {gc_summary()}", flush=True)
+        self.log.info("garbage collections while running: %s", gc_summary())
         for ent in reversed(self._entities):
             try:
                 ent.undeclare()
@@ -553,6 +608,9 @@ class Shell:
             self.session.close()
         except Exception:
             pass
+
+
+_HEALTH_WORD = {m.HEALTH_OK: "ok", m.HEALTH_DEGRADED: "degraded", m.HEALTH_FAULT: "fault"}
 
 
 class _Input:
@@ -628,8 +686,8 @@ def log_long_gc(service: str, threshold_ms: float = 5.0) -> None:
         n, total, worst = GC_STATS.get(gen, (0, 0.0, 0.0))
         GC_STATS[gen] = (n + 1, total + dt_ms, max(worst, dt_ms))
         if dt_ms > threshold_ms:
-            print(f"{service}: gc generation {gen} took {dt_ms:.1f} ms (collected {info.get('collected')})",
-                  flush=True)
+            _log.get(service).warning("gc generation %d took %.1f ms (collected %s)", gen, dt_ms,
+                                      info.get("collected"))
 
     gc.callbacks.append(cb)
 
@@ -657,8 +715,8 @@ class InputGapLog:
         gap = now_ns - self.last
         if self.enabled and self.last and gap > self.limit_ns and self.left > 0:
             self.left -= 1
-            print(f"{self.service}: no {self.what} for {gap * 1e-6:.1f} ms before t={now_ns * 1e-9:.3f} s{detail}",
-                  flush=True)
+            _log.get(self.service).warning("no %s for %.1f ms before t=%.3f s%s", self.what, gap * 1e-6,
+                                           now_ns * 1e-9, detail)
         self.last = now_ns
 
 

@@ -19,11 +19,13 @@ import time
 
 import msgspec
 
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus.service import (ConfigFileError, InputGapLog, LatencyWindow, ServiceConfig, Shell, check_config,
                                    service_main)
 
 SERVICE = "controller"
+log = _log.get(SERVICE)
 
 
 class ControllerServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -90,7 +92,7 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
     if cfg.warm_up:
         t0 = time.perf_counter()
         warm_up(mission)
-        print(f"controller: warm-up {time.perf_counter() - t0:.2f} s", flush=True)
+        log.info("warm-up %.2f s", time.perf_counter() - t0)
     node = ControllerNode(make_controller(mission), reset_on_activate=cfg.reset_on_activate,
                           debug_every=cfg.debug_every, debug_tangent_space=cfg.debug_tangent_space)
 
@@ -124,8 +126,8 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
             loop["worst_ms"] = max(loop["worst_ms"], lat_ms)
             if w1 - w0 > cfg.deadline_s * 1e9:
                 shell.deadline_misses += 1
-                print(f"controller: deadline miss: step {node.steps} (mode {cmd.mode}) {lat_ms:.1f} ms from "
-                      f"ins/state receive to publish", flush=True)
+                log.warning("deadline miss: step %d (mode %s) %.1f ms from ins/state receive to publish",
+                            node.steps, cmd.mode, lat_ms)
             if debug is not None:
                 try:
                     dbg_pub.put(m.encode(debug))
@@ -142,9 +144,9 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
         shell.subscribe("ins/state", on_ins)
         shell.subscribe("vehicle/feedback", lambda fb, _t: node.on_feedback(fb))
         shell.every(100_000_000, heartbeat, counted=False)
-        print(f"controller: mission {mission.config.name}, core {type(node.core).__name__}, {cfg.clock.mode} clock",
-              flush=True)
-        shell.ready()
+        said = f"mission {mission.config.name}, core {type(node.core).__name__}, {cfg.clock.mode} clock"
+        log.info("%s", said)
+        shell.ready(f"controller: {said}")  # warmed up, subscriptions declared
         shell.run_timers()
         return 1 if shell.failed else 0
     finally:

@@ -17,6 +17,7 @@ import socket
 
 import msgspec
 
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.bus.service import (
@@ -33,6 +34,7 @@ from driftgate.bus.service import (
 )
 
 SERVICE = "estimator"
+log = _log.get(SERVICE)
 
 
 class EstimatorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -109,11 +111,16 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
     shell = shell or Shell(SERVICE, cfg)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        sock.bind((cfg.ncom_host, cfg.ncom_port))
+        try:
+            sock.bind((cfg.ncom_host, cfg.ncom_port))
+        except OSError as exc:  # the port is taken, the INS-facing address is not (yet) configured
+            log.error("cannot bind NCOM udp %s:%s: %s", cfg.ncom_host, cfg.ncom_port, exc.strerror or exc)
+            return 1
         sock.settimeout(0.1)
         pub = shell.publisher("ins/state")
         shell.subscribe("vehicle/feedback", lambda fb, _t: core.on_feedback(fb))
-        print(f"estimator: NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}, {cfg.clock.mode} clock", flush=True)
+        said = f"NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}, {cfg.clock.mode} clock"
+        log.info("%s", said)
         rx_errors = [0]
         foreign = [0]  # datagrams from another sender than ncom_source: dropped, counted
         source = ncom_source(cfg)
@@ -141,8 +148,8 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
                 if source is not None and (sender[0] != source[0] or (source[1] is not None and sender[1] != source[1])):
                     foreign[0] += 1  # not the INS: never decoded, never a state
                     if foreign[0] in (1, 10, 100, 1000) or foreign[0] % 10000 == 0:
-                        print(f"estimator: {foreign[0]} datagram(s) from {sender[0]}:{sender[1]}, not the INS "
-                              f"({cfg.ncom_source}): dropped", flush=True)
+                        log.warning("%d datagram(s) from %s:%s, not the INS (%s): dropped", foreign[0], sender[0],
+                                    sender[1], cfg.ncom_source)
                     continue
                 w0 = time.monotonic_ns()
                 gaps.arrived(w0, f" (packet {core.decoder.stats.received + 1})")
@@ -164,8 +171,10 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
 
         shell.every(int(cfg.stale_republish_s * 1e9), tick)
         shell.every(100_000_000, heartbeat, counted=False)
-        threading.Thread(target=rx, name="estimator-ncom-rx", daemon=True).start()
-        shell.ready()
+        th = threading.Thread(target=rx, name="estimator-ncom-rx", daemon=True)
+        th.start()
+        shell.watch_thread(th)
+        shell.ready(f"estimator: {said}")  # the UDP socket bound, the subscription declared
         shell.run_timers()
         return 1 if shell.failed else 0
     finally:

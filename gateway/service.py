@@ -23,11 +23,13 @@ import time
 
 import can
 
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus.service import (ConfigFileError, InputGapLog, LatencyWindow, ServiceConfig, Shell, check_config,
                                    service_main)
 
 SERVICE = "gateway"
+log = _log.get(SERVICE)
 
 
 class GatewayServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -96,7 +98,11 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
     keys.can_key(cfg.vehicle, cfg.can_channel)  # a valid key chunk (checked at config load too)
     bus = None
     try:
-        bus = open_bus(cfg, shell)
+        try:
+            bus = open_bus(cfg, shell)
+        except (can.CanError, OSError, ValueError) as exc:  # no such interface, link down, a bad channel
+            log.error("cannot open the CAN bus %s/%s: %s", cfg.can_interface, cfg.can_channel, exc)
+            return 1
         fb_pub = shell.publisher("vehicle/feedback")
         st_pub = shell.publisher("gateway/status", express=False)
         lat = LatencyWindow()
@@ -112,8 +118,8 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
                     node.send_errors += failed
 
         def say_events() -> None:
-            for line in node.events:
-                print(f"gateway: {line}", flush=True)
+            for line in node.events:  # a safe stop is a warning; arming, a hand-back to the driver: info
+                (log.warning if line.startswith("SAFE_STOP") else log.info)("%s", line)
             node.events.clear()
 
         def on_command(msg: m.ControlCommand, t: int) -> None:
@@ -134,7 +140,10 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
             while not shell.stop.is_set():
                 try:
                     msg = bus.recv(timeout=0.1)
-                except can.CanOperationError:
+                except can.CanOperationError as exc:
+                    if not shell.stop.is_set():  # the bus failed under us: systemd's watchdog restarts us
+                        log.error("CAN receive failed on %s/%s: %s; no more feedback", cfg.can_interface,
+                                  cfg.can_channel, exc)
                     return
                 if msg is None:
                     continue
@@ -165,9 +174,13 @@ def run(cfg: GatewayServiceConfig, shell: Shell | None = None) -> int:
         shell.subscribe("operator/arm", on_arm)
         shell.every(TIMER_PERIOD_NS, timer)
         shell.every(100_000_000, heartbeat, counted=False)
-        threading.Thread(target=can_rx, name="gateway-can-rx", daemon=True).start()
-        print(f"gateway: CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock", flush=True)
-        shell.ready()
+        rx = threading.Thread(target=can_rx, name="gateway-can-rx", daemon=True)
+        rx.start()
+        shell.watch_thread(rx)
+        said = f"CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock"
+        log.info("%s", said)
+        # ready: the CAN bus open, the receive thread running, the subscriptions declared
+        shell.ready(f"gateway: {said}")
         shell.run_timers()
         return 1 if shell.failed else 0
     finally:

@@ -16,16 +16,17 @@ from __future__ import annotations
 
 import collections
 import ipaddress
-import sys
 import threading
 import urllib.parse
 from typing import Any
 
 from driftgate.bus import keys
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus.service import ConfigFileError, ServiceConfig, Shell, check_config, now_ns, service_main
 
 SERVICE = "monitor"
+log = _log.get(SERVICE)
 # what the monitor reads: the key table's entries it is a reader of
 TOPICS = tuple(s.name for s in keys.subscribed_by("monitor") if not s.is_family)
 
@@ -150,7 +151,10 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
         for name in TOPICS:
             shell.subscribe(name, make_cb(name))
         where = bridge.grpc_uri or cfg.rrd_path
-        print(f"monitor: streaming {', '.join(TOPICS)} of {cfg.vehicle} to {where}", flush=True)
+        log.info("streaming %s of %s to %s", ", ".join(TOPICS), cfg.vehicle, where)
+        # ready: the sinks open (gRPC server listening / .rrd file created), the track drawn, the
+        # subscriptions declared; the keep-alives come from the loop below
+        shell.ready(f"monitor: streaming to {where}")
         period_ns = int(cfg.flush_period_s * 1e9)
         next_flush = now_ns() + period_ns
         while not shell.stop.is_set():
@@ -167,6 +171,7 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
                 bridge.flush_scalars()
                 next_flush = t + period_ns
             shell.beat(t, m.HEALTH_OK, note=f"received={sum(core.counts.values())} dropped={dropped[0]}")
+            shell.keepalive_tick()
         return 0
     finally:
         shell.stop.set()
@@ -180,7 +185,7 @@ def _run_reporting_sink_errors(cfg: MonitorServiceConfig) -> int:
     try:
         return run(cfg)
     except (ValueError, RuntimeError, OSError) as exc:  # a sink that cannot be opened
-        print(f"driftgate: error: monitor: {exc}", file=sys.stderr)
+        _log.error_line(f"monitor: {exc}")
         return 1
 
 

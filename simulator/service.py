@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import socket
-import sys
 import threading
 import time
 
@@ -33,6 +32,7 @@ import can
 import msgspec
 
 from driftgate.bus import keys
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.bus.service import (
@@ -48,6 +48,7 @@ from driftgate.bus.service import (
 )
 
 SERVICE = "simulator"
+log = _log.get(SERVICE)
 DEFAULT_PARTICIPANTS = ("gateway", "estimator", "controller")
 
 
@@ -155,9 +156,8 @@ class SimClockPort(_Port):
         self.cond.wait_quiescent(self.step, self.shell.stop)
         self.wait_ns += time.monotonic_ns() - w0
         self.waits += 1
-        log = self.cond.log
-        while self.logged < len(log):
-            print(f"simulator: {log[self.logged]}", flush=True)
+        while self.logged < len(self.cond.log):
+            log.warning("%s", self.cond.log[self.logged])  # a participant late, gone or caught up
             self.logged += 1
 
     def instant(self, t: int) -> None:
@@ -202,7 +202,7 @@ class WallClockPort(_Port):
         dt = time.monotonic_ns() - w0
         if dt > self.SLOW_NS and self.slow_logged < 50:
             self.slow_logged += 1
-            print(f"simulator: {what} took {dt * 1e-6:.1f} ms at monotonic {w0 * 1e-9:.3f} s", flush=True)
+            log.warning("%s took %.1f ms at monotonic %.3f s", what, dt * 1e-6, w0 * 1e-9)
 
     def ncom(self, packet: bytes, t: int) -> None:
         self._timed("sending the NCOM packet", super().ncom, packet, t)
@@ -232,7 +232,7 @@ class WallClockPort(_Port):
         lag = sh.now() - target
         if lag > 10_000_000 and self.late_logged < 50:
             self.late_logged += 1
-            print(f"simulator: {lag * 1e-6:.1f} ms behind real time at t={t * 1e-9:.3f} s", flush=True)
+            log.warning("%.1f ms behind real time at t=%.3f s", lag * 1e-6, t * 1e-9)
         if lag > self.max_lag_ns:
             self.overruns += 1
             sh.deadline_misses = self.overruns
@@ -243,7 +243,7 @@ class WallClockPort(_Port):
         if late > self.SLOW_NS and self.slow_logged < 50 and target - self.last_late_ns > 100_000_000:
             self.slow_logged += 1  # the first late wake-up of a burst (the next ones catch up)
             self.last_late_ns = target
-            print(f"simulator: woke {late * 1e-6:.1f} ms late at monotonic {target * 1e-9:.3f} s", flush=True)
+            log.warning("woke %.1f ms late at monotonic %.3f s", late * 1e-6, target * 1e-9)
 
     def instant(self, t: int) -> None:
         self._pace(t)
@@ -264,8 +264,8 @@ class WallClockPort(_Port):
             w2 = time.monotonic_ns()
             if w2 - w0 > self.SLOW_NS and self.slow_logged < 50:
                 self.slow_logged += 1
-                print(f"simulator: a plant step took {(w2 - w0) * 1e-6:.1f} ms (waiting for the lock "
-                      f"{(w1 - w0) * 1e-6:.1f} ms) at monotonic {w0 * 1e-9:.3f} s", flush=True)
+                log.warning("a plant step took %.1f ms (waiting for the lock %.1f ms) at monotonic %.3f s",
+                            (w2 - w0) * 1e-6, (w1 - w0) * 1e-6, w0 * 1e-9)
             done += n
             if done < n_ticks:
                 self._pace(t + done * 1_000_000)
@@ -345,9 +345,10 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
             port = SimClockPort(*args, conductor=cond, clock_pub=clock_pub, **common)
         else:
             port = WallClockPort(*args, substep=cfg.substep_ticks, max_lag_ns=int(cfg.max_lag_s * 1e9), **common)
-        shell.ready()
-        print(f"simulator: scenario {sc.name}, NCOM -> udp {cfg.ncom_host}:{cfg.ncom_port}, "
-              f"CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock", flush=True)
+        said = (f"scenario {sc.name}, NCOM -> udp {cfg.ncom_host}:{cfg.ncom_port}, "
+                f"CAN {cfg.can_interface}/{cfg.can_channel}, {cfg.clock.mode} clock")
+        shell.ready(f"simulator: {said}")
+        log.info("%s", said)
         if simulated and not _start(cfg, shell, cond, clock_pub):
             return 1
         hb = {"n": 0}
@@ -360,12 +361,13 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
                 port.instant(t)
                 hb["n"] += 1
                 shell.beat(shell.now(), note=lambda: _note(port, car, cond))
+                shell.keepalive_tick()  # systemd's watchdog, from the drive loop itself
 
         drive(car, _Beating(), period_ns=int(round(1e9 / sc.sim.control_rate_hz)),
               feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000)
         return 1 if shell.failed else 0
     except FloatingPointError as exc:
-        print(f"simulator: {exc}; stopping", file=sys.stderr, flush=True)
+        log.error("%s; stopping", exc)
         return 1
     finally:
         shell.stop.set()
@@ -393,14 +395,14 @@ def _start(cfg: SimulatorConfig, shell: Shell, cond, clock_pub) -> bool:
     hello = m.encode(m.SimClock(t_ns=0, step=0, hello=True, participants=list(cfg.participants)))
     while not shell.stop.is_set():
         clock_pub._pub.put(hello)  # not counted: hellos are the protocol's, not data
+        shell.keepalive_tick()
         linked = set(cond.linked())
         if linked >= set(cfg.participants):
-            print(f"simulator: participants linked: {', '.join(cfg.participants)}; simulated time starts", flush=True)
+            log.info("participants linked: %s; simulated time starts", ", ".join(cfg.participants))
             return True
         if time.monotonic() > deadline:
             missing = sorted(set(cfg.participants) - linked)
-            print(f"simulator: start-up timeout: not linked after {cfg.startup_timeout_s:.0f} s: {missing}",
-                  file=sys.stderr, flush=True)
+            log.error("start-up timeout: not linked after %.0f s: %s", cfg.startup_timeout_s, missing)
             return False
         shell.stop.wait(0.05)
     return False

@@ -36,6 +36,7 @@ configuration and subscribe `drift/amg/**`.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import signal
@@ -47,6 +48,7 @@ import time
 from pathlib import Path
 
 from driftgate.bus import keys
+from driftgate.bus import log as _log
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.bus.service import ENV_PARENT_PID, ClockSection, RealtimeSection, ZenohSection, write_config
@@ -150,6 +152,8 @@ class Children:
 
     def start_cmd(self, name: str, argv: list[str], log: Path) -> subprocess.Popen:
         env = dict(os.environ, PYTHONUNBUFFERED="1", **{ENV_PARENT_PID: str(os.getpid())})
+        for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):  # systemd's, if any, is not theirs
+            env.pop(k, None)
         fh = open(log, "wb")
         self._logs.append(fh)
         # Each service in its own session, as systemd gives each unit its own cgroup: with the
@@ -222,8 +226,12 @@ class _StartupFailed(RuntimeError):
     pass
 
 
-def _say(msg: str) -> None:
-    print(f"up: {msg}", flush=True)
+_LOG = _log.get("up")
+
+
+def _say(msg: str, level: int = logging.INFO) -> None:
+    """One line `up: MSG` of the supervisor's output (standard output below ERROR)."""
+    _LOG.log(level, "%s", msg)
 
 
 class _Supervision:
@@ -280,31 +288,30 @@ def main(args, probe=None) -> int:
     from driftgate.simulator.scenario import ScenarioError, apply_overrides, load_scenario
 
     if not args.sim:
-        print("driftgate: error: up: only simulation is supported here; pass --sim "
-              "(on the car systemd starts each service, see deploy/)", file=sys.stderr)
+        _log.error_line("up: only simulation is supported here; pass --sim "
+                        "(on the car systemd starts each service, see deploy/)")
         return EXIT_USAGE
     overrides = list(args.set or [])
     try:
         sc = apply_overrides(load_scenario(args.scenario), overrides)
     except ScenarioError as exc:
-        print(f"driftgate: error: {exc}", file=sys.stderr)
+        _log.error_line(str(exc))
         return EXIT_USAGE
     if sc.sim.start != "standstill":
-        print("driftgate: error: up --sim: sim.start must be 'standstill' (the emulated ECU hands over from rest)",
-              file=sys.stderr)
+        _log.error_line("up --sim: sim.start must be 'standstill' (the emulated ECU hands over from rest)")
         return EXIT_USAGE
     clock = getattr(args, "clock", "sim") or "sim"
     if clock not in ("sim", "wall"):
-        print(f"driftgate: error: up: --clock {clock}: expected sim or wall", file=sys.stderr)
+        _log.error_line(f"up: --clock {clock}: expected sim or wall")
         return EXIT_USAGE
     if probe is not None and clock != "wall":
-        print("driftgate: error: up: latency probes need --clock wall", file=sys.stderr)
+        _log.error_line("up: latency probes need --clock wall")
         return EXIT_USAGE
     err = link_args_error(args.endpoint, args.ncom_port)
     if err is None and args.duration < 0:
         err = f"--duration {args.duration}: expected seconds >= 0"
     if err is not None:
-        print(f"driftgate: error: up: {err}", file=sys.stderr)
+        _log.error_line(f"up: {err}")
         return EXIT_USAGE
     simulated = clock == "sim"
     endpoint = args.endpoint or zs.loopback_endpoint(zs.free_tcp_port())
@@ -424,7 +431,7 @@ def main(args, probe=None) -> int:
             probe.detach()
             probe.finish(hbs, st)
     except _StartupFailed as exc:
-        print(f"driftgate: error: up: {exc}", file=sys.stderr)
+        _log.error_line(f"up: {exc}")
         rc = 1
     finally:
         codes = children.stop(skip=("router",))
@@ -438,7 +445,7 @@ def main(args, probe=None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
     if sup is None or sup.log.n == 0:
-        print("driftgate: up: no truth recorded; no metrics written", file=sys.stderr)
+        _log.get().error("up: no truth recorded; no metrics written")
         return rc or 1
     from driftgate.simulator.metrics import compute_metrics
 
@@ -455,14 +462,14 @@ def main(args, probe=None) -> int:
 
         pq.write_table(pa.table(log), out / "log.parquet")
     except Exception as exc:  # the metrics are what the contract asks for
-        print(f"up: log.parquet not written: {exc}", file=sys.stderr)
+        _say(f"log.parquet not written: {exc}", logging.ERROR)
     _say(f"recorded {sup.log.n} truth rows ({log['t'][-1]:.1f} s simulated); wrote {out / 'metrics.json'}")
     for key in ("max_lateral_error_m", "max_sideslip_rad", "max_heading_error_rad", "spun_out", "completed"):
         val = metrics[key]
         _say(f"  {key:24s} {val:.3f}" if isinstance(val, float) and not math.isnan(val) else f"  {key:24s} {val}")
     if dead_services:
         names = ", ".join(f"{n} (exit status {c})" for n, c in dead_services)
-        print(f"driftgate: up: service died: {names}", file=sys.stderr)
+        _log.get().error("up: service died: %s", names)
     return rc
 
 
@@ -486,7 +493,7 @@ def _watch_state(sup: _Supervision, shell, seen: dict) -> None:
         _say(f"gateway {m.MODE_NAMES[st.state]}"
              + (f" ({st.safe_stop_reason}; watchdog trips {st.watchdog_trips}, rejected {st.commands_rejected}, "
                 f"frame timeouts {st.frame_timeouts}, crc {st.crc_errors}, counter {st.counter_errors})"
-                if st.state == m.MODE_SAFE_STOP else ""))
+                if st.state == m.MODE_SAFE_STOP else ""), logging.WARNING if st.state == m.MODE_SAFE_STOP else logging.INFO)
         if st.state == m.MODE_ACTIVE:
             _say("gateway ACTIVE: driving the scenario")
     if tr is not None and tr.controller_mode != seen.get("mode"):
@@ -500,7 +507,8 @@ def _end_check(args, sup: _Supervision, shell, children: Children, dead_services
     for n, c in dead:
         if n not in [d[0] for d in dead_services]:
             dead_services.append((n, c))
-            _say(f"service {n} exited with status {c}: the others keep running until the car is at rest")
+            _say(f"service {n} exited with status {c}: the others keep running until the car is at rest",
+                 logging.WARNING)
     with shell.lock:
         done, why = sup.log.done, sup.log.reason
         rest = sup.rest_since_t
