@@ -137,8 +137,12 @@ def secure_router(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "driftgate.bus.router", "--listen", ep, "--mesh", mesh_ep,
                              "--secrets", str(sec.dir)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        line = proc.stdout.readline()
-        assert "authentication and access control on" in line, line
+        lines = []
+        while proc.poll() is None and len(lines) < 20:
+            lines.append(proc.stdout.readline())
+            if "authentication and access control on" in lines[-1]:
+                break
+        assert "authentication and access control on" in lines[-1], lines
         yield sec, ep, mesh_ep
     finally:
         terminate(proc)
