@@ -8,7 +8,9 @@ released): the car is armed only while the operator holds it.
   it until the controller's command stream is fresh, and keeps asking). Letting go of an ARMED
   or ACTIVE car sends a disarm at once (the gateway's dead-man would do it 0.5 s later): ACTIVE
   -> SAFE_STOP. A latched gateway (SAFE_STOP, an e-stop, the driver's take-over) refuses the
-  arm, and letting go then sends nothing: only `disarm` clears a latch. One key holder at a time:
+  arm, and letting go then sends nothing: only `disarm` clears a latch. One press arms once: a
+  gateway that leaves ARMED / ACTIVE while the key is held (a safe stop, a restart that brought
+  it back OFF) is not armed again; the tool says so and exits 1. One key holder at a time:
   an ARM request while ACTIVE is a step back, i.e. a safe stop.
 - `disarm` sends OFF for `--hold` seconds (default 0.5): SAFE_STOP -> OFF, ACTIVE -> SAFE_STOP,
   and it clears a latch (e-stop, the driver's take-over).
@@ -111,9 +113,18 @@ def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, acti
         seq = 0
         t_end = None if hold is None else time.monotonic() + hold
         say(f"{action} on {endpoint} ({'held until Ctrl-C' if hold is None else f'for {hold:.1f} s'})")
+        engaged = False  # the gateway was ARMED / ACTIVE on this press of the key
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             state = view.state()
             if action == "arm":
+                if state in (m.MODE_ARMED, m.MODE_ACTIVE):
+                    engaged = True
+                elif engaged:
+                    # the gateway left ARMED / ACTIVE under the held key (a safe stop, a restarted
+                    # gateway that came back OFF): one press arms once; a restart never re-arms
+                    say(f"gateway {m.MODE_NAMES.get(state, state)} while the key was held: not re-arming "
+                        "(release the key and arm again)")
+                    return 1
                 request = m.MODE_ACTIVE if activate and state in (m.MODE_ARMED, m.MODE_ACTIVE) else m.MODE_ARMED
             else:
                 request = m.MODE_OFF if action == "disarm" else m.MODE_SAFE_STOP

@@ -149,6 +149,8 @@ class GatewayNode:
         self.decode_errors = 0  # malformed Zenoh payloads (set by the shell)
         self.events: list[str] = []  # log lines (SAFE_STOP with its cause); the shell prints and clears
         self._last_operator_ns: int | None = None
+        self._held_at_start: bool | None = None  # the operator's key was held when this gateway started
+        self.refused_held_key = 0
         self._last_core_t = -(1 << 62)
         self._prev_state = self.core.state
         self._next_status: int | None = None
@@ -169,8 +171,25 @@ class GatewayNode:
         return frames
 
     def on_operator(self, msg: m.OperatorArm, t_ns: int) -> None:
+        prev = self._last_operator_ns
         self._last_operator_ns = t_ns
         t = self._core_time(t_ns)
+        # a restart never re-arms: a key held since before this gateway started (its first message
+        # is not the first of a press, seq > 1) arms nothing until the gateway has seen it
+        # released (an OFF request, or no message for operator_stale_ns); an e-stop or a disarm
+        # always passes
+        arm = msg.request in (m.MODE_ARMED, m.MODE_ACTIVE)
+        if self._held_at_start is None:
+            self._held_at_start = arm and msg.seq > 1
+        elif self._held_at_start and (msg.request == m.MODE_OFF or (
+                prev is not None and t_ns - prev > self.cfg.operator_stale_ns)):
+            self._held_at_start = False
+        if self._held_at_start and arm:
+            if self.refused_held_key == 0:
+                self.events.append(f"refused the operator's key at t={t * 1e-9:.3f} s: held since before this "
+                                   f"gateway started (seq {msg.seq}); release it and arm again")
+            self.refused_held_key += 1
+            return
         self.core.on_operator(msg, t)
         self._note_state(t, "operator", self.core.watchdog.last_fresh_ns)
 

@@ -104,3 +104,36 @@ def test_the_operator_tool_without_a_router_says_so_and_fails():
     r = subprocess.run([sys.executable, "-m", "driftgate", "operator", "estop", "--endpoint",
                         f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and f"could not join the Zenoh router at tcp/127.0.0.1:{port}" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_restarted_gateway_is_never_re_armed_by_a_held_key(tmp_path):
+    """systemd restarts a gateway that crashed (here: kill -9 and start it again) while the operator
+    holds the key: the new gateway comes up OFF and stays OFF; the tool does not arm it again (one
+    press arms once), says so and exits 1."""
+    import os
+    import signal
+
+    with _car(tmp_path) as (port, procs):
+        tool = subprocess.Popen([sys.executable, "-m", "driftgate", "operator", "arm", "--hold", "60", "--endpoint",
+                                 f"tcp/127.0.0.1:{port}", "--name", "test"], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        try:
+            lines: list[str] = []
+            while tool.poll() is None and not any("gateway ARMED" in ln for ln in lines):
+                lines.append(tool.stdout.readline())
+            assert any("gateway ARMED" in ln for ln in lines), lines
+            os.kill(procs[1].pid, signal.SIGKILL)
+            procs[1].wait(timeout=30)
+            log = open(tmp_path / "gateway2.log", "wb")
+            procs[1] = subprocess.Popen([sys.executable, "-m", "driftgate", "gateway", "--config",
+                                         str(tmp_path / "gateway.toml")], stdout=log, stderr=subprocess.STDOUT)
+            log.close()
+            rest, _ = tool.communicate(timeout=120)
+            lines.append(rest)
+        finally:
+            terminate(tool)
+        text = "".join(lines)
+        assert tool.returncode == 1 and "not re-arming" in text, text
+        assert "gateway ARMED" not in text.split("gateway OFF")[-1], text  # never ARMED again after the restart
+        r = _tool(port, "disarm")  # the new gateway is up, and OFF
+        assert r.returncode == 0 and "gateway OFF" in r.stdout, r.stdout + r.stderr

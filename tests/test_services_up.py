@@ -479,3 +479,57 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
         np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
                                    err_msg=col)
     _assert_saw_everything(_observer_result(tmp_path / "trackside.json"), False, "trackside (authenticated)")
+
+
+@pytest.mark.slow
+def test_the_ins_going_silent_mid_drift_aborts_the_controller_within_50_ms_over_the_processes(tmp_path):
+    """The INS stops sending mid-drift (`sim.ins_dropout_at_s`: no more NCOM datagrams): over the
+    real processes on the simulated clock, the controller commands ABORT at most 50 ms after the
+    last valid ins/state, the gateway is in SAFE_STOP, never ACTIVE again, and the car comes to rest."""
+    from driftgate.bus import messages as m
+    from driftgate.gateway.codec import Codec
+
+    codec = Codec()
+    mode_id = codec.frame_id("DRIFT_MODE_CMD")
+    frames: list[tuple[int, int]] = []
+    states: dict[int, tuple[int, bool]] = {}  # seq -> (t_ns, valid)
+    aborts: list[tuple[int, int]] = []  # (t_ns, source_seq) of the ABORT commands
+
+    def on_frame(sample) -> None:
+        f = m.decode(sample.payload.to_bytes(), m.CanFrame)
+        if f.arbitration_id == mode_id:
+            frames.append((f.t_ns, int(codec.decode_frame(f.arbitration_id, f.data)[1]["Mode"])))
+
+    def on_ins(sample) -> None:
+        s = m.decode(sample.payload.to_bytes(), m.InsState)
+        states[s.seq] = (s.t_ns, s.valid)
+
+    def on_cmd(sample) -> None:
+        c = m.decode(sample.payload.to_bytes(), m.ControlCommand)
+        if c.mode == m.ControllerMode.ABORT:
+            aborts.append((c.t_ns, c.source_seq))
+
+    proc, port, out = _start(tmp_path, "--set", "sim.ins_dropout_at_s=20")
+    session = None
+    try:
+        session = _stock_client(port)
+        session.declare_subscriber("drift/amg/can/vehicle", on_frame)
+        session.declare_subscriber("drift/amg/ins/state", on_ins)
+        session.declare_subscriber("drift/amg/control/command", on_cmd)
+        rc = proc.wait(timeout=900)
+        time.sleep(0.5)
+    finally:
+        stop_all(proc, _pids(tmp_path))
+        if session is not None:
+            session.close()
+    assert rc == 0, _text(tmp_path)
+    last_valid = max(t for t, ok in states.values() if ok)
+    assert 19.9e9 < last_valid < 20.0e9
+    assert aborts, _text(tmp_path)
+    first_abort = min(t for t, _ in aborts)
+    assert 0 < first_abort - last_valid <= 50_000_000, (first_abort - last_valid) * 1e-6
+    stops = [t for t, mode in frames if mode == m.MODE_SAFE_STOP]
+    assert stops and min(stops) - last_valid <= 50_000_000
+    assert not [t for t, mode in frames if mode == m.MODE_ACTIVE and t > min(stops)]
+    log = pq.read_table(out / "log.parquet").to_pydict()
+    assert abs(log["V"][-1]) < 0.1 and log["ecu_mode"][-1] == m.MODE_SAFE_STOP
