@@ -46,7 +46,7 @@ def test_rate_limiter_on_caller_time():
 
 
 @pytest.mark.parametrize("steer,expected,clipped", [
-    (1.0, LOCK, True), (-1.0, -LOCK, True), (0.3, 0.3, False), (LOCK, LOCK, False)])
+    (0.8, LOCK, True), (-0.8, -LOCK, True), (0.3, 0.3, False), (LOCK, LOCK, False)])
 def test_steer_lock(steer, expected, clipped):
     g, seq = active_gateway(GatewayConfig(steer_rate_radps=1e6))
     out = g.on_command(ControlCommand(seq=seq, steer_angle_rad=steer), 10 * MS)
@@ -62,7 +62,7 @@ def test_steer_rate_limit_on_command_time():
     assert g.counters.clipped["steer_rate"] == 3
 
 
-@pytest.mark.parametrize("torque,expected", [(1500.0, 900.0), (-500.0, -100.0), (450.0, 450.0), (-100.0, -100.0)])
+@pytest.mark.parametrize("torque,expected", [(1300.0, 900.0), (-140.0, -100.0), (450.0, 450.0), (-100.0, -100.0)])
 def test_engine_torque_range(torque, expected):
     g, seq = active_gateway()
     out = g.on_command(ControlCommand(seq=seq, engine_torque_nm=torque), 10 * MS)
@@ -70,7 +70,7 @@ def test_engine_torque_range(torque, expected):
     assert g.counters.clipped["engine_torque"] == int(torque != expected)
 
 
-@pytest.mark.parametrize("brake,expected", [(2500.0, 2000.0), (-10.0, 0.0), (1999.0, 1999.0), (2000.0, 2000.0)])
+@pytest.mark.parametrize("brake,expected", [(2500.0, 2000.0), (-0.5, 0.0), (1999.0, 1999.0), (2000.0, 2000.0)])
 def test_brake_saturation(brake, expected):
     g, seq = active_gateway()
     out = g.on_command(ControlCommand(seq=seq, brake_torque_nm=brake), 10 * MS)

@@ -118,7 +118,7 @@ def test_tick_is_silent_when_healthy_or_not_active():
 
 def test_status_counters():
     g = _active()
-    g.on_command(ControlCommand(seq=2, brake_torque_nm=5000.0), 10 * MS)
+    g.on_command(ControlCommand(seq=2, brake_torque_nm=2500.0), 10 * MS)  # saturated (5000: implausible, dropped)
     g.on_command(ControlCommand(seq=3, engine_torque_nm=math.inf), 20 * MS)
     g.tick(60 * MS)
     s = g.status(60 * MS)
