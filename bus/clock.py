@@ -9,7 +9,8 @@ The lockstep protocol (`--clock sim`): the simulator is the time master. Before 
 it waits until the chain has answered, i.e. until every message sent so far has been handled:
 
 - Every participant (the services on the control path and the operator) counts, per key, the
-  messages it has consumed (every sample received, valid or not, after its callback returned)
+  messages it has consumed (every message received that decodes, after its callback returned;
+  a payload that does not decode is garbage from outside, never a participant's)
   and published, and after each callback publishes a `ClockAck` with both tables on
   `sim/ack/<service>` (`Participant`).
 - The time master (`Conductor`) holds the newest ack of each participant and its own counts, and

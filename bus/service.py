@@ -603,7 +603,9 @@ class Shell:
                 except Exception as exc:  # never let a callback raise into zenoh's thread
                     if self.errors.count(f"callback/{name}") == 1:
                         self.log.error("callback on %s raised (counted as callback/%s): %r", name, name, exc)
-                if counted:
+                # a payload that does not decode is no participant's message (garbage from outside,
+                # counted under decode/<name>): not consumed, so it cannot unbalance the lockstep
+                if counted and msg is not None:
                     self.counts.consume(name)
                     self._ack()
 

@@ -68,6 +68,10 @@ from .ncom import (
 
 # a packet time that moves this much more (or less) than the arrival times: a time jump
 TIME_JUMP_MS = 100.0
+# a position this much (plus twice the distance the car can have moved) from the last one: not ours
+POSITION_JUMP_M = 3.0
+POSITION_JUMP_WINDOW_NS = 1_000_000_000
+_EARTH_R_M = 6_371_000.0
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,7 @@ class EstimatorStats:
         self.partial_no_status = 0  # checksum 3 failed: state from batches A and B, status channel unread
         self.time_gaps = 0  # consecutive packets whose GPS ms did not advance by 10 ms
         self.time_jumps = 0  # packet time moved against the arrival times by > TIME_JUMP_MS: invalid
+        self.position_jumps = 0  # batch B farther than the car can have moved: dropped
         self.rejected_quality = 0  # states published invalid: position mode, satellites, or no channel 0
         self.feedback_received = 0
 
@@ -174,15 +179,15 @@ class EstimatorCore:
             st.partial_a_only += 1  # checksum 2 failed: batch A only, no state from this packet
         if p.nav_status == NAV_STATUS_ONLY:
             return None  # only the status channel carries data
-        a_ok = _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps, p.rate_z_radps)
-        if a_ok:
-            if timed:
-                self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
-            self._a, self._a_t_ns = p, t_rx_ns
-        else:
-            st.nonfinite_batches += 1
         if not p.valid_b:
-            return None  # never position, velocity or attitude from it, never a fresh state
+            # batch A alone (checksum 2 failed): nothing from it, not even its time. One garbage
+            # datagram in 256 passes checksum 1: were its time taken, the next true packet would
+            # read as a time jump (an invalid state, the controller's abort)
+            return None
+        a_ok = _finite(p.acc_x_mps2, p.acc_y_mps2, p.acc_z_mps2, p.rate_x_radps, p.rate_y_radps, p.rate_z_radps)
+        if not a_ok:
+            st.nonfinite_batches += 1
+            return None  # this packet's accelerations / rates are INS-invalid: no full solution
         if not _finite(p.lat_rad, p.lon_rad, p.alt_m, p.vel_n_mps, p.vel_e_mps, p.vel_d_mps,
                        p.heading_rad, p.pitch_rad, p.roll_rad):
             st.nonfinite_batches += 1
@@ -190,10 +195,29 @@ class EstimatorCore:
         if not (abs(p.lat_rad) <= _HALF_PI and abs(p.lon_rad) <= math.pi and _ALT_MIN_M <= p.alt_m <= _ALT_MAX_M):
             st.implausible_batches += 1
             return None
+        if self._position_jump(p, t_rx_ns):
+            st.position_jumps += 1
+            return None
+        if timed:
+            self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
+        self._a, self._a_t_ns = p, t_rx_ns
         self._b, self._b_t_ns = p, t_rx_ns
-        if not a_ok:
-            return None  # this packet's accelerations / rates are INS-invalid: no full solution
         return self._publish(t_rx_ns)
+
+    def _position_jump(self, p: NcomPacket, t_rx_ns: int) -> bool:
+        """A position farther from the last accepted one than the car can have moved (POSITION_JUMP_M
+        plus twice the speed times the time between them), within POSITION_JUMP_WINDOW_NS of it:
+        not this car's INS (a garbage batch B that passed checksum 2: one in 65536). After that
+        window any position is taken again (the state went stale meanwhile: the controller aborted)."""
+        b = self._b
+        if b is None or t_rx_ns - self._b_t_ns > POSITION_JUMP_WINDOW_NS:
+            return False
+        # local metres from the two latitudes / longitudes (small differences: a flat earth suffices)
+        dn = (p.lat_rad - b.lat_rad) * _EARTH_R_M
+        de = (p.lon_rad - b.lon_rad) * _EARTH_R_M * math.cos(b.lat_rad)
+        v = math.sqrt(b.vel_n_mps * b.vel_n_mps + b.vel_e_mps * b.vel_e_mps)
+        dt = max(t_rx_ns - self._b_t_ns, 0) * 1e-9
+        return math.hypot(dn, de) > POSITION_JUMP_M + 2.0 * v * dt
 
     def on_feedback(self, fb: VehicleFeedback) -> None:
         self.stats.feedback_received += 1

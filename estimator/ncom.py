@@ -51,11 +51,10 @@ description adds checksums 1 and 2 so a receiver can use batch A, or A and B, ea
 
 Our decision (estimator/core.py applies it, EstimatorStats counts it):
 - checksum 1 fails: nothing used (counted `checksum1`).
-- only checksum 1 valid (batch A only): the GPS time advances and the latest accelerations /
-  rates are kept; position, velocity and attitude are NOT updated, the status channel is not
-  read, and NO state is published (the packet has no attitude of its own to turn its specific
-  force into an acceleration, and its position would be the previous packet's, 10 ms old:
-  never published as a fresh full solution). Counted `partial_a_only`; the staleness timer
+- only checksum 1 valid (batch A only): nothing is taken from it, as in OxTS's decoder: not
+  its accelerations, not even its time (one garbage datagram in 256 passes checksum 1; were its
+  time taken, the next true packet would read as a time jump: an invalid state, the
+  controller's abort), and no state is published. Counted `partial_a_only`; the staleness timer
   turns a run of them into an invalid state after `stale_after_ns`.
 - checksums 1 and 2 valid, 3 not: batches A and B are as trustworthy as in a complete packet
   (checksum 2 covers every byte of both), so the state is published from them; the status

@@ -57,6 +57,9 @@ class SimulatorConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw
     overrides: list[str] = msgspec.field(default_factory=list)  # "key=value", as `--set`
     ncom_host: str = "127.0.0.1"
     ncom_port: int = 3000
+    # the port the emulated INS sends from (0: any free one); `up --sim` fixes it and gives the
+    # estimator `ncom_source = "127.0.0.1:PORT"`, as the car's INS has its own address and port
+    ncom_source_port: int = 0
     can_interface: str = "zenoh"
     can_channel: str = "vehicle"
     command_timeout_s: float = 0.05
@@ -85,6 +88,8 @@ def check_simulator_config(cfg: SimulatorConfig, where: str = "config") -> None:
         raise ConfigFileError(f"{where}: ncom_host: {exc}") from None
     if not 1 <= cfg.ncom_port <= 65535:
         raise ConfigFileError(f"{where}: ncom_port={cfg.ncom_port}: expected 1..65535")
+    if not 0 <= cfg.ncom_source_port <= 65535:
+        raise ConfigFileError(f"{where}: ncom_source_port={cfg.ncom_source_port}: expected 0 (any) or 1..65535")
     if not 0 < cfg.command_timeout_s <= 1.0:
         raise ConfigFileError(f"{where}: command_timeout_s={cfg.command_timeout_s}: expected (0, 1]")
     if not 0 <= cfg.nice <= 19:
@@ -298,6 +303,12 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     can_key = f"can/{cfg.can_channel}"
     try:
+        if cfg.ncom_source_port:
+            try:
+                udp.bind((cfg.ncom_host if cfg.ncom_host != "0.0.0.0" else "", cfg.ncom_source_port))
+            except OSError as exc:
+                log.error("cannot bind the INS's source port %s: %s", cfg.ncom_source_port, exc.strerror or exc)
+                return 1
         if cfg.can_interface == "zenoh":
             bus = can.Bus(interface="zenoh", channel=cfg.can_channel, vehicle=cfg.vehicle, session=shell.session,
                           preserve_timestamps=True)  # frames carry the injected clock

@@ -115,11 +115,13 @@ def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[s
                     vehicle: str = keys.DEFAULT_VEHICLE, peer_endpoints: dict[str, str] | None = None,
                     realtime: dict[str, RealtimeSection] | None = None, clock: str = "sim",
                     participants: list[str] | None = None, ins_lever_arm_m: tuple[float, float] = (0.0, 0.0),
-                    secrets: str = ""):
+                    secrets: str = "", ncom_source_port: int = 0):
     """One config per service: mesh peers (`mesh_sections`; `peer_endpoints`: service -> its
     listen endpoint, the supervisor's too in sim-clock mode), `realtime`: service -> [realtime]
     section (default: normal scheduling); `clock`: every service's clock mode; `ins_lever_arm_m`:
-    the INS's mount from the CG, the estimator's calibration (the emulated INS sits there)."""
+    the INS's mount from the CG, the estimator's calibration (the emulated INS sits there);
+    `ncom_source_port`: the port the emulated INS sends from, the only sender the estimator takes
+    NCOM from (0: any sender)."""
     from driftgate.controller.service import ControllerServiceConfig
     from driftgate.estimator.service import EstimatorServiceConfig
     from driftgate.gateway.service import GatewayServiceConfig
@@ -134,11 +136,13 @@ def service_configs(relay: str, ncom_port: int, scenario: str, overrides: list[s
                                         can_interface="zenoh", can_channel="vehicle"),
         "estimator": EstimatorServiceConfig(vehicle=vehicle, zenoh=z["estimator"], realtime=rt["estimator"], clock=ck,
                                             ncom_port=ncom_port, lever_arm_x_m=ins_lever_arm_m[0],
-                                            lever_arm_y_m=ins_lever_arm_m[1]),
+                                            lever_arm_y_m=ins_lever_arm_m[1],
+                                            ncom_source=f"127.0.0.1:{ncom_source_port}" if ncom_source_port else ""),
         "controller": ControllerServiceConfig(vehicle=vehicle, zenoh=z["controller"], realtime=rt["controller"],
                                               clock=ck, mission=mission_file),
         "simulator": SimulatorConfig(vehicle=vehicle, zenoh=z["simulator"], realtime=rt["simulator"], clock=ck,
                                      scenario=scenario, overrides=list(overrides), ncom_port=ncom_port,
+                                     ncom_source_port=ncom_source_port,
                                      can_interface="zenoh", can_channel="vehicle",
                                      participants=list(participants or DEFAULT_PARTICIPANTS)),
     }
@@ -380,7 +384,7 @@ def main(args, probe=None) -> int:
         cfgs = service_configs(relay_ep, ncom_port, args.scenario, overrides, str(mission_file), peer_endpoints=peers,
                                realtime=rt, clock=clock, participants=participants,
                                ins_lever_arm_m=(sc.plant.sensors.ins_lever_arm_x_m, sc.plant.sensors.ins_lever_arm_y_m),
-                               secrets=secrets)
+                               secrets=secrets, ncom_source_port=free_udp_port())
         if rt is not None:
             _say("scheduling: " + ", ".join(f"{n} FIFO {r.sched_priority} CPUs {r.cpus or 'any'}"
                                             for n, r in rt.items())

@@ -184,7 +184,8 @@ def test_round_trip_from_plant_vectors_and_a_drift():
 
 def _stream(n, nav=4, start=0, dt=10 * MS):
     em = NcomEmulator(ORIGIN, NcomEmulatorConfig(nav_status=nav))
-    return [(em.packet(start + k * dt, 1.0 * k, 0.0, 0.0, 10.0, 0.0, 0.0), start + k * dt) for k in range(n)]
+    # 10 m/s along x: 0.1 m per 10 ms packet (a position consistent with the velocity)
+    return [(em.packet(start + k * dt, 10.0 * k * dt * 1e-9, 0.0, 0.0, 10.0, 0.0, 0.0), start + k * dt) for k in range(n)]
 
 
 def test_sequence_numbers_and_gps_time():
@@ -605,12 +606,13 @@ def test_what_a_packet_with_only_some_checksums_valid_may_update():
     b[22] ^= 0x01
     assert es.on_ncom(bytes(b), 10 * MS) is None and es.gps_time_s == g0
     assert es.decoder.stats.errors["checksum1"] == 1
-    # 2. only checksum 1 valid: time advances, position / velocity / attitude never, no state
+    # 2. only checksum 1 valid: nothing, not even its time (OxTS's decoder takes nothing without
+    # checksum 3; a garbage datagram passes checksum 1 once in 256: its time must not become ours)
     b = _ncom_raw(1020, lat_deg=48.1351 + 5000 * north, hpr=(1_000_000, 0, 0))
     b[61] ^= 0x01  # checksum 2 wrong (and checksum 3, over it, fixed up: still not trusted)
     b[71] = sum(b[1:71]) & 0xFF
     assert es.on_ncom(bytes(b), 20 * MS) is None and es.stats.partial_a_only == 1
-    assert es.gps_time_s == pytest.approx(g0 + 0.02) and es.last.seq == 1
+    assert es.gps_time_s == g0 and es.last.seq == 1
     # 3. checksums 1 and 2 valid, 3 not: the state is published from batches A and B; its status channel
     # (here SPS, 4 satellites, a new minute) is not read
     b = _ncom_raw(1030, lat_deg=48.1351 + 2 * north, channel=0, data=_channel0(200, 4, 3))

@@ -79,7 +79,7 @@ def test_an_ins_packet_time_jump_publishes_that_state_invalid(jump_ms, invalid):
     out = []
     for k in range(5):
         t = 5000 * MS + k * 10 * MS
-        pkt = em.packet(t, 1.0 * k, 0.0, 0.0, 10.0, 0.0, 0.0)
+        pkt = em.packet(t, 0.1 * k, 0.0, 0.0, 10.0, 0.0, 0.0)
         out.append(es.on_ncom(_shift(pkt, jump_ms) if k == 2 else pkt, t))
     assert abs(jump_ms) - 10 > TIME_JUMP_MS or not invalid
     assert [s.valid for s in out] == [True, True, not invalid, not invalid, True]
@@ -178,3 +178,32 @@ def test_a_restarted_controller_never_takes_the_car_back():
         g.on_command(ControlCommand(seq=k), (30 + k) * MS)
         g.on_operator(m.OperatorArm(request=MODE_ACTIVE, seq=100 + k), (30 + k) * MS)
     assert g.state == MODE_SAFE_STOP
+
+
+def _stream_at(em, t_ms: int, x_m: float) -> tuple[bytes, int]:
+    return em.packet(t_ms * MS, x_m, 0.0, 0.0, 10.0, 0.0, 0.0), t_ms * MS
+
+
+def test_garbage_passing_checksum_1_cannot_make_the_next_true_packet_a_time_jump():
+    """One garbage datagram in 256 passes checksum 1. Its time (here 30 s ahead) is not taken: the
+    next true packet is valid, no time jump."""
+    em, es = NcomEmulator(ORIGIN), EstimatorCore(ORIGIN)
+    assert es.on_ncom(*_stream_at(em, 5000, 0.0)).valid
+    junk = bytearray(_shift(em.packet(5010 * MS, 0.1, 0.0, 0.0, 10.0, 0.0, 0.0), 30_000))
+    junk[I_CHK2] ^= 0xFF  # batch B broken: batch A alone passes
+    assert es.on_ncom(bytes(junk), 5010 * MS) is None and es.stats.partial_a_only == 1
+    s = es.on_ncom(*_stream_at(em, 5020, 0.2))
+    assert s.valid and es.stats.time_jumps == 0
+
+
+def test_a_position_farther_than_the_car_can_move_is_dropped():
+    """At 10 m/s, 10 ms apart: 3 m + 2 x 10 m/s x 0.01 s = 3.2 m is the most a batch B may move.
+    50 m: dropped, counted; the stream goes on from the last good position; after 1 s without
+    an accepted position any position is taken again."""
+    em, es = NcomEmulator(ORIGIN), EstimatorCore(ORIGIN)
+    assert es.on_ncom(*_stream_at(em, 5000, 0.0)).valid
+    assert es.on_ncom(*_stream_at(em, 5010, 50.0)) is None and es.stats.position_jumps == 1
+    assert es.on_ncom(*_stream_at(em, 5020, 3.1)) is not None  # 3.1 m in 20 ms: within 3.4 m
+    assert es.on_ncom(*_stream_at(em, 5030, 6.5)) is None and es.stats.position_jumps == 2  # 3.4 m > 3.2
+    s = es.on_ncom(*_stream_at(em, 6100, 500.0))  # 1.08 s after the last accepted one
+    assert s is not None and s.x_m == pytest.approx(500.0, abs=0.01)
