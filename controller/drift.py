@@ -183,8 +183,8 @@ class DriftController:
     def step(self, ins: InsState, fb: VehicleFeedback) -> ControlCommand:
         t = ins.t_ns * 1e-9
         stale = (not ins.valid) or ins.nav_status != 4 or ins.age_s > self.g.stale_s
-        if self._t_prev is not None and t - self._t_prev > self.g.stale_s:
-            stale = True
+        if self._t_prev is not None and (t - self._t_prev > self.g.stale_s or t <= self._t_prev):
+            stale = True  # a gap, or the state's clock went back (or stood still): no time base
         self._t_prev = t
         # the vehicle's feedback (steering angle, wheel speed, torque: the predictor's and the
         # wheel-speed loop's inputs) marked invalid by the gateway (a frame timed out) for longer

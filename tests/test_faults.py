@@ -207,3 +207,51 @@ def test_a_position_farther_than_the_car_can_move_is_dropped():
     assert es.on_ncom(*_stream_at(em, 5030, 6.5)) is None and es.stats.position_jumps == 2  # 3.4 m > 3.2
     s = es.on_ncom(*_stream_at(em, 6100, 500.0))  # 1.08 s after the last accepted one
     assert s is not None and s.x_m == pytest.approx(500.0, abs=0.01)
+
+
+def test_clock_jumps_at_the_gateway_never_open_a_limit_or_freshen_a_command():
+    """The gateway's own clock jumps back 5 s: its core time never goes back (the rate limit does
+    not open, an old command does not become fresh: the watchdog still trips 30 ms after the last
+    command); a jump forward is time without commands: the watchdog trips at once."""
+    from driftgate.gateway.codec import Codec
+    from driftgate.gateway.node import GatewayNode, GatewayNodeConfig
+
+    def active(t0):
+        gw = GatewayNode(GatewayNodeConfig(), Codec())
+        gw.on_command(ControlCommand(seq=1), t0)
+        gw.on_operator(m.OperatorArm(request=m.MODE_ARMED, seq=1), t0)
+        gw.on_operator(m.OperatorArm(request=MODE_ACTIVE, seq=2), t0)
+        assert gw.state == MODE_ACTIVE
+        return gw
+
+    gw = active(10_000 * MS)
+    gw.on_command(ControlCommand(seq=2, steer_angle_rad=0.5), 10_010 * MS)  # rate-limited: 0.03 rad
+    gw.on_command(ControlCommand(seq=3, steer_angle_rad=0.5), 5_010 * MS)  # the clock went back 5 s
+    assert gw.core._steer == pytest.approx(0.03)  # no time passed for the limiter: no opening
+    gw.on_timer(5_050 * MS)  # still "10.010 s" for the core: fresh
+    gw.on_operator(m.OperatorArm(request=MODE_ACTIVE, seq=3), 5_050 * MS)
+    assert gw.state == MODE_ACTIVE
+    gw = active(10_000 * MS)
+    gw.on_command(ControlCommand(seq=2), 10_010 * MS)
+    gw.on_timer(11_010 * MS)  # a jump forward by 1 s
+    assert gw.state == MODE_SAFE_STOP
+
+
+def test_the_drift_controller_aborts_when_the_state_clock_goes_back():
+    from driftgate.controller.base import make_controller
+    from driftgate.mission.build import build_mission
+    from driftgate.mission.config import mission_with_overrides
+
+    ctl = make_controller(build_mission(mission_with_overrides("figure8", [])))
+    fb = m.VehicleFeedback(t_ns=0, valid=True, drift_mode=MODE_ACTIVE)
+    s0 = m.InsState(t_ns=1000 * MS, seq=1, valid=True, nav_status=4, vx_mps=0.1)
+    ctl.reset(s0, fb)
+    assert ctl.step(s0, fb).mode != m.ControllerMode.ABORT
+    assert ctl.step(msgspec_replace(s0, t_ns=1010 * MS, seq=2), fb).mode != m.ControllerMode.ABORT
+    assert ctl.step(msgspec_replace(s0, t_ns=1005 * MS, seq=3), fb).mode == m.ControllerMode.ABORT
+
+
+def msgspec_replace(s, **kw):
+    import msgspec
+
+    return msgspec.structs.replace(s, **kw)

@@ -137,3 +137,102 @@ def test_a_restarted_gateway_is_never_re_armed_by_a_held_key(tmp_path):
         assert "gateway ARMED" not in text.split("gateway OFF")[-1], text  # never ARMED again after the restart
         r = _tool(port, "disarm")  # the new gateway is up, and OFF
         assert r.returncode == 0 and "gateway OFF" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_restarted_controller_never_re_arms_and_a_deliberate_re_arm_does(tmp_path):
+    """Router, gateway and controller processes (the car's wall clock; the test plays the INS,
+    100 Hz of ins/state into the mesh). The operator arms and activates; the controller is killed
+    (kill -9) and started again, as systemd's Restart=on-failure does: the gateway goes to
+    SAFE_STOP and stays there although the new controller's commands flow and the operator still
+    holds the key; a new arm is refused until a disarm; after the disarm a deliberate arm and
+    activate take the car again."""
+    import os
+    import signal
+    import threading
+
+    from driftgate.bus import messages as m
+    from driftgate.controller.service import ControllerServiceConfig
+
+    with _car(tmp_path) as (port, procs):
+        gw_cfg = tomllib_load(tmp_path / "gateway.toml")
+        mesh = gw_cfg["zenoh"]["connect"][0]
+        ctl_ep = zs.loopback_endpoint(zs.free_tcp_port())
+        cfg = ControllerServiceConfig(zenoh=ZenohSection(mode="peer", connect=[mesh] + gw_cfg["zenoh"]["listen"],
+                                                         listen=[ctl_ep], lowlatency=True),
+                                      clock=ClockSection(mode="wall"), debug_every=0)
+        write_config(cfg, tmp_path / "controller.toml")
+
+        def start_controller(n: int) -> subprocess.Popen:
+            log = open(tmp_path / f"controller{n}.log", "wb")
+            p = subprocess.Popen([sys.executable, "-m", "driftgate", "controller", "--config",
+                                  str(tmp_path / "controller.toml")], stdout=log, stderr=subprocess.STDOUT)
+            log.close()
+            return p
+
+        ins = zs.open_session("peer", connect=[ctl_ep], lowlatency=True)
+        watch = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        states: list[tuple[float, int]] = []
+        cmds: list[int] = []
+        watch.declare_subscriber("drift/amg/gateway/status",
+                                 lambda s: states.append((time.monotonic(), m.decode(s.payload.to_bytes(),
+                                                                                     m.GatewayStatus).state)))
+        watch.declare_subscriber("drift/amg/control/command",
+                                 lambda s: cmds.append(m.decode(s.payload.to_bytes(), m.ControlCommand).seq))
+        stop = threading.Event()
+
+        def feed() -> None:
+            pub = ins.declare_publisher("drift/amg/ins/state", express=True)
+            seq = 0
+            while not stop.wait(0.01):
+                seq += 1
+                pub.put(m.encode(m.InsState(t_ns=time.monotonic_ns(), seq=seq, valid=True, nav_status=4)))
+
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
+        ctl = start_controller(1)
+        try:
+            deadline = time.monotonic() + 180
+            while not cmds:
+                assert time.monotonic() < deadline and ctl.poll() is None, (tmp_path / "controller1.log").read_text()
+                time.sleep(0.1)
+            tool = subprocess.Popen([sys.executable, "-m", "driftgate", "operator", "arm", "--activate", "--hold", "60",
+                                     "--endpoint", f"tcp/127.0.0.1:{port}", "--name", "test"],
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            lines: list[str] = []
+            while tool.poll() is None and not any("gateway ACTIVE" in ln for ln in lines):
+                lines.append(tool.stdout.readline())
+            assert any("gateway ACTIVE" in ln for ln in lines), lines
+            os.kill(ctl.pid, signal.SIGKILL)
+            ctl.wait(timeout=30)
+            rest, _ = tool.communicate(timeout=60)  # the key's holder sees the safe stop and lets go
+            assert tool.returncode == 1 and "not re-arming" in rest, lines + [rest]
+            n_before = len(cmds)
+            t_restart = time.monotonic()
+            ctl = start_controller(2)  # systemd: Restart=on-failure
+            deadline = time.monotonic() + 180
+            while not (len(cmds) > n_before and cmds[-1] < 1000):  # the new controller's stream (seq from 1)
+                assert time.monotonic() < deadline and ctl.poll() is None, (tmp_path / "controller2.log").read_text()
+                time.sleep(0.1)
+            r = _tool(port, "arm", "--activate", "--hold", "1.5")
+            assert r.returncode == 1 and "NOT reached" in r.stdout, r.stdout  # latched: arm refused
+            after = [st for t, st in states if t > t_restart]
+            assert after and m.MODE_ACTIVE not in after and after[-1] == m.MODE_SAFE_STOP, after[-20:]
+            r = _tool(port, "disarm")
+            assert r.returncode == 0, r.stdout
+            r = _tool(port, "arm", "--activate", "--hold", "1.5")  # the deliberate re-arm
+            assert "gateway ACTIVE" in r.stdout, r.stdout + (tmp_path / "gateway.log").read_text()
+            # on this shared machine's wall clock a true watchdog trip can end the hold early: then
+            # the gateway says so and the key lets go (handled), otherwise the key is released at the end
+            assert r.returncode == 0 or ("SAFE_STOP (watchdog" in r.stdout and "not re-arming" in r.stdout), r.stdout
+        finally:
+            stop.set()
+            feeder.join(timeout=5)
+            terminate(ctl)
+            ins.close()
+            watch.close()
+
+
+def tomllib_load(path):
+    import tomllib
+
+    return tomllib.loads(path.read_text())
