@@ -28,11 +28,10 @@ import time
 import tomllib
 
 import msgspec
-import numpy as np
-import pyarrow.parquet as pq
 import pytest
 
 from _procs import stop_all
+from test_services_up import assert_same_log
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
 from driftgate.simulator.up import free_udp_port
@@ -40,7 +39,7 @@ from driftgate.simulator.up import free_udp_port
 pytestmark = pytest.mark.integration
 
 FLOOD_S = 30.0
-LAPS = ["--set", "track.laps=4"]  # ~90 s simulated: the drift outlasts the flood
+LAPS = ["--set", "track.laps=8"]  # ~175 s simulated (60-90 s of wall time): the drift outlasts the flood
 
 
 def _rss_kib(pid: int) -> int:
@@ -232,12 +231,7 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
     for n, (a, b) in rss.items():
         assert b - a < 8 * 1024, (n, a, b)
     # and nothing of it changed the drive: the log is `driftgate sim`'s
-    a = pq.read_table(ref / "log.parquet").to_pydict()
-    b = pq.read_table(out / "log.parquet").to_pydict()
-    assert len(a["t"]) == len(b["t"])
-    for col in a:
-        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
-                                   err_msg=col)
+    assert_same_log(ref, out)
     summary = {"flood_s": round(secs, 1), "sent": flood_sent, "states_during": len(during),
                "controller_deadline_misses": misses, "estimator_foreign": foreign,
                "decode_errors": {n: hb_flood_end[n].decode_errors for n in ("gateway", "controller", "estimator")},

@@ -107,6 +107,16 @@ def _assert_saw_everything(res: dict, from_start: bool, what: str) -> None:
         assert r["received"] >= 0.999 * (r["received"] + r["missed"]), (what, fid, r)
 
 
+def assert_same_log(ref: Path, out: Path, min_rows: int = 4000) -> None:
+    """`out/log.parquet` is `ref/log.parquet`: the same columns and rows, every value within 1e-9."""
+    a = pq.read_table(ref / "log.parquet").to_pydict()
+    b = pq.read_table(out / "log.parquet").to_pydict()
+    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > min_rows
+    for col in a:
+        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
+                                   err_msg=col)
+
+
 def _observer_result(path: Path) -> dict:
     return json.loads(path.read_text())
 
@@ -150,12 +160,7 @@ def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everythin
     assert rc == 0, text
     assert "SAFE_STOP" not in text and "grace" not in (out / "simulator.log").read_text(), text
     assert len(pids) == 5, text  # router + 4 services
-    a = pq.read_table(ref / "log.parquet").to_pydict()
-    b = pq.read_table(out / "log.parquet").to_pydict()
-    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > 4000
-    for col in a:
-        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
-                                   err_msg=col)
+    assert_same_log(ref, out)
     ma, mb = json.loads((ref / "metrics.json").read_text()), json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(mb)
     for k in METRIC_KEYS:
@@ -472,12 +477,7 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
     assert rc == 0, text
     assert "SAFE_STOP" not in text, text
     assert counts["puts"] > 3000 and counts["refused"] > 20 and counts["joined"] == 0, counts
-    a = pq.read_table(ref / "log.parquet").to_pydict()
-    b = pq.read_table(out / "log.parquet").to_pydict()
-    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > 4000
-    for col in a:
-        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
-                                   err_msg=col)
+    assert_same_log(ref, out)
     _assert_saw_everything(_observer_result(tmp_path / "trackside.json"), False, "trackside (authenticated)")
 
 
