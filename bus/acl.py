@@ -159,7 +159,7 @@ class Secrets:
         os.chmod(d, 0o700)
         s = cls(d)
         if not overwrite and any((d / f"{i}.key").exists() for i in IDENTITIES):
-            raise SecretsError(f"secrets {d}: credentials exist already (pass overwrite to replace them)")
+            raise SecretsError(f"secrets {d}: credentials exist already (`driftgate secrets --force` replaces them)")
         pw = {i: _secrets.token_urlsafe(24) for i in IDENTITIES}
         for i, p in pw.items():
             s._write(d / f"{i}.key", p + "\n")
