@@ -12,7 +12,7 @@ Two trust zones, each with its own credential dictionary:
 - **the router** (bus/router.py's router session: the monitor, the operator tool, a trackside
   laptop, python-can tools): the identities of `ROUTER` in `router.users`. Every one of them may
   subscribe; only "operator" may publish, and only `operator/arm` and its own heartbeat; the
-  monitor only its own heartbeat; "trackside" nothing. A refused put stops at the router, and the
+  monitor only its own heartbeat; "trackside" and "recorder" nothing. A refused put stops at the router, and the
   relay lets only the operator's keys into the mesh anyway (keys.INBOUND_PUBLISHERS).
 
 Identity on a link. Zenoh's user/password authentication is one-way: the side that accepts the
@@ -47,7 +47,7 @@ from driftgate.bus import keys
 RELAY = "relay"
 MESH: tuple[str, ...] = ("gateway", "estimator", "controller", "simulator", "operator", RELAY)
 # clients of the router
-ROUTER: tuple[str, ...] = ("operator", "monitor", "trackside")
+ROUTER: tuple[str, ...] = ("operator", "monitor", "trackside", "recorder")
 IDENTITIES: tuple[str, ...] = tuple(dict.fromkeys(MESH + ROUTER))
 
 MESH_USERS = "mesh.users"

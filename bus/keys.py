@@ -56,6 +56,8 @@ _TABLE: tuple[KeySpec, ...] = (
     #        suffix              type                 publisher    Hz      stale   logged decim
     KeySpec("ins/state", m.InsState, "estimator", 100.0, 0.03, True, 1, ("controller", "monitor"),
             "vehicle state from the INS (track frame, ISO axes), one per NCOM packet"),
+    KeySpec("ins/ncom", m.NcomDatagram, "estimator", 100.0, None, False, 1, ("recorder",),
+            "the INS's raw NCOM datagrams as the estimator took them, with their arrival time (recording)"),
     KeySpec("vehicle/feedback", m.VehicleFeedback, "gateway", 100.0, 0.05, True, 1,
             ("estimator", "controller", "monitor"), "decoded feedback frames of one ECU cycle"),
     KeySpec("control/command", m.ControlCommand, "controller", 100.0, 0.03, True, 1, ("gateway", "monitor"),

@@ -338,6 +338,15 @@ class CanFrame(_Msg, frozen=True):
             raise ValueError(f"dlc {self.dlc} != len(data) {len(self.data)}")
 
 
+class NcomDatagram(_Msg, frozen=True):
+    """One datagram the estimator took from its INS (`ins/ncom`): the raw bytes as they arrived and
+    `t_ns`, the estimator's clock when they did: what a recording keeps of the INS, and what
+    `driftgate replay` feeds the estimator again."""
+
+    seq: int = 0
+    data: Annotated[bytes, msgspec.Meta(max_length=2048)] = b""
+
+
 def decode_for_key(name: str, payload: bytes | bytearray | memoryview) -> msgspec.Struct:
     """Decode `payload` as the message type the key table gives for key suffix `name`
     (e.g. "ins/state", "health/gateway", "can/vehicle"; see bus/keys.py). Raises MessageError,

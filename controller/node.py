@@ -17,8 +17,8 @@
 - The INS watch (`on_timer`, every 10 ms of the service's clock): in control, with no `ins/state`
   at all for longer than `ins_timeout_ns` (40 ms: on the 10 ms ticks, the ABORT goes out at most
   50 ms after the last state; the estimator dead, its process or its link: nothing else makes
-  the controller step), it commands ABORT (zero torque, no brake: the gateway's safe
-  stop brakes) every tick until states arrive again; the core then sees the gap in time and
+  the controller step), it commands ABORT (the last command's steering angle, zero torque, no
+  brake: the gateway's safe stop brakes) every tick until states arrive again; the core then sees the gap in time and
   latches its own ABORT. A silent INS with a live estimator is caught earlier: the estimator
   publishes its last state as invalid and the core aborts on it.
 
@@ -61,6 +61,7 @@ class ControllerNode:
         self.last_ins_seq = 0
         self.ins_lost_aborts = 0  # ABORT commands sent by the INS watch
         self.ins_lost_at_ns: int | None = None  # when the watch first found the INS gone (this outage)
+        self.last_steer = 0.0  # the last command's steering angle
 
     def on_timer(self, t_ns: int) -> m.ControlCommand | None:
         """The INS watch (see the module docstring): an ABORT command, or None."""
@@ -72,7 +73,9 @@ class ControllerNode:
         self.seq += 1
         self.ins_lost_aborts += 1
         self.mode = int(m.ControllerMode.ABORT)
-        steer = self.fb.steer_angle_rad if self.fb is not None and self.fb.valid else 0.0  # hold the wheel
+        # hold the wheel where the last command put it (not the measured angle: which feedback a timer
+        # saw first depends on the links' order, and the gateway's safe stop steers from here on)
+        steer = self.last_steer
         return m.ControlCommand(t_ns=int(t_ns), seq=self.seq, steer_angle_rad=steer, engine_torque_nm=0.0,
                                 brake_torque_nm=0.0, mode=int(m.ControllerMode.ABORT), source_seq=self.last_ins_seq)
 
@@ -100,6 +103,7 @@ class ControllerNode:
         self.steps += 1
         cmd = msgspec.structs.replace(cmd, seq=self.seq, source_seq=ins.seq)
         self.mode = cmd.mode
+        self.last_steer = cmd.steer_angle_rad
         debug = None
         if self.debug_every and self.steps % self.debug_every == 0:
             debug = debug_message(core, cmd.t_ns, tangent_space=self.debug_tangent_space, seq=self.seq,

@@ -118,6 +118,8 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
             return 1
         sock.settimeout(0.1)
         pub = shell.publisher("ins/state")
+        raw_pub = shell.publisher("ins/ncom", express=False)
+        raw_seq = [0]
         shell.subscribe("vehicle/feedback", lambda fb, _t: core.on_feedback(fb))
         said = f"NCOM on udp {cfg.ncom_host}:{sock.getsockname()[1]}, {cfg.clock.mode} clock"
         log.info("%s", said)
@@ -160,6 +162,10 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
                         pub.put(m.encode(out))
                         if out.valid:
                             lat.add(time.monotonic_ns() - w0)  # NCOM receive -> ins/state published
+                    # the raw datagram with its arrival time, for a recorder (after the state: never
+                    # in front of the latency path)
+                    raw_seq[0] += 1
+                    raw_pub.put(m.encode(m.NcomDatagram(t_ns=t, seq=raw_seq[0], data=data)))
 
         def tick(t: int) -> None:
             out = core.tick(t)

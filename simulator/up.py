@@ -376,6 +376,19 @@ def main(args, probe=None) -> int:
         else:
             _say(f"Zenoh router on {endpoint} — outside clients join it with Zenoh's default configuration "
                  f"(mode client, connect={endpoint}), keys {keys.wildcard(keys.DEFAULT_VEHICLE)}")
+        record = getattr(args, "record", "") or ""
+        if record:  # before the services: the recording holds the drive from its first message
+            rec_cmd = [sys.executable, "-m", "driftgate", "record", "--out", record, "--endpoint", endpoint]
+            if secrets:
+                rec_cmd += ["--secrets", secrets]
+            rp2 = children.start_cmd("recorder", rec_cmd, out / "recorder.log")
+            _say(f"started recorder pid {rp2.pid}: recording into {record}")
+            deadline = time.monotonic() + 60.0
+            while "recording " not in (out / "recorder.log").read_text(errors="replace"):
+                if rp2.poll() is not None or time.monotonic() > deadline:
+                    reason["why"] = f"the recorder did not start (see {out / 'recorder.log'})"
+                    raise _StartupFailed(reason["why"])
+                time.sleep(0.05)
         names = list(SERVICES) + ([OPERATOR] if simulated else [])
         peers = {name: zs.loopback_endpoint(zs.free_tcp_port()) for name in names}
         mission_file = out / "mission.toml"
@@ -391,6 +404,13 @@ def main(args, probe=None) -> int:
                  + f", router FIFO {ROUTER_PRIORITY} (--no-realtime: the normal scheduler)")
         for name in SERVICES:
             write_config(cfgs[name], out / f"{name}.toml")
+        if record:  # what `driftgate replay` needs to build the cores as the services did
+            import shutil
+
+            Path(record).mkdir(parents=True, exist_ok=True)
+            for name in ("gateway", "estimator", "controller"):
+                shutil.copy(out / f"{name}.toml", Path(record) / f"{name}.toml")
+            shutil.copy(mission_file, Path(record) / "mission.toml")
 
         world = build_world(sc)  # the reference for matching the truth
         t_max = sc.sim.max_time_s if sc.sim.max_time_s > 0 else expected_duration_s(world.traj)
@@ -456,7 +476,7 @@ def main(args, probe=None) -> int:
         _log.error_line(f"up: {exc}")
         rc = 1
     finally:
-        codes = children.stop(skip=("router",))
+        codes = children.stop(skip=("router", "recorder"))
         if codes:
             _say(f"services stopped: {codes}")
         if shell is not None:

@@ -42,6 +42,7 @@ SAMPLES: list[msgspec.Struct] = [
     m.CanFrame(t_ns=9, arbitration_id=0x1ABCDEF0, data=b"\x01\x02\x03", is_extended=True, dlc=3, sender=42),
     m.CanFrame(t_ns=10, arbitration_id=0x7FF, data=b"", dlc=4, is_remote=True),
     m.CanFrame(t_ns=11, arbitration_id=0x123, data=bytes(64), dlc=64, is_fd=True),
+    m.NcomDatagram(t_ns=12, seq=4, data=bytes(range(72))),
 ]
 TYPES = sorted({type(s) for s in SAMPLES}, key=lambda t: t.__name__)
 
@@ -175,7 +176,7 @@ def test_decode_for_key_rejects_unknown_and_mismatched():
 def test_key_table_consistency():
     names = [s.name for s in keys._TABLE]
     assert len(names) == len(set(names))
-    assert set(names) == {"ins/state", "vehicle/feedback", "control/command", "control/debug", "gateway/status",
+    assert set(names) == {"ins/state", "ins/ncom", "vehicle/feedback", "control/command", "control/debug", "gateway/status",
                           "health/*", "sim/truth", "sim/clock", "sim/ack/*", "can/*", "operator/arm"}
     publishers = set(keys.SERVICES) | {"*", "operator"}
     for s in keys._TABLE:
@@ -187,10 +188,10 @@ def test_key_table_consistency():
         assert s.name.count("*") <= 1 and (not s.is_family or s.name.endswith("/*"))
     for svc in ("gateway", "estimator", "controller", "simulator"):
         assert any(s.name == "health/*" for s in keys.published_by(svc))
-    assert [s.name for s in keys.published_by("estimator")] == ["ins/state", "health/*", "sim/ack/*"]
+    assert [s.name for s in keys.published_by("estimator")] == ["ins/state", "ins/ncom", "health/*", "sim/ack/*"]
     assert {s.name for s in keys.published_by("simulator")} == {"health/*", "sim/truth", "sim/clock", "sim/ack/*", "can/*"}
     for s in keys._TABLE:  # readers are services or the tools the table names
-        assert set(s.subscribers) <= set(keys.SERVICES) | {"operator"}, s.name
+        assert set(s.subscribers) <= set(keys.SERVICES) | {"operator", "recorder"}, s.name
 
 
 def test_key_helpers():

@@ -47,7 +47,7 @@ def test_the_ins_watch_aborts_at_most_50_ms_after_the_last_state():
     assert node.on_timer(1010 * MS) is None and node.on_timer(1040 * MS) is None
     cmd = node.on_timer(1050 * MS)
     assert cmd is not None and cmd.mode == m.ControllerMode.ABORT
-    assert (cmd.engine_torque_nm, cmd.brake_torque_nm, cmd.steer_angle_rad) == (0.0, 0.0, -0.21)  # wheel held
+    assert (cmd.engine_torque_nm, cmd.brake_torque_nm, cmd.steer_angle_rad) == (0.0, 0.0, 0.1)  # the last command's
     assert cmd.seq == 2 and cmd.source_seq == 41 and node.ins_lost_at_ns == 1050 * MS
     assert node.on_timer(1060 * MS).seq == 3  # every tick while the INS is gone, seq increasing
     node.on_ins(m.InsState(t_ns=1070 * MS, seq=42, valid=True))  # states again: the watch is quiet

@@ -158,6 +158,36 @@ def cmd_faults(args) -> int:
     return 1 if failed else 0
 
 
+def cmd_record(args) -> int:
+    from driftgate.bus import session as zs
+    from driftgate.monitor.recorder import run
+
+    try:
+        zs.check_endpoint(args.endpoint, allow_non_loopback=args.allow_non_loopback)
+    except zs.ConfigError as exc:
+        print(f"driftgate: error: record: {exc}", file=sys.stderr)
+        return 2
+    if args.duration < 0:
+        print(f"driftgate: error: record: --duration {args.duration}: expected seconds >= 0", file=sys.stderr)
+        return 2
+    return run(args.out, args.endpoint, vehicle=args.vehicle, secrets=args.secrets,
+               allow_non_loopback=args.allow_non_loopback, duration_s=args.duration)
+
+
+def cmd_replay(args) -> int:
+    from driftgate.simulator.replay import replay, report
+
+    try:
+        results = replay(args.dir)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"driftgate: error: replay: {exc}", file=sys.stderr)
+        return 2
+    text, ok = report(results)
+    print(text)
+    print("replay: zero divergence" if ok else "replay: DIVERGED")
+    return 0 if ok else 1
+
+
 def cmd_sweep(args) -> int:
     from driftgate.simulator.scenario import ScenarioError
     from driftgate.simulator.sweep import SweepError, run_sweep
@@ -323,6 +353,21 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", default="out/faults", help="writes faults.md and faults.json here ('' = nowhere)")
     sp.set_defaults(func=cmd_faults)
 
+    sp = sub.add_parser("record", help="record a drive: every key (MCAP), the CAN bus (ASC), the raw NCOM "
+                                       "(monitor/recorder.py); read-only")
+    sp.add_argument("--out", required=True, metavar="DIR", help="folder for drive.mcap, can.asc, ncom.bin")
+    sp.add_argument("--endpoint", default="tcp/127.0.0.1:7447", help="the car's router (default tcp/127.0.0.1:7447)")
+    sp.add_argument("--vehicle", default="amg", help="the key prefix's vehicle name")
+    sp.add_argument("--secrets", default="", metavar="DIR", help="authenticate as the recorder (DIR/recorder.key)")
+    sp.add_argument("--duration", type=float, default=0.0, help="seconds to record (default: until Ctrl-C / SIGTERM)")
+    sp.add_argument("--allow-non-loopback", action="store_true", help="permit a router off 127.0.0.1 (the car)")
+    sp.set_defaults(func=cmd_record)
+
+    sp = sub.add_parser("replay", help="process replay of a recording through the estimator, controller and "
+                                       "gateway cores; the first divergence (exit 0 = none)")
+    sp.add_argument("dir", metavar="DIR", help="a folder written by `driftgate record` or `up --sim --record`")
+    sp.set_defaults(func=cmd_replay)
+
     sp = sub.add_parser("sweep", help="grid or Monte Carlo over scenario keys, in parallel")
     scenario_args(sp)
     sp.add_argument("--grid", action="append", metavar="KEY=V1,V2,...", help="grid axis (repeatable; full factorial)")
@@ -383,6 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--no-realtime", dest="realtime", action="store_false",
                     help="run every service on the normal scheduler (default: SCHED_FIFO and a CPU of its own for "
                          "the estimator -> controller -> gateway path, where permitted)")
+    sp.add_argument("--record", default="", metavar="DIR",
+                    help="record the drive into DIR (`driftgate record`, started before the services; with the "
+                         "services' configs and the mission, for `driftgate replay DIR`)")
     sp.add_argument("--secure", action="store_true",
                     help="authentication and access control as on the car (bus/acl.py): fresh credentials in "
                          "OUT/secrets; outside clients then need one (e.g. trackside: OUT/secrets/trackside.key)")
@@ -421,7 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
 # interpreter from exiting after main returned: a service that has stopped must also end, for
 # systemd and for `driftgate up`. These commands leave through os._exit once main has returned
 # and everything was flushed (their own sessions are closed in their `finally` blocks).
-_ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench", "operator"}
+_ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench", "operator", "record"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,217 @@
+"""Recording a drive and replaying it (issue 11): `driftgate record` / `up --sim --record DIR`
+and `driftgate replay DIR`.
+
+`tests/data/recording/` is a 2 s `up --sim --record` of the figure-eight (standstill, arming,
+the hand-over and the launch; 808 KB), committed: its MCAP is read with the `mcap` library, its
+CAN log with python-can's reader, and it replays through the estimator, controller and gateway
+cores with zero divergence. A changed message is found, named and located. Over the real
+processes: a whole figure-eight recorded and replayed with zero divergence, and a recorder killed
+mid-drift changes nothing in the drive and leaves a recording readable to its last second."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from driftgate.bus import keys
+from driftgate.bus import messages as m
+from driftgate.monitor.recorder import read_mcap, read_ncom
+from driftgate.simulator.replay import replay, report
+
+DATA = Path(__file__).resolve().parent / "data" / "recording"
+
+
+def _summary(d: Path) -> dict:
+    return json.loads((d / "recording.json").read_text())
+
+
+def test_the_committed_recording_replays_with_zero_divergence():
+    results = replay(DATA)
+    text, ok = report(results)
+    assert ok, text
+    by = {r.core: r.compared for r in results}
+    assert by["estimator"]["ins/state"] > 200 and by["controller"]["control/command"] > 200
+    assert by["gateway"]["can/vehicle"] > 800 and by["gateway"]["vehicle/feedback"] > 200
+    assert sum(p.stat().st_size for p in DATA.iterdir()) < 1_000_000
+
+
+def test_the_mcap_lists_every_channel_with_its_schema_through_the_mcap_library():
+    from mcap.reader import make_reader
+
+    with open(DATA / "drive.mcap", "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        counts = {}
+        for schema, channel, msg in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    assert summary is not None
+    topics = {ch.topic: ch for ch in summary.channels.values()}
+    expected = {f"drift/amg/{k}": n for k, n in _summary(DATA)["messages"].items()}
+    assert counts == expected and set(topics) == set(expected)
+    for topic, ch in topics.items():
+        assert ch.message_encoding == "msgpack"
+        schema = summary.schemas[ch.schema_id]
+        assert schema.encoding == "jsonschema"
+        typ = keys.spec(keys.split_key(topic)[1]).type
+        assert schema.name == typ.__name__
+        js = json.loads(schema.data)
+        assert typ.__name__ in json.dumps(js)  # msgspec's JSON Schema of that type
+    assert summary.statistics.message_count == sum(expected.values())
+
+
+def test_the_can_log_opens_with_python_can():
+    import can
+
+    from driftgate.gateway.codec import Codec
+
+    frames = list(can.ASCReader(str(DATA / "can.asc")))
+    assert len(frames) == _summary(DATA)["messages"]["can/vehicle"]
+    ids = {f.arbitration_id for f in frames}
+    codec = Codec()
+    for name in ("DRIFT_MODE_CMD", "DRIFT_STEER_CMD", "STEER_FB", "VEHICLE_STATUS"):
+        assert codec.frame_id(name) in ids
+    # the same frames as the MCAP's can/vehicle channel, in order
+    mc = [m.decode(p, m.CanFrame) for t, _s, _l, _p, p in read_mcap(DATA / "drive.mcap") if t.endswith("can/vehicle")]
+    assert [(f.arbitration_id, bytes(f.data)) for f in frames] == [(f.arbitration_id, bytes(f.data)) for f in mc]
+    assert frames[0].timestamp == pytest.approx(mc[0].t_ns * 1e-9)
+
+
+def test_the_raw_ncom_is_every_datagram_the_estimator_took():
+    recs = read_ncom(DATA / "ncom.bin")
+    assert len(recs) == _summary(DATA)["messages"]["ins/ncom"] and all(len(d) == 72 for _t, d in recs)
+    assert all(b[0] > a[0] for a, b in zip(recs, recs[1:]))  # arrival times increase
+    # a record cut off at the end (a power loss mid-write) is left out, the rest kept
+    cut = DATA.parent / "_cut.bin"
+    try:
+        cut.write_bytes((DATA / "ncom.bin").read_bytes()[:-30])
+        assert read_ncom(cut) == recs[:-1]
+    finally:
+        cut.unlink(missing_ok=True)
+
+
+def _rewrite_mcap(src: Path, dst: Path, change) -> None:
+    """Copy an MCAP message by message with `mcap`'s writer, `change(topic, payload) -> payload`."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with open(src, "rb") as fi, open(dst, "wb") as fo:
+        r = make_reader(fi)
+        w = Writer(fo, use_chunking=False, compression=CompressionType.NONE)
+        w.start()
+        sch, chs = {}, {}
+        for schema, channel, msg in r.iter_messages():
+            if schema.id not in sch:
+                sch[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in chs:
+                chs[channel.id] = w.register_channel(channel.topic, channel.message_encoding, sch[schema.id],
+                                                     channel.metadata)
+            w.add_message(chs[channel.id], msg.log_time, change(channel.topic, msg.data), msg.publish_time,
+                          msg.sequence)
+        w.finish()
+
+
+def test_replay_names_the_first_divergence(tmp_path):
+    """One recorded command's steering angle changed by 0.01 rad: the controller's replay finds it
+    (that seq, that field, both values), and the gateway's, fed the changed command, diverges in its
+    frames; the CLI exits 1."""
+    d = tmp_path / "rec"
+    shutil.copytree(DATA, d)
+    target = 150
+
+    def change(topic: str, payload: bytes) -> bytes:
+        if topic.endswith("control/command"):
+            c = m.decode(payload, m.ControlCommand)
+            if c.seq == target:
+                import msgspec
+
+                return m.encode(msgspec.structs.replace(c, steer_angle_rad=c.steer_angle_rad + 0.01))
+        return payload
+
+    _rewrite_mcap(DATA / "drive.mcap", d / "drive.mcap", change)
+    results = {r.core: r for r in replay(d)}
+    div = results["controller"].divergence
+    assert div is not None and (div.key, div.seq, div.field) == ("control/command", target, "steer_angle_rad")
+    assert div.recorded == pytest.approx(div.replayed + 0.01)
+    assert results["estimator"].divergence is None
+    assert results["gateway"].divergence is not None and results["gateway"].divergence.key == "can/vehicle"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "replay", str(d)], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 1 and f"control/command seq {target}: steer_angle_rad" in r.stdout, r.stdout
+    r = subprocess.run([sys.executable, "-m", "driftgate", "replay", str(tmp_path / "none")], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2 and "not a recording" in r.stderr
+
+
+@pytest.mark.slow
+def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(tmp_path):
+    """The whole figure-eight, recorded by `up --sim --record` (the recorder a router client like any
+    observer): the drive is `driftgate sim`'s to the last bit (the recorder changes nothing), and
+    the recording replays through the three cores with zero divergence."""
+    from test_services_up import assert_same_log
+
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    rec = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(tmp_path / "up"),
+                        "--record", str(rec)], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert_same_log(ref, tmp_path / "up")
+    s = _summary(rec)
+    assert s["dropped"] == 0 and not s["refused"] and not s["missed"] and s["messages"]["ins/state"] > 5000
+    results = replay(rec)
+    text, ok = report(results)
+    assert ok, text
+    assert {r.core: r.compared for r in results}["controller"]["control/command"] > 5000
+
+
+@pytest.mark.slow
+def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(tmp_path):
+    """kill -9 of the recorder mid-drift: the drive is `driftgate sim`'s to the last bit, `up`
+    completes (the recorder is not a service), and what it wrote up to its last flush reads back
+    (the MCAP without its summary, record by record) and replays with zero divergence."""
+    from _procs import stop_all
+    from test_services_up import assert_same_log
+
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    rec, out = tmp_path / "rec", tmp_path / "up"
+    log = open(tmp_path / "up.txt", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out), "--record",
+                             str(rec)], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    log.close()
+    text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
+    pids: list[int] = []
+    try:
+        deadline = time.monotonic() + 600
+        while "controller mode DRIFT\n" not in text():
+            assert proc.poll() is None and time.monotonic() < deadline, text()
+            time.sleep(0.1)
+        time.sleep(2.0)
+        pid = int(re.search(r"started recorder pid (\d+)", text()).group(1))
+        import os
+
+        os.kill(pid, signal.SIGKILL)
+        rc = proc.wait(timeout=900)
+        pids = [int(p) for p in re.findall(r"pid (\d+)", text())]
+    finally:
+        stop_all(proc, pids)
+    assert rc == 0, text()
+    assert_same_log(ref, out)
+    assert not (rec / "recording.json").exists()  # it never got to write its summary
+    n = sum(1 for t, *_ in read_mcap(rec / "drive.mcap") if t.endswith("ins/state"))
+    assert n > 500, n
+    results = replay(rec)
+    msg, ok = report(results)
+    assert ok, msg
