@@ -283,6 +283,40 @@ def _drive(rec: Recording, events: list, timers: list, handlers: dict, uses_ncom
     return t_end
 
 
+def to_rrd(directory: str | Path, path: str | Path) -> int:
+    """A Rerun recording of a recording, with the default trackside blueprint: every recorded
+    message, in the order it was recorded, through what the live monitor draws (MonitorCore);
+    the track from the recording's mission. Returns the number of messages drawn."""
+    import uuid
+
+    from driftgate.monitor.recorder import MCAP_FILE, read_mcap
+    from driftgate.monitor.rerun_bridge import RerunBridge
+    from driftgate.monitor.service import MonitorCore
+
+    d = Path(directory)
+    bridge = RerunBridge(f"replay-{d.name}-{uuid.uuid4().hex[:8]}", save_path=str(path), scalar_batch=100)
+    n = 0
+    try:
+        bridge.rec.send_recording_name(f"driftgate recording {d.name}")
+        if (d / "mission.toml").exists():
+            from driftgate.mission.build import build_mission
+            from driftgate.mission.config import mission_with_overrides
+
+            bridge.log_track(build_mission(mission_with_overrides(str(d / "mission.toml"), [])).traj.to_table())
+        monitor = MonitorCore(bridge)
+        for topic, _schema, _log, _pub, data in read_mcap(d / MCAP_FILE):
+            _v, name = keys.split_key(topic)
+            if name in ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status"):
+                try:
+                    monitor.on_message(name, m.decode(data, keys.spec(name).type))
+                    n += 1
+                except m.MessageError:
+                    continue
+    finally:
+        bridge.close()
+    return n
+
+
 def replay(directory: str | Path) -> list[CoreResult]:
     rec = load(directory)
     return [replay_estimator(rec), replay_controller(rec), replay_gateway(rec)]

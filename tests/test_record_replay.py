@@ -215,3 +215,18 @@ def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(tmp
     results = replay(rec)
     msg, ok = report(results)
     assert ok, msg
+
+
+def test_a_recording_becomes_a_rerun_recording_with_the_default_blueprint(tmp_path):
+    """`driftgate replay DIR --rrd FILE`: what the live monitor would have drawn, checked with
+    Rerun's own CLI (`rerun rrd verify`, `rerun rrd stats`)."""
+    from test_monitor import _entities, _rrd
+
+    out = tmp_path / "rec.rrd"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "replay", str(DATA), "--rrd", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "wrote rrd" in r.stdout, r.stdout + r.stderr
+    _rrd("verify", str(out))
+    ents = _entities(out)
+    for path in ("/world/track", "/world/car", "/plots/speed/V", "/plots/steering/delta_cmd"):
+        assert path in ents, (path, sorted(ents))

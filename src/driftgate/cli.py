@@ -185,6 +185,11 @@ def cmd_replay(args) -> int:
     text, ok = report(results)
     print(text)
     print("replay: zero divergence" if ok else "replay: DIVERGED")
+    if args.rrd:
+        from driftgate.simulator.replay import to_rrd
+
+        n = to_rrd(args.dir, args.rrd)
+        print(f"replay: wrote rrd {args.rrd} ({n} messages drawn, the default trackside blueprint)")
     return 0 if ok else 1
 
 
@@ -366,6 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp = sub.add_parser("replay", help="process replay of a recording through the estimator, controller and "
                                        "gateway cores; the first divergence (exit 0 = none)")
     sp.add_argument("dir", metavar="DIR", help="a folder written by `driftgate record` or `up --sim --record`")
+    sp.add_argument("--rrd", default="", metavar="FILE", help="also write the recording as a Rerun recording (.rrd) "
+                                                              "with the default trackside blueprint")
     sp.set_defaults(func=cmd_replay)
 
     sp = sub.add_parser("sweep", help="grid or Monte Carlo over scenario keys, in parallel")
