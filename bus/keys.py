@@ -66,7 +66,7 @@ _TABLE: tuple[KeySpec, ...] = (
             "tangent space, prediction and references for the trackside view"),
     KeySpec("gateway/status", m.GatewayStatus, "gateway", 10.0, 0.5, True, 1, ("monitor", "operator"),
             "arming state, safe-stop reason and counters"),
-    KeySpec("health/*", m.Heartbeat, "*", 10.0, 0.5, True, 10, ("operator",),
+    KeySpec("health/*", m.Heartbeat, "*", 10.0, 0.5, True, 10, ("operator", "monitor"),
             "heartbeat and liveliness token of each service"),
     KeySpec("sim/truth", m.SimTruth, "simulator", 100.0, 0.05, True, 1, ("operator",),
             "simulation only: the plant's ground truth, one per control period"),

@@ -138,7 +138,7 @@ class GatewayCounters:
 
     @property
     def commands_rejected(self) -> int:
-        return self.rejected_nonfinite + self.rejected_range + self.rejected_sequence + self.ignored_not_active
+        return self.rejected_nonfinite + self.rejected_range + self.rejected_sequence
 
 
 class GatewayCore:
@@ -274,7 +274,7 @@ class GatewayCore:
         return GatewayStatus(
             t_ns=t_ns, state=self.arming.state, safe_stop_reason=self.arming.safe_stop_reason,
             armed_by=self._armed_by, last_command_seq=self.watchdog.last_seq or 0,
-            commands_rx=n.commands_rx, commands_rejected=n.commands_rejected,
+            commands_rx=n.commands_rx, commands_rejected=n.commands_rejected, commands_ignored=n.ignored_not_active,
             watchdog_trips=n.watchdog_trips, saturations=n.saturations, seq=seq)
 
     # --- internals -----------------------------------------------------------------------------

@@ -1,23 +1,27 @@
 """The default trackside blueprint (layout as code, next to the logging in rerun_bridge.py).
 
-    +--------------------------------------+------------------------+
-    |                                      | sideslip  beta, ref    |
-    |  world: track, trail, car,           | yaw rate  r, ref       |
-    |         predicted horizon            | speed     V, ref, V_eq |
-    |                                      | lateral error          |
-    +-------------------+------------------+ steering  delta, cmd   |
-    |  tangent space    |  status (mode,   | torque    tau, cmd,    |
-    |  (r_dot, phi_dot) |  NMI status;     |           brake, cmd   |
-    |                   |  gateway state)  |                        |
-    +-------------------+------------------+------------------------+
+    +---------------------------------+-------------------+-------------------+
+    |                                 | sideslip β, ref   | road-wheel angle  |
+    |  world: track, trail, car,      | yaw rate r, ref   | engine torque     |
+    |         predicted horizon       | speed V, ref, eq  | brake torque      |
+    +----------------+----------------+ lateral error     | rear wheel speed, |
+    | tangent space  | controller,    | rear slip angle   |   its demand      |
+    | (scaled, axes  | gateway,       |   demand γ_des    | rear force demand |
+    |  in units)     | health         |                   |                   |
+    +----------------+----------------+-------------------+-------------------+
+
+The time-series panels show the last 20 s of message time before the cursor (time since the
+drive began: the live monitor counts from its first message, not the machine's clock).
 
 The entity paths are the ones of DESIGN.md's "Rerun" section; `rerun_bridge.py` is the only code
 that logs them, so the two files name them from the same constants (`ENTITY_*` / `PLOTS`).
 
 Rerun's 2-D view draws y downwards (rerun issue #1387: ViewCoordinates are ignored in 2-D views).
 The world (ISO 8855, y left) and the tangent space (phi_dot up) are therefore logged under a
-static mirror transform at `world` / `tangent_space` (rerun_bridge.Y_UP), and the 2-D views take
-`/` as their origin so that this transform applies; the logged values stay the true ones.
+static mirror transform at `world` / `tangent_space` (rerun_bridge.Y_UP). The tangent space is
+drawn scaled (x = r_dot / TS_SCALE[0], y = phi_dot / TS_SCALE[1]): its two quantities differ by
+an order of magnitude, and one scale for both made the region a sliver; its own axes carry the
+ticks in the true units.
 """
 
 from __future__ import annotations
@@ -35,9 +39,16 @@ TS_BOUNDARY = "tangent_space/boundary"
 TS_FOLD = "tangent_space/fold"
 TS_DEMAND = "tangent_space/demand"
 TS_PROJECTED = "tangent_space/projected"
+TS_SEGMENT = "tangent_space/correction"  # demand -> projected: what the projection took off
+TS_AXES = "tangent_space/axes"
+TS_NOTE = "tangent_space/note"  # outside the drift modes: says why the panel is empty
+# display scale of the tangent space (rad/s^2, rad/s per display unit): the figure-eight's
+# region spans about +-5.6 rad/s^2 and +-0.71 rad/s (1st-99th percentile of its boundary)
+TS_SCALE = (6.0, 0.8)
 STATUS = "status"
 STATUS_MODE = "status/mode"
 STATUS_GATEWAY = "status/gateway"  # live only (monitor service)
+STATUS_HEALTH = "status/health"  # the services' heartbeats (live)
 
 # panel -> (title, series children). Units in the series names (SI, radians).
 PLOTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -46,8 +57,15 @@ PLOTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "plots/speed": ("speed V [m/s]", ("V", "V_ref", "V_eq")),
     "plots/lateral_error": ("lateral error e [m]", ("e_lat",)),
     "plots/steering": ("road-wheel angle δ [rad]", ("delta", "delta_cmd")),
-    "plots/torque": ("torque [Nm]", ("tau", "tau_cmd", "brake", "brake_cmd")),
+    "plots/torque": ("engine torque τ [Nm]", ("tau", "tau_cmd")),
+    "plots/brake": ("front brake torque [Nm]", ("brake", "brake_cmd")),
+    "plots/wheel_speed": ("rear wheel speed ω [rad/s]", ("omega", "omega_des")),
+    "plots/slip": ("rear slip angle demand γ_des [rad]", ("gamma_des",)),
+    "plots/rear_force": ("rear force demand F_xr,des [N]", ("fxr_des",)),
 }
+# the two columns of plots: the vehicle's motion, the actuators and the inner loop
+PLOT_COLUMNS = (("plots/sideslip", "plots/yaw_rate", "plots/speed", "plots/lateral_error", "plots/slip"),
+                ("plots/steering", "plots/torque", "plots/brake", "plots/wheel_speed", "plots/rear_force"))
 
 
 def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bool = False) -> rrb.Blueprint:
@@ -66,26 +84,31 @@ def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bo
         contents=[f"+ {WORLD}/**"],
     )
     tangent = rrb.Spatial2DView(
-        name="tangent space: x r_dot [rad/s²], y phi_dot [rad/s]",
+        name=f"tangent space: x r_dot (1 = {TS_SCALE[0]:g} rad/s²), y phi_dot (1 = {TS_SCALE[1]:g} rad/s)",
         origin="/",
         contents=[f"+ {TANGENT_SPACE}/**"],
+        visual_bounds=rrb.VisualBounds2D(x_range=[-1.3, 1.3], y_range=[-1.25, 1.25]),
     )
     status = rrb.Vertical(
-        rrb.TextDocumentView(name="status", origin=STATUS_MODE),
+        rrb.TextDocumentView(name="controller", origin=STATUS_MODE),
         rrb.TextDocumentView(name="gateway", origin=STATUS_GATEWAY),
+        rrb.TextDocumentView(name="health", origin=STATUS_HEALTH),
+        row_shares=[2, 3, 3],
     )
-    plots = [
-        rrb.TimeSeriesView(name=title, origin=path, time_ranges=time_ranges,
-                           plot_legend=rrb.PlotLegend(visible=True))
-        for path, (title, _series) in PLOTS.items()
+    # legends at the bottom left: the oldest data of the window, never the newest at the cursor
+    legend = rrb.PlotLegend(visible=True, corner=rrb.Corner2D.LeftBottom)
+    columns = [
+        rrb.Vertical(*[rrb.TimeSeriesView(name=PLOTS[path][0], origin=path, time_ranges=time_ranges,
+                                          plot_legend=legend) for path in col])
+        for col in PLOT_COLUMNS
     ]
     layout = rrb.Horizontal(
         rrb.Vertical(
             world,
-            rrb.Horizontal(tangent, status, column_shares=[2, 1]),
-            row_shares=[3, 2],
+            rrb.Horizontal(tangent, status, column_shares=[3, 2]),
+            row_shares=[1, 1],
         ),
-        rrb.Vertical(*plots),
-        column_shares=[3, 2],
+        *columns,
+        column_shares=[4, 3, 3],
     )
     return rrb.Blueprint(layout, auto_views=False, collapse_panels=collapse_panels)

@@ -65,6 +65,7 @@ Y_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
 CAR_LENGTH_M = 5.05  # AMG GT 63 S 4-door outline (drawing only)
 CAR_WIDTH_M = 1.95
 VELOCITY_ARROW_S = 0.3  # the course arrow is V * this long [m]
+STATUS_PERIOD_S = 0.5  # the text panels are redrawn at most this often (and at every change of state)
 
 _COL_TRACK = (150, 150, 150)
 _COL_TRACK_DRIFT = (230, 140, 40)
@@ -84,7 +85,9 @@ _SERIES_COLOURS = {
     "e_lat": (220, 60, 60),
     "delta": (60, 140, 230), "delta_cmd": (230, 140, 40),
     "tau": (60, 140, 230), "tau_cmd": (230, 140, 40), "brake": (220, 40, 40), "brake_cmd": (240, 150, 150),
+    "omega": (60, 140, 230), "omega_des": (230, 140, 40), "gamma_des": (230, 140, 40), "fxr_des": (230, 140, 40),
 }
+_SERIES_WIDTH = {"V_eq": 3.0}  # V_eq runs on V_ref for long stretches: wider, so it shows beside it
 
 _LOOPBACK_NAMES = {"localhost": "127.0.0.1"}
 
@@ -217,7 +220,9 @@ class RerunBridge:
         scalar_batch: int = 10,
         blueprint: Any | None = None,
         viewer_port: int = 9876,
+        rebase_time: bool = False,
     ):
+        self.rebase_time = bool(rebase_time)
         if decimation < 1:
             raise ValueError("decimation must be >= 1")
         self.decimation = int(decimation)
@@ -257,6 +262,14 @@ class RerunBridge:
         self._time_sent = False
         self._trail: deque[tuple[float, float]] = deque(maxlen=int(trail_points))
         self._status_key: tuple | None = None
+        self._status_next = -1e18
+        self._status_mode: int | None = None
+        self._ts_recent: deque[int] = deque(maxlen=20)  # the NMI's last second (control/debug at 20 Hz)
+        self._health: dict[str, Any] = {}
+        self._health_next = -1e18
+        self._gw_next = -1e18
+        self._gw_state: int | None = None
+        self._t0: float | None = None  # time origin (rebase_time): the first message's time
         self._ts_shown = False
         self._car_kind: str | None = None
         self._closed = False
@@ -268,10 +281,16 @@ class RerunBridge:
         log(bp.WORLD, Y_UP, static=True)
         log(bp.TANGENT_SPACE, Y_UP, static=True)
         # Styles once, static; the per-step logs carry geometry only (each extra component costs).
-        log(bp.CAR, rr.LineStrips2D.from_fields(draw_order=10.0), static=True)
-        log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(draw_order=11.0), static=True)
+        log(bp.CAR, rr.LineStrips2D.from_fields(draw_order=10.0, radii=rr.Radius.ui_points(2.0)), static=True)
+        log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(draw_order=11.0, radii=rr.Radius.ui_points(1.5)),
+            static=True)
         log(bp.TRAIL, rr.LineStrips2D.from_fields(colors=[_COL_TRAIL], draw_order=5.0), static=True)
-        log(bp.PREDICTION, rr.LineStrips2D.from_fields(colors=[_COL_PRED], draw_order=8.0), static=True)
+        # the predicted horizon above the car (it starts under it) and wider than the trail
+        log(bp.PREDICTION, rr.LineStrips2D.from_fields(colors=[_COL_PRED], draw_order=12.0,
+                                                       radii=rr.Radius.ui_points(2.5)), static=True)
+        self._log_tangent_axes()
+        log(bp.TS_SEGMENT, rr.LineStrips2D.from_fields(colors=[_COL_DEMAND], draw_order=19.0,
+                                                       radii=rr.Radius.ui_points(1.5)), static=True)
         log(bp.TS_BOUNDARY, rr.LineStrips2D.from_fields(colors=[_COL_BOUNDARY], draw_order=1.0), static=True)
         log(bp.TS_FOLD, rr.LineStrips2D.from_fields(colors=[_COL_FOLD], draw_order=2.0), static=True)
         for path, colour, label, order in ((bp.TS_DEMAND, _COL_DEMAND, "demand", 20.0),
@@ -280,12 +299,46 @@ class RerunBridge:
                                               draw_order=order), static=True)
         for panel, (_title, series) in bp.PLOTS.items():
             for name in series:
-                log(f"{panel}/{name}", rr.SeriesLines(names=name, colors=[_SERIES_COLOURS.get(name, (200, 200, 200))]),
-                    static=True)
+                log(f"{panel}/{name}", rr.SeriesLines(names=name, colors=[_SERIES_COLOURS.get(name, (200, 200, 200))],
+                                                      widths=[_SERIES_WIDTH.get(name, 1.5)]), static=True)
+        self.log_note()
+
+    def _log_tangent_axes(self) -> None:
+        """Axes of the scaled tangent space with ticks in the true units (static)."""
+        sx, sy = bp.TS_SCALE
+        e = 1.15
+        lines = [[[-e, 0.0], [e, 0.0]], [[0.0, -e], [0.0, e]]]
+        pts, labels = [], []
+        for v in (-6.0, -4.0, -2.0, 2.0, 4.0, 6.0):  # r_dot [rad/s^2]
+            x = v / sx
+            lines.append([[x, -0.03], [x, 0.03]])
+            pts.append([x, -0.09])
+            labels.append(f"{v:g}")
+        for v in (-0.8, -0.4, 0.4, 0.8):  # phi_dot [rad/s]
+            y = v / sy
+            lines.append([[-0.03, y], [0.03, y]])
+            pts.append([-0.13, y])
+            labels.append(f"{v:g}")
+        pts += [[0.95, -0.25], [0.42, 1.12]]
+        labels += ["r_dot [rad/s²]", "phi_dot [rad/s]"]
+        self.rec.log(bp.TS_AXES, rr.LineStrips2D(lines, colors=[(110, 110, 110)], draw_order=0.0), static=True)
+        self.rec.log(f"{bp.TS_AXES}/ticks", rr.Points2D(pts, labels=labels, radii=rr.Radius.ui_points(0.5),
+                                                        colors=[(110, 110, 110)], show_labels=True, draw_order=0.5),
+                     static=True)
+
+    def log_note(self, text: str = "shown in the drift modes (entry, drift, exit)") -> None:
+        """The tangent space's note while it has nothing to show."""
+        self._log(bp.TS_NOTE, rr.Points2D([[0.0, 0.55]], labels=[text], radii=rr.Radius.ui_points(0.1),
+                                          colors=[(170, 170, 170)], show_labels=True))
 
     def _set_time(self, t_s: float) -> None:
         """Current sim_time; pushed to the stream lazily, before the next rr.log (scalars carry
-        their own time column)."""
+        their own time column). With `rebase_time` the time counts from the first message (a live
+        drive's messages carry CLOCK_MONOTONIC: the machine's uptime, not the drive's time)."""
+        if self.rebase_time:
+            if self._t0 is None:
+                self._t0 = float(t_s)
+            t_s = float(t_s) - self._t0
         self._t_s = float(t_s)
         self._time_sent = False
 
@@ -362,6 +415,7 @@ class RerunBridge:
                 self._log_debug_geometry(debug)
                 if _drift_mode(debug.mode) and "V_eq" not in state:
                     self._scalar("plots/speed/V_eq", debug.v_eq_mps)
+                self._inner_loop(debug)
         self._log_status(mode, debug.ts_status if debug is not None else None)
         self._tick()
 
@@ -377,6 +431,7 @@ class RerunBridge:
         if _drift_mode(msg.mode):
             sc("plots/speed/V_eq", msg.v_eq_mps)
         sc("plots/lateral_error/e_lat", msg.e_lat_m)
+        self._inner_loop(msg)
         self._log_status(msg.mode, msg.ts_status)
         self._tick()
 
@@ -406,19 +461,27 @@ class RerunBridge:
         self._set_time(msg.t_ns * 1e-9)
         self._scalar("plots/steering/delta", msg.steer_angle_rad)
         self._scalar("plots/torque/tau", msg.engine_torque_nm)
-        self._scalar("plots/torque/brake", msg.brake_torque_nm)
+        self._scalar("plots/brake/brake", msg.brake_torque_nm)
+        self._scalar("plots/wheel_speed/omega", msg.wheel_speed_rear_radps)
         self._tick()
 
     def log_gateway_status(self, msg: GatewayStatus) -> None:
-        """The live path: the gateway's arming state and counters as markdown on `status/gateway`
-        (the caller logs it when something changed)."""
+        """The gateway panel: its arming state and counters as markdown on `status/gateway`, redrawn
+        at every change of state and at most every STATUS_PERIOD_S otherwise (the counters live).
+        Commands the gateway took while not ACTIVE (before the hand-over) are "ignored", not
+        rejections."""
         self._set_time(msg.t_ns * 1e-9)
+        if self._t_s < self._gw_next and int(msg.state) == self._gw_state:
+            return
+        self._gw_next = self._t_s + STATUS_PERIOD_S
+        self._gw_state = int(msg.state)
         state = MODE_NAMES.get(int(msg.state), str(msg.state))
-        lines = [f"## gateway {state}", ""]
+        lines = [f"**gateway {state}**"]
         if msg.safe_stop_reason:
             lines.append(f"safe stop: **{msg.safe_stop_reason}**")
         lines += [
-            f"commands {msg.commands_rx} (rejected {msg.commands_rejected}), frames tx {msg.frames_tx} rx {msg.frames_rx}",
+            f"commands {msg.commands_rx}: rejected {msg.commands_rejected}, ignored while not ACTIVE "
+            f"{msg.commands_ignored}; frames tx {msg.frames_tx} rx {msg.frames_rx}",
             f"watchdog trips {msg.watchdog_trips}, saturations {msg.saturations}",
             f"CRC errors {msg.crc_errors}, counter errors {msg.counter_errors}, frame timeouts {msg.frame_timeouts}, "
             f"decode errors {msg.decode_errors}",
@@ -426,10 +489,18 @@ class RerunBridge:
         self._log(bp.STATUS_GATEWAY, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
 
     # -- pieces ------------------------------------------------------------------------
+    def _inner_loop(self, msg: ControlDebug) -> None:
+        """The drift controller's inner loop (drift modes only): the rear slip angle and force it
+        asks of the tire model and the wheel speed the slip mapping turns them into."""
+        if _drift_mode(msg.mode):
+            self._scalar("plots/wheel_speed/omega_des", msg.omega_des_radps)
+            self._scalar("plots/slip/gamma_des", msg.gamma_des_rad)
+            self._scalar("plots/rear_force/fxr_des", msg.fxr_des_n)
+
     def _log_command_scalars(self, cmd: ControlCommand) -> None:
         self._scalar("plots/steering/delta_cmd", cmd.steer_angle_rad)
         self._scalar("plots/torque/tau_cmd", cmd.engine_torque_nm)
-        self._scalar("plots/torque/brake_cmd", cmd.brake_torque_nm)
+        self._scalar("plots/brake/brake_cmd", cmd.brake_torque_nm)
 
     def _log_car(self, x: float, y: float, psi: float, beta: float, V: float, mode: int | None) -> None:
         log = self._log
@@ -455,32 +526,74 @@ class RerunBridge:
         has_ts = bool(msg.ts_boundary_rdot_radps2) or bool(msg.ts_demand)
         if not has_ts:
             if self._ts_shown:  # left the drift modes: do not leave a stale tangent space on screen
-                for path in (bp.TS_BOUNDARY, bp.TS_FOLD, bp.TS_DEMAND, bp.TS_PROJECTED):
+                for path in (bp.TS_BOUNDARY, bp.TS_FOLD, bp.TS_DEMAND, bp.TS_PROJECTED, bp.TS_SEGMENT):
                     log(path, rr.Clear(recursive=False))
                 self._ts_shown = False
+                self.log_note()
             return
+        if not self._ts_shown:
+            log(bp.TS_NOTE, rr.Clear(recursive=False))
         self._ts_shown = True
+        k = np.array([1.0 / bp.TS_SCALE[0], 1.0 / bp.TS_SCALE[1]])  # display scale (blueprint.py)
         if msg.ts_boundary_rdot_radps2:
-            pts = np.column_stack([msg.ts_boundary_rdot_radps2, msg.ts_boundary_phidot_radps])
+            pts = np.column_stack([msg.ts_boundary_rdot_radps2, msg.ts_boundary_phidot_radps]) * k
             strips = _nan_split(np.vstack([pts, pts[:1]]))  # closed polyline
             log(bp.TS_BOUNDARY, rr.LineStrips2D.from_fields(strips=strips))
         if msg.ts_fold_rdot_radps2:
-            fold = _nan_split(np.column_stack([msg.ts_fold_rdot_radps2, msg.ts_fold_phidot_radps]))
+            fold = _nan_split(np.column_stack([msg.ts_fold_rdot_radps2, msg.ts_fold_phidot_radps]) * k)
             log(bp.TS_FOLD, rr.LineStrips2D.from_fields(strips=fold))
         if msg.ts_demand:
-            log(bp.TS_DEMAND, rr.Points2D.from_fields(positions=[msg.ts_demand]))
+            log(bp.TS_DEMAND, rr.Points2D.from_fields(positions=[np.asarray(msg.ts_demand) * k]))
         if msg.ts_projected:
-            log(bp.TS_PROJECTED, rr.Points2D.from_fields(positions=[msg.ts_projected]))
+            log(bp.TS_PROJECTED, rr.Points2D.from_fields(positions=[np.asarray(msg.ts_projected) * k]))
+        if msg.ts_demand and msg.ts_projected:
+            log(bp.TS_SEGMENT, rr.LineStrips2D.from_fields(strips=[np.vstack([np.asarray(msg.ts_demand) * k,
+                                                                               np.asarray(msg.ts_projected) * k])]))
 
     def _log_status(self, mode: int | None, ts_status: int | None) -> None:
-        key = (None if mode is None else int(mode), ts_status if mode is not None and _drift_mode(mode) else None)
-        if mode is None or key == self._status_key:
+        """The controller panel: its mode and, in the drift modes, how the NMI solved the last second
+        of steps (shares of exact inversion / YSPP projection / ...: one step's status flickered)."""
+        if ts_status is not None and mode is not None and _drift_mode(mode):
+            self._ts_recent.append(int(ts_status))
+        if mode is None:
             return
-        self._status_key = key
-        lines = [f"## {_mode_name(mode)}", ""]
-        if key[1] is not None:
-            lines.append(f"NMI: {_TS_STATUS_NAMES.get(int(key[1]), str(key[1]))}")
-        self._log(bp.STATUS_MODE, rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+        m = int(mode)
+        if not _drift_mode(m):
+            self._ts_recent.clear()
+        due = self._t_s >= self._status_next or m != self._status_mode
+        if not due:
+            return
+        self._status_next = self._t_s + STATUS_PERIOD_S
+        lines = [f"**{_mode_name(m)}**"]
+        if self._ts_recent:
+            n = len(self._ts_recent)
+            counts = {k: sum(1 for x in self._ts_recent if x == k) for k in sorted(set(self._ts_recent))}
+            share = ", ".join(f"{_TS_STATUS_NAMES.get(k, str(k))} {100.0 * c / n:.0f} %" for k, c in counts.items())
+            lines.append(f"NMI, last {n} solutions: {share}")
+        key = (m, tuple(lines))
+        if key != self._status_key:
+            self._status_key = key
+            self._status_mode = m
+            self._log(bp.STATUS_MODE, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+
+    def log_health(self, hb: Any) -> None:
+        """The health panel: every service's last heartbeat (state, deadline misses, decode errors),
+        redrawn at most every STATUS_PERIOD_S of message time; a service silent for
+        more than 0.5 s (its key's staleness limit) reads STALE."""
+        self._health[hb.service] = hb
+        self._set_time(hb.t_ns * 1e-9)
+        if self._t_s < self._health_next:
+            return
+        self._health_next = self._t_s + STATUS_PERIOD_S
+        rows = ["| service | state | deadline misses | decode errors |", "|---|---|---|---|"]
+        newest = max(x.t_ns for x in self._health.values())
+        for name in sorted(self._health):
+            x = self._health[name]
+            state = {0: "OK", 1: "DEGRADED", 2: "FAULT"}.get(int(x.status), str(x.status))
+            if newest - x.t_ns > 500_000_000:
+                state = f"STALE ({(newest - x.t_ns) * 1e-9:.1f} s)"
+            rows.append(f"| {name} | {state} | {x.deadline_misses} | {x.decode_errors} |")
+        self._log(bp.STATUS_HEALTH, rr.TextDocument("\n".join(rows), media_type=rr.MediaType.MARKDOWN))
 
     # -- lifetime ------------------------------------------------------------------------
     def close(self, timeout_s: float = 30.0) -> None:

@@ -29,6 +29,7 @@ SERVICE = "monitor"
 log = _log.get(SERVICE)
 # what the monitor reads: the key table's entries it is a reader of
 TOPICS = tuple(s.name for s in keys.subscribed_by("monitor") if not s.is_family)
+HEALTH_OF = ("gateway", "estimator", "controller", "simulator", "operator")  # health/<service>
 
 
 class MonitorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):
@@ -109,11 +110,9 @@ class MonitorCore:
         elif name == "vehicle/feedback":
             b.log_feedback(msg)
         elif name == "gateway/status":
-            key = (msg.state, msg.safe_stop_reason, msg.watchdog_trips, msg.commands_rejected, msg.crc_errors,
-                   msg.counter_errors, msg.frame_timeouts, msg.decode_errors)
-            if key != self._gw_key:
-                self._gw_key = key
-                b.log_gateway_status(msg)
+            b.log_gateway_status(msg)  # live: the bridge redraws at every change of state, else at 2 Hz
+        elif name.startswith("health/"):
+            b.log_health(msg)
         else:
             self.counts["unknown"] += 1
 
@@ -139,6 +138,7 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
     bridge = None
     try:
         bridge = RerunBridge(f"{cfg.vehicle}-live", spawn=cfg.spawn_viewer, save_path=cfg.rrd_path or None,
+                             rebase_time=True,
                              grpc_addr=cfg.grpc_addr or None, decimation=cfg.decimation,
                              viewer_port=cfg.viewer_port)
         if cfg.mission:
@@ -150,6 +150,8 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
         core = MonitorCore(bridge)
         for name in TOPICS:
             shell.subscribe(name, make_cb(name))
+        for svc in HEALTH_OF:  # the health panel: every service's heartbeat (and its own)
+            shell.subscribe(f"health/{svc}", make_cb(f"health/{svc}"))
         where = bridge.grpc_uri or cfg.rrd_path
         log.info("streaming %s of %s to %s", ", ".join(TOPICS), cfg.vehicle, where)
         # ready: the sinks open (gRPC server listening / .rrd file created), the track drawn, the

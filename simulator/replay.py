@@ -294,7 +294,9 @@ def to_rrd(directory: str | Path, path: str | Path) -> int:
     from driftgate.monitor.service import MonitorCore
 
     d = Path(directory)
-    bridge = RerunBridge(f"replay-{d.name}-{uuid.uuid4().hex[:8]}", save_path=str(path), scalar_batch=100)
+    # time since the recording's first message (a drive on the car carries the machine's monotonic clock)
+    bridge = RerunBridge(f"replay-{d.name}-{uuid.uuid4().hex[:8]}", save_path=str(path), scalar_batch=100,
+                         rebase_time=True)
     n = 0
     try:
         bridge.rec.send_recording_name(f"driftgate recording {d.name}")
@@ -306,7 +308,8 @@ def to_rrd(directory: str | Path, path: str | Path) -> int:
         monitor = MonitorCore(bridge)
         for topic, _schema, _log, _pub, data in read_mcap(d / MCAP_FILE):
             _v, name = keys.split_key(topic)
-            if name in ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status"):
+            if name in ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status") \
+                    or name.startswith("health/"):
                 try:
                     monitor.on_message(name, m.decode(data, keys.spec(name).type))
                     n += 1

@@ -124,4 +124,4 @@ def test_status_counters():
     s = g.status(60 * MS)
     assert s.state == MODE_SAFE_STOP and s.watchdog_trips == 1 and s.saturations >= 1
     assert s.commands_rx == 3 and s.last_command_seq == 3 and s.safe_stop_reason == "watchdog_timeout"
-    assert s.commands_rejected == 2  # the NaN one and the one sent before activation
+    assert s.commands_rejected == 1 and s.commands_ignored == 1  # the NaN one; the one sent before activation

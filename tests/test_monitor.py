@@ -123,7 +123,10 @@ def test_log_control_debug_hand_built(tmp_path):
     out = _rrd("print", "-vvv", str(path))
     assert "Clear" in out  # the tangent space was cleared on leaving the drift modes
     # the values travel unchanged (exact in float32): demand, projected, prediction, status lines
-    for token in ("[[0.25, 1.5]]", "[[0.125, 1.25]]", "[0.6, 1.3]", "DRIFT", "YSPP", "RETURN"):
+    # the tangent space drawn scaled (blueprint.TS_SCALE: 6 rad/s^2, 0.8 rad/s): phi_dot 1.5 -> 1.875,
+    # 1.25 -> 1.5625 (exact in float32)
+    assert bp.TS_SCALE == (6.0, 0.8)
+    for token in ("1.875", "1.5625", "[0.6, 1.3]", "DRIFT", "YSPP", "RETURN"):
         assert token in out, token
     assert "PT2.5S" in out and "PT3S" in out  # t_ns -> sim_time (ISO 8601 durations)
 
@@ -226,8 +229,30 @@ def test_live_path_ins_state_and_command(tmp_path):
         bridge.log_control_debug(_square_debug(t_ns=1_030_000_000))
     ents = _entities(path)
     for p in ("/world/car", "/world/car/velocity", "/world/trail", "/plots/sideslip/beta", "/plots/yaw_rate/r",
-              "/plots/speed/V", "/plots/steering/delta_cmd", "/plots/torque/tau_cmd", "/plots/torque/brake_cmd",
+              "/plots/speed/V", "/plots/steering/delta_cmd", "/plots/torque/tau_cmd", "/plots/brake/brake_cmd",
               "/status/mode", "/tangent_space/boundary"):
         assert p in ents, p
     out = _rrd("print", "-vvv", str(path))
     assert "[300.0]" in out and "[-0.4]" in out
+
+
+def test_text_panels_are_live_but_throttled(tmp_path):
+    """The gateway and health panels: redrawn at every change of state at once, otherwise at most
+    every 0.5 s of message time (10 Hz statuses whose counters move: 2 redraws a second), time since
+    the first message with rebase_time (the live monitor: messages carry the machine's clock)."""
+    from driftgate.bus import messages as m
+    from driftgate.monitor.rerun_bridge import RerunBridge
+
+    calls = []
+    with RerunBridge("test-throttle", rebase_time=True) as bridge:
+        orig = bridge._log
+        bridge._log = lambda path, ent: (calls.append((path, bridge._t_s)), orig(path, ent))
+        t0 = 900 * 1_000_000_000  # 15 min of uptime
+        for k in range(20):  # 2 s of ACTIVE at 10 Hz, counters moving
+            bridge.log_gateway_status(m.GatewayStatus(t_ns=t0 + k * 100_000_000, state=m.MODE_ACTIVE, commands_rx=k))
+        bridge.log_gateway_status(m.GatewayStatus(t_ns=t0 + 2_010_000_000, state=m.MODE_SAFE_STOP))
+        for svc in ("gateway", "controller"):
+            bridge.log_health(m.Heartbeat(t_ns=t0 + 2_020_000_000, service=svc, seq=1))
+    gw = [t for p, t in calls if p == bp.STATUS_GATEWAY]
+    assert gw == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.01])  # 2 Hz, and the safe stop at once
+    assert [p for p, _t in calls].count(bp.STATUS_HEALTH) == 1  # the second heartbeat within 0.5 s

@@ -75,7 +75,7 @@ class _FakeBridge:
         return lambda msg: self.calls.append((name, msg))
 
 
-def test_core_routes_each_topic_and_logs_gateway_status_on_change():
+def test_core_routes_each_topic():
     b = _FakeBridge()
     core = MonitorCore(b)
     core.on_message("ins/state", m.InsState(t_ns=1, beta_rad=-0.5))
@@ -87,7 +87,8 @@ def test_core_routes_each_topic_and_logs_gateway_status_on_change():
     core.on_message("gateway/status", m.GatewayStatus(t_ns=6, state=m.MODE_SAFE_STOP, safe_stop_reason="watchdog_timeout",
                                                       watchdog_trips=1))
     names = [c[0] for c in b.calls]
-    assert names == ["log_ins_state", "log_command", "log_feedback", "log_gateway_status", "log_gateway_status"]
+    # every status reaches the bridge (it redraws at each change of state, else at 2 Hz: live counters)
+    assert names == ["log_ins_state", "log_command", "log_feedback"] + ["log_gateway_status"] * 3
     assert b.calls[-1][1].safe_stop_reason == "watchdog_timeout"
     assert core.counts["gateway/status"] == 3 and core.counts["ins/state"] == 1
 
