@@ -35,6 +35,8 @@ class Port(Protocol):
 
     def ncom(self, packet: bytes, t_ns: int) -> None: ...
 
+    def idle(self, t_ns: int) -> None: ...  # an instant whose event did not happen (the INS silent)
+
     def feedback(self, frames: list[tuple[int, bytes]], t_ns: int) -> None: ...
 
     def truth(self, msg: SimTruth) -> None: ...
@@ -71,6 +73,8 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
                 pkt = car.ncom_packet(t)
                 if pkt:  # b"": the INS is silent (fault injection)
                     port.ncom(pkt, t)
+                else:
+                    port.idle(t)
             car.apply(port.ecu_time(t), t)
             if kind == INS:
                 port.truth(car.truth(t))

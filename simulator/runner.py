@@ -134,6 +134,9 @@ class Chain:
         if ins is not None:
             self._ins_state(ins, t)
 
+    def idle(self, t: int) -> None:
+        pass  # in one process the instant's timers have run to the end already
+
     def feedback(self, frames: list[tuple[int, bytes]], t: int) -> None:
         for fid, data in frames:
             out = self.gw.on_frame(fid, data, False, t)

@@ -129,6 +129,9 @@ class _Port:
         except OSError:
             self.send_errors += 1
 
+    def idle(self, t: int) -> None:
+        pass
+
     def feedback(self, frames, t: int) -> None:
         from driftgate.gateway.codec import send_frames
 
@@ -184,6 +187,12 @@ class SimClockPort(_Port):
 
     def feedback(self, frames, t: int) -> None:
         super().feedback(frames, t)  # stamped frames, on the clock's own link to the gateway
+        self._wait()
+
+    def idle(self, t: int) -> None:
+        # no event at this instant (the INS silent): still let what the instant's timers caused
+        # (the estimator's stale state, the controller's INS watch, their commands) settle before
+        # the next event, as the lockstep runner handles it within the instant
         self._wait()
 
     def ecu_time(self, t: int) -> int:

@@ -485,7 +485,8 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
 def test_the_ins_going_silent_mid_drift_aborts_the_controller_within_50_ms_over_the_processes(tmp_path):
     """The INS stops sending mid-drift (`sim.ins_dropout_at_s`: no more NCOM datagrams): over the
     real processes on the simulated clock, the controller commands ABORT at most 50 ms after the
-    last valid ins/state, the gateway is in SAFE_STOP, never ACTIVE again, and the car comes to rest."""
+    last valid ins/state, the gateway is in SAFE_STOP, never ACTIVE again, the car comes to rest, and
+    the log is `driftgate sim`'s with the same fault."""
     from driftgate.bus import messages as m
     from driftgate.gateway.codec import Codec
 
@@ -533,3 +534,10 @@ def test_the_ins_going_silent_mid_drift_aborts_the_controller_within_50_ms_over_
     assert not [t for t, mode in frames if mode == m.MODE_ACTIVE and t > min(stops)]
     log = pq.read_table(out / "log.parquet").to_pydict()
     assert abs(log["V"][-1]) < 0.1 and log["ecu_mode"][-1] == m.MODE_SAFE_STOP
+    # and the processes did what the lockstep runner does, through the fault to the stop: at the
+    # instants without an NCOM packet the time master still lets the chain settle
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref), "--set", "sim.ins_dropout_at_s=20"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert_same_log(ref, out, min_rows=2000)
