@@ -7,7 +7,7 @@
     +----------------+----------------+ lateral error     | rear wheel speed, |
     | tangent space  | controller,    | rear slip angle   |   its demand      |
     | (scaled, axes  | gateway,       |   demand γ_des    | rear force demand |
-    |  in units)     | health         |                   |                   |
+    |  in units)     | events | health|                   |                   |
     +----------------+----------------+-------------------+-------------------+
 
 The time-series panels show the last 20 s of message time before the cursor (time since the
@@ -49,6 +49,7 @@ STATUS = "status"
 STATUS_MODE = "status/mode"
 STATUS_GATEWAY = "status/gateway"  # live only (monitor service)
 STATUS_HEALTH = "status/health"  # the services' heartbeats (live)
+STATUS_EVENTS = "status/events"  # the mode timeline: every change of the controller's mode and the gateway's state
 
 # panel -> (title, series children). Units in the series names (SI, radians).
 PLOTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -92,8 +93,9 @@ def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bo
     status = rrb.Vertical(
         rrb.TextDocumentView(name="controller", origin=STATUS_MODE),
         rrb.TextDocumentView(name="gateway", origin=STATUS_GATEWAY),
-        rrb.TextDocumentView(name="health", origin=STATUS_HEALTH),
-        row_shares=[2, 3, 3],
+        rrb.Tabs(rrb.TextLogView(name="events (mode timeline)", origin=STATUS_EVENTS),
+                 rrb.TextDocumentView(name="health", origin=STATUS_HEALTH)),
+        row_shares=[3, 3, 4],
     )
     # legends at the bottom left: the oldest data of the window, never the newest at the cursor
     legend = rrb.PlotLegend(visible=True, corner=rrb.Corner2D.LeftBottom)
@@ -105,10 +107,10 @@ def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bo
     layout = rrb.Horizontal(
         rrb.Vertical(
             world,
-            rrb.Horizontal(tangent, status, column_shares=[3, 2]),
+            rrb.Horizontal(tangent, status, column_shares=[1, 1]),
             row_shares=[1, 1],
         ),
         *columns,
-        column_shares=[4, 3, 3],
+        column_shares=[5, 3, 3],
     )
     return rrb.Blueprint(layout, auto_views=False, collapse_panels=collapse_panels)

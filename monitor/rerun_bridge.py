@@ -576,6 +576,12 @@ class RerunBridge:
             self._status_mode = m
             self._log(bp.STATUS_MODE, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
 
+    def log_event(self, t_s: float, text: str, level: str = "INFO") -> None:
+        """One line of the mode timeline (`status/events`, a TextLog: the viewer lists them with their
+        time, and a click moves the time cursor there)."""
+        self._set_time(t_s)
+        self._log(bp.STATUS_EVENTS, rr.TextLog(text, level=level))
+
     def log_health(self, hb: Any) -> None:
         """The health panel: every service's last heartbeat (state, deadline misses, decode errors),
         redrawn at most every STATUS_PERIOD_S of message time; a service silent for

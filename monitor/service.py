@@ -23,6 +23,8 @@ from typing import Any
 from driftgate.bus import keys
 from driftgate.bus import log as _log
 from driftgate.bus import messages as m
+from driftgate.bus.messages import MODE_NAMES, MODE_SAFE_STOP, controller_mode_name
+from driftgate.bus.messages import ControllerMode as Mode
 from driftgate.bus.service import ConfigFileError, ServiceConfig, Shell, check_config, now_ns, service_main
 
 SERVICE = "monitor"
@@ -96,6 +98,7 @@ class MonitorCore:
         self.bridge = bridge
         self.counts = collections.Counter()
         self._gw_key: tuple | None = None
+        self._mode: int | None = None
         self._t_s = 0.0
 
     def on_message(self, name: str, msg: Any) -> None:
@@ -105,12 +108,24 @@ class MonitorCore:
             b.log_ins_state(msg)
         elif name == "control/command":
             b.log_command(msg)
+            if msg.mode != self._mode:  # the mode timeline
+                was = "" if self._mode is None else f"{controller_mode_name(self._mode)} -> "
+                self._mode = msg.mode
+                b.log_event(msg.t_ns * 1e-9, f"controller {was}{controller_mode_name(msg.mode)}",
+                            "WARN" if msg.mode == int(Mode.ABORT) else "INFO")
         elif name == "control/debug":
             b.log_control_debug(msg)
         elif name == "vehicle/feedback":
             b.log_feedback(msg)
         elif name == "gateway/status":
             b.log_gateway_status(msg)  # live: the bridge redraws at every change of state, else at 2 Hz
+            key = (msg.state, msg.safe_stop_reason)
+            if key != self._gw_key:
+                was = "" if self._gw_key is None else f"{MODE_NAMES.get(self._gw_key[0], self._gw_key[0])} -> "
+                self._gw_key = key
+                why = f" ({msg.safe_stop_reason})" if msg.safe_stop_reason else ""
+                b.log_event(msg.t_ns * 1e-9, f"gateway {was}{MODE_NAMES.get(msg.state, msg.state)}{why}",
+                            "WARN" if msg.state == MODE_SAFE_STOP else "INFO")
         elif name.startswith("health/"):
             b.log_health(msg)
         else:

@@ -72,7 +72,7 @@ class _FakeBridge:
     def __getattr__(self, name):
         if not name.startswith("log_"):
             raise AttributeError(name)
-        return lambda msg: self.calls.append((name, msg))
+        return lambda *a: self.calls.append((name, a[0] if len(a) == 1 else a))
 
 
 def test_core_routes_each_topic():
@@ -86,9 +86,15 @@ def test_core_routes_each_topic():
     core.on_message("gateway/status", m.GatewayStatus(t_ns=5, state=m.MODE_ACTIVE, commands_rx=11))  # rx only
     core.on_message("gateway/status", m.GatewayStatus(t_ns=6, state=m.MODE_SAFE_STOP, safe_stop_reason="watchdog_timeout",
                                                       watchdog_trips=1))
-    names = [c[0] for c in b.calls]
+    names = [c[0] for c in b.calls if c[0] != "log_event"]
     # every status reaches the bridge (it redraws at each change of state, else at 2 Hz: live counters)
     assert names == ["log_ins_state", "log_command", "log_feedback"] + ["log_gateway_status"] * 3
+    # the mode timeline: each change of the controller's mode and of the gateway's state, once
+    events = [c[1] for c in b.calls if c[0] == "log_event"]
+    assert [(round(t * 1e9), text, level) for t, text, level in events] == [
+        (2, "controller DRIFT", "INFO"), (4, "gateway ACTIVE", "INFO"),
+        (6, "gateway ACTIVE -> SAFE_STOP (watchdog_timeout)", "WARN")]
+    b.calls[-1] = [c for c in b.calls if c[0] == "log_gateway_status"][-1]
     assert b.calls[-1][1].safe_stop_reason == "watchdog_timeout"
     assert core.counts["gateway/status"] == 3 and core.counts["ins/state"] == 1
 
