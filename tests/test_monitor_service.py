@@ -174,3 +174,81 @@ def test_monitor_process_streams_to_rrd_and_survives_garbage(tmp_path):
                    "/status/gateway", "/status/mode"):
         assert entity in printed, entity
     assert "[-0.45]" in printed and "[390.0]" in printed
+
+
+@pytest.mark.slow
+def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(tmp_path):
+    """A real Rerun gRPC server process on 127.0.0.1 (`rerun --serve-grpc`, saving what it receives);
+    the monitor service, a client of `up --sim`'s router, streams to it mid-drift and is then killed
+    (kill -9). What reached the server is read back with Rerun's own CLI: the world, the tangent
+    space, the plots and the text panels; and the drive is `driftgate sim`'s to the last bit."""
+    import re
+    import signal
+    import socket
+    import time
+
+    from _procs import stop_all, terminate
+    from driftgate.bus.service import write_config
+    from test_services_up import assert_same_log
+    from test_monitor import RERUN, _rrd
+
+    subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
+    ref = tmp_path / "lockstep"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        rport = s.getsockname()[1]
+    saved = tmp_path / "server.rrd"
+    server = subprocess.Popen([RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(rport), "--save",
+                               str(saved)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    port = zs.free_tcp_port()
+    out = tmp_path / "up"
+    log = open(tmp_path / "up.txt", "wb")
+    proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out), "--endpoint",
+                             f"tcp/127.0.0.1:{port}"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    log.close()
+    text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
+    monitor = None
+    try:
+        deadline = time.monotonic() + 600
+        while "Zenoh router on" not in text():
+            assert proc.poll() is None and time.monotonic() < deadline, text()
+            time.sleep(0.1)
+        cfg = MonitorServiceConfig(zenoh=ZenohSection(mode="client", connect=[f"tcp/127.0.0.1:{port}"]),
+                                   grpc_addr=f"rerun+http://127.0.0.1:{rport}/proxy")
+        write_config(cfg, tmp_path / "monitor.toml")
+        mlog = open(tmp_path / "monitor.log", "wb")
+        monitor = subprocess.Popen([sys.executable, "-m", "driftgate", "monitor", "--config",
+                                    str(tmp_path / "monitor.toml")], stdout=mlog, stderr=subprocess.STDOUT)
+        mlog.close()
+        while "controller mode DRIFT\n" not in text():
+            assert proc.poll() is None and time.monotonic() < deadline, text()
+            time.sleep(0.1)
+        time.sleep(3.0)  # mid-drift
+        assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
+        monitor.send_signal(signal.SIGKILL)
+        monitor.wait(timeout=30)
+        rc = proc.wait(timeout=900)
+    finally:
+        stop_all(proc, [int(p) for p in re.findall(r"pid (\d+)", text())])
+        if monitor is not None:
+            terminate(monitor)
+        server.send_signal(signal.SIGINT)
+        try:
+            server.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            server.kill()
+            server.wait(timeout=10)
+    assert rc == 0, text()
+    assert_same_log(ref, out)
+    # the server's stream file has no footer (it was stopped, not finished): read its chunks with
+    # `rerun rrd stats` (entity path: chunks), not `verify`
+    chunks = {p: int(n) for p, n in re.findall(r"^(/[^\s:]+): (\d+)$", _rrd("stats", str(saved)), flags=re.M)}
+    for p in ("/world/track", "/world/car", "/world/prediction", "/tangent_space/boundary", "/tangent_space/demand",
+              "/plots/sideslip/beta", "/plots/wheel_speed/omega_des", "/status/gateway", "/status/events",
+              "/status/health"):
+        assert p in chunks, (p, sorted(chunks))
+    # seconds of drift streamed: scalars in batches, the tangent space at the debug rate
+    assert chunks["/plots/sideslip/beta"] > 100 and chunks["/tangent_space/boundary"] > 5, chunks
