@@ -68,7 +68,7 @@ _TABLE: tuple[KeySpec, ...] = (
             "arming state, safe-stop reason and counters"),
     KeySpec("health/*", m.Heartbeat, "*", 10.0, 0.5, True, 10, ("operator", "monitor"),
             "heartbeat and liveliness token of each service"),
-    KeySpec("sim/truth", m.SimTruth, "simulator", 100.0, 0.05, True, 1, ("operator",),
+    KeySpec("sim/truth", m.SimTruth, "simulator", 100.0, 0.05, True, 1, ("operator", "monitor"),
             "simulation only: the plant's ground truth, one per control period"),
     KeySpec("sim/clock", m.SimClock, "simulator", 200.0, None, False, 1,
             ("gateway", "estimator", "controller", "operator"),

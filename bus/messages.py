@@ -177,6 +177,9 @@ class ControlDebug(_Msg, frozen=True):
     beta_ref_rad: float = 0.0
     v_ref_mps: float = 0.0
     v_eq_mps: float = 0.0
+    # the controller's online estimate of the surface's friction coefficient (its friction scale
+    # times its model's mu); 0 when the controller has none
+    mu_est: float = 0.0
     e_lat_m: float = 0.0
     dphi_rad: float = 0.0
     s_m: float = 0.0

@@ -133,6 +133,9 @@ def debug_message(ctrl: Any, t_ns: int, *, tangent_space: bool = True, seq: int 
             pred_x_m=h[:, P_X].tolist(), pred_y_m=h[:, P_Y].tolist(),
             pred_psi_rad=h[:, P_PSI].tolist(), pred_beta_rad=h[:, P_BETA].tolist(),
         )
+    fe = getattr(ctrl, "mu_est", None)
+    if fe is not None and hasattr(fe, "scale"):
+        kw["mu_est"] = float(fe.scale * getattr(ctrl, "mu_model", 1.0))
     mt = getattr(ctrl, "last_match", None)
     if mt is not None:
         kw.update(r_ref_radps=float(mt.r_ref), beta_ref_rad=float(mt.beta_ref), v_ref_mps=float(mt.V_ref),

@@ -63,9 +63,11 @@ PLOTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "plots/wheel_speed": ("rear wheel speed ω [rad/s]", ("omega", "omega_des")),
     "plots/slip": ("rear slip angle demand γ_des [rad]", ("gamma_des",)),
     "plots/rear_force": ("rear force demand F_xr,des [N]", ("fxr_des",)),
+    "plots/friction": ("friction μ: estimate, truth (sim)", ("mu_est", "mu_true")),
 }
 # the two columns of plots: the vehicle's motion, the actuators and the inner loop
-PLOT_COLUMNS = (("plots/sideslip", "plots/yaw_rate", "plots/speed", "plots/lateral_error", "plots/slip"),
+PLOT_COLUMNS = (("plots/sideslip", "plots/yaw_rate", "plots/speed", "plots/lateral_error", "plots/slip",
+                 "plots/friction"),
                 ("plots/steering", "plots/torque", "plots/brake", "plots/wheel_speed", "plots/rear_force"))
 
 

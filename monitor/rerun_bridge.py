@@ -86,6 +86,7 @@ _SERIES_COLOURS = {
     "delta": (60, 140, 230), "delta_cmd": (230, 140, 40),
     "tau": (60, 140, 230), "tau_cmd": (230, 140, 40), "brake": (220, 40, 40), "brake_cmd": (240, 150, 150),
     "omega": (60, 140, 230), "omega_des": (230, 140, 40), "gamma_des": (230, 140, 40), "fxr_des": (230, 140, 40),
+    "mu_est": (230, 140, 40), "mu_true": (150, 150, 150),
 }
 _SERIES_WIDTH = {"V_eq": 3.0}  # V_eq runs on V_ref for long stretches: wider, so it shows beside it
 
@@ -492,6 +493,8 @@ class RerunBridge:
     def _inner_loop(self, msg: ControlDebug) -> None:
         """The drift controller's inner loop (drift modes only): the rear slip angle and force it
         asks of the tire model and the wheel speed the slip mapping turns them into."""
+        if msg.mu_est > 0.0:
+            self._scalar("plots/friction/mu_est", msg.mu_est)
         if _drift_mode(msg.mode):
             self._scalar("plots/wheel_speed/omega_des", msg.omega_des_radps)
             self._scalar("plots/slip/gamma_des", msg.gamma_des_rad)
@@ -575,6 +578,12 @@ class RerunBridge:
             self._status_key = key
             self._status_mode = m
             self._log(bp.STATUS_MODE, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+
+    def log_truth(self, msg: Any) -> None:
+        """Simulation only (`sim/truth`): the true friction under the rear wheels beside the estimate."""
+        self._set_time(msg.t_ns * 1e-9)
+        self._scalar("plots/friction/mu_true", msg.mu)
+        self._tick()
 
     def log_event(self, t_s: float, text: str, level: str = "INFO") -> None:
         """One line of the mode timeline (`status/events`, a TextLog: the viewer lists them with their

@@ -128,6 +128,8 @@ class MonitorCore:
                             "WARN" if msg.state == MODE_SAFE_STOP else "INFO")
         elif name.startswith("health/"):
             b.log_health(msg)
+        elif name == "sim/truth":
+            b.log_truth(msg)
         else:
             self.counts["unknown"] += 1
 

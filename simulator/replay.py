@@ -308,8 +308,8 @@ def to_rrd(directory: str | Path, path: str | Path) -> int:
         monitor = MonitorCore(bridge)
         for topic, _schema, _log, _pub, data in read_mcap(d / MCAP_FILE):
             _v, name = keys.split_key(topic)
-            if name in ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status") \
-                    or name.startswith("health/"):
+            if name in ("ins/state", "control/command", "control/debug", "vehicle/feedback", "gateway/status",
+                        "sim/truth") or name.startswith("health/"):
                 try:
                     monitor.on_message(name, m.decode(data, keys.spec(name).type))
                     n += 1
