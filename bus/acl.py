@@ -208,3 +208,11 @@ def auth_section(secrets: Secrets, identity: str, zone: str | None) -> dict[str,
     if zone is not None:
         u["dictionary_file"] = secrets.dictionary(zone)
     return {"usrpwd": u}
+
+
+def client_security(secrets: str, identity: str) -> dict[str, Any]:
+    """`session.open_session` keywords for a client of the router proving `identity` with
+    `secrets/<identity>.key` ({} without a credentials directory); SecretsError if unusable."""
+    if not secrets:
+        return {}
+    return {"auth": auth_section(Secrets(secrets), identity, None)}

@@ -83,15 +83,13 @@ def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, acti
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     hold = hold_s if hold_s is not None else (None if action == "arm" else 0.5)
-    security = {}
-    if secrets:
-        from driftgate.bus import acl
+    from driftgate.bus import acl
 
-        try:
-            security = {"auth": acl.auth_section(acl.Secrets(secrets), "operator", None)}
-        except acl.SecretsError as exc:
-            say(f"error: --secrets: {exc}")
-            return 2
+    try:
+        security = acl.client_security(secrets, "operator")
+    except acl.SecretsError as exc:
+        say(f"error: --secrets: {exc}")
+        return 2
     view = GatewayView(say)
     deadline = time.monotonic() + connect_timeout_s
     session = None

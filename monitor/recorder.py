@@ -237,15 +237,13 @@ def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    security = {}
-    if secrets:
-        from driftgate.bus import acl
+    from driftgate.bus import acl
 
-        try:
-            security = {"auth": acl.auth_section(acl.Secrets(secrets), "recorder", None)}
-        except acl.SecretsError as exc:
-            say(f"error: --secrets: {exc}")
-            return 2
+    try:
+        security = acl.client_security(secrets, "recorder")
+    except acl.SecretsError as exc:
+        say(f"error: --secrets: {exc}")
+        return 2
     session = None
     deadline = time.monotonic() + 30.0
     while session is None:
