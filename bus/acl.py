@@ -78,9 +78,8 @@ def published_keys(identity: str, vehicle: str) -> list[str]:
     """The key expressions `identity` may put, from the key table: its keys, its own instance of
     the families every service has (`health/<it>`, `sim/ack/<it>`), every bus of `can/*` for the
     CAN nodes; for the relay, the keys of the publishers off the mesh that it carries in."""
-    owners = list(keys.INBOUND_PUBLISHERS) if identity == RELAY else [identity]
     out: list[str] = []
-    for owner in owners:
+    for owner in _owners(identity):
         for s in keys.published_by(owner):
             name = s.name
             if s.is_family and name != "can/*":
@@ -89,10 +88,14 @@ def published_keys(identity: str, vehicle: str) -> list[str]:
     return list(dict.fromkeys(out))
 
 
+def _owners(identity: str) -> list[str]:
+    """Whose keys `identity` puts: its own; the relay carries in the off-mesh publishers'."""
+    return list(keys.INBOUND_PUBLISHERS) if identity == RELAY else [identity]
+
+
 def _token_keys(identity: str, vehicle: str) -> list[str]:
     # a service's liveliness token sits on its heartbeat key (bus/health.py)
-    owners = list(keys.INBOUND_PUBLISHERS) if identity == RELAY else [identity]
-    return [keys.health_key(vehicle, o) for o in owners]
+    return [keys.health_key(vehicle, o) for o in _owners(identity)]
 
 
 def mesh_access_control(identity: str, vehicle: str) -> dict[str, Any]:

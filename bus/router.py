@@ -176,11 +176,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.secrets:
         try:
             keys.key(args.vehicle, "ins/state")
-            sec = acl.Secrets(args.secrets)
-            router_sec = {"auth": acl.auth_section(sec, acl.RELAY, "router"),
+            from driftgate.bus.service import ZenohSection, zenoh_security
+
+            router_sec = {"auth": acl.auth_section(acl.Secrets(args.secrets), acl.RELAY, "router"),
                           "access_control": acl.router_access_control(args.vehicle)}
-            mesh_sec = {"zid": acl.zid(acl.RELAY), "auth": acl.auth_section(sec, acl.RELAY, "mesh"),
-                        "access_control": acl.mesh_access_control(acl.RELAY, args.vehicle)}
+            # the relay's mesh session is a mesh member like the services
+            mesh_sec = zenoh_security(ZenohSection(mode="peer", identity=acl.RELAY, secrets=args.secrets),
+                                      args.vehicle)
         except (acl.SecretsError, ValueError) as exc:
             _log.error_line(f"router: --secrets: {exc}")
             return 2

@@ -113,10 +113,9 @@ def zenoh_security(z: ZenohSection, vehicle: str) -> dict[str, Any]:
     if not z.identity and not z.secrets:
         return {}
     _check_identity(z)
-    sec = acl.Secrets(z.secrets)
     if z.mode == "client":
-        return {"auth": acl.auth_section(sec, z.identity, None)}
-    return {"zid": acl.zid(z.identity), "auth": acl.auth_section(sec, z.identity, "mesh"),
+        return acl.client_security(z.secrets, z.identity)
+    return {"zid": acl.zid(z.identity), "auth": acl.auth_section(acl.Secrets(z.secrets), z.identity, "mesh"),
             "access_control": acl.mesh_access_control(z.identity, vehicle)}
 
 

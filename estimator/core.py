@@ -130,10 +130,9 @@ class EstimatorCore:
         self.cfg = config or EstimatorConfig()
         self.decoder = NcomDecoder()
         self.stats = EstimatorStats()
-        self._a: NcomPacket | None = None  # last trusted batch A (the packet it came in)
-        self._a_t_ns = 0
-        self._b: NcomPacket | None = None  # last trusted batch B
-        self._b_t_ns = 0
+        # the last packet taken (batches A and B valid, both from it: a batch A alone gives nothing)
+        self._p: NcomPacket | None = None
+        self._p_t_ns = 0
         self._last: InsState | None = None
         self._seq = 0
         self._gps_minutes: int | None = None
@@ -200,8 +199,7 @@ class EstimatorCore:
             return None
         if timed:
             self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
-        self._a, self._a_t_ns = p, t_rx_ns
-        self._b, self._b_t_ns = p, t_rx_ns
+        self._p, self._p_t_ns = p, t_rx_ns
         return self._publish(t_rx_ns)
 
     def _position_jump(self, p: NcomPacket, t_rx_ns: int) -> bool:
@@ -209,14 +207,14 @@ class EstimatorCore:
         plus twice the speed times the time between them), within POSITION_JUMP_WINDOW_NS of it:
         not this car's INS (a garbage batch B that passed checksum 2: one in 65536). After that
         window any position is taken again (the state went stale meanwhile: the controller aborted)."""
-        b = self._b
-        if b is None or t_rx_ns - self._b_t_ns > POSITION_JUMP_WINDOW_NS:
+        b = self._p
+        if b is None or t_rx_ns - self._p_t_ns > POSITION_JUMP_WINDOW_NS:
             return False
         # local metres from the two latitudes / longitudes (small differences: a flat earth suffices)
         dn = (p.lat_rad - b.lat_rad) * _EARTH_R_M
         de = (p.lon_rad - b.lon_rad) * _EARTH_R_M * math.cos(b.lat_rad)
         v = math.sqrt(b.vel_n_mps * b.vel_n_mps + b.vel_e_mps * b.vel_e_mps)
-        dt = max(t_rx_ns - self._b_t_ns, 0) * 1e-9
+        dt = max(t_rx_ns - self._p_t_ns, 0) * 1e-9
         return math.hypot(dn, de) > POSITION_JUMP_M + 2.0 * v * dt
 
     def on_feedback(self, fb: VehicleFeedback) -> None:
@@ -291,13 +289,13 @@ class EstimatorCore:
         return {"wheel_speed_rear_radps": w, "wheel_speed_valid": ok, "wheel_speed_age_s": age}
 
     def _age_s(self, t_ns: int) -> float:
-        return max(t_ns - min(self._a_t_ns, self._b_t_ns), 0) * 1e-9
+        return max(t_ns - self._p_t_ns, 0) * 1e-9
 
     def _stale(self, t_ns: int) -> bool:
-        return t_ns - min(self._a_t_ns, self._b_t_ns) > self.cfg.stale_after_ns
+        return t_ns - self._p_t_ns > self.cfg.stale_after_ns
 
     def _publish(self, t_ns: int) -> InsState:
-        a, b = self._a, self._b
+        a = b = self._p
         assert a is not None and b is not None
         # specific force and inertial rates -> level-frame kinematics, with this packet's attitude
         iso = frames.oxts_to_level(b.heading_rad, b.pitch_rad, b.roll_rad,

@@ -84,7 +84,7 @@ def read_mcap(path: str | Path) -> Iterator[tuple[str, str, int, int, bytes]]:
             if isinstance(rec, Schema):
                 schemas[rec.id] = rec.name
             elif isinstance(rec, Channel):
-                channels[rec.channel_id if hasattr(rec, "channel_id") else rec.id] = (rec.topic, rec.schema_id)
+                channels[rec.id] = (rec.topic, rec.schema_id)
             elif isinstance(rec, Message):
                 topic, sid = channels.get(rec.channel_id, ("", 0))
                 yield topic, schemas.get(sid, ""), rec.log_time, rec.publish_time, rec.data

@@ -31,7 +31,8 @@ SERVICE = "monitor"
 log = _log.get(SERVICE)
 # what the monitor reads: the key table's entries it is a reader of
 TOPICS = tuple(s.name for s in keys.subscribed_by("monitor") if not s.is_family)
-HEALTH_OF = ("gateway", "estimator", "controller", "simulator", "operator")  # health/<service>
+# health/<service> of every service but the monitor itself, and of the off-mesh publishers (operator)
+HEALTH_OF = tuple(s for s in keys.SERVICES if s != "monitor") + keys.INBOUND_PUBLISHERS
 
 
 class MonitorServiceConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw_only=True):

@@ -29,7 +29,6 @@ import msgspec
 
 from driftgate.bus import messages as m
 
-MODE_NAME = m.MODE_NAMES
 
 
 @dataclass(frozen=True)
@@ -151,7 +150,8 @@ def _chain_class(fault: Fault, t_inject_ns: int):
             super()._frames_to_car(frames, t)
 
         def instant(self, t):
-            if t >= t_inject_ns and fault.hook in ("operator_estop", "operator_released"):
+            if t >= t_inject_ns and fault.hook in ("operator_estop", "operator_released") \
+                    and not isinstance(self.op, _Operator):
                 self.op = _Operator(fault.hook, self.op)
             super().instant(t)
 
@@ -179,8 +179,7 @@ class _Operator:
     (the key let go: the gateway's dead-man)."""
 
     def __init__(self, kind: str, script):
-        self.kind = kind if not isinstance(script, _Operator) else script.kind
-        self.script = script.script if isinstance(script, _Operator) else script
+        self.kind, self.script = kind, script
 
     def on_timer(self, t_ns: int):
         if self.kind == "operator_released":
@@ -226,7 +225,7 @@ def run_fault(fault: Fault, *, scenario: str = "figure8", at_s: float = 20.0, af
     run(sc, chain_cls=make)
     c = holder["chain"]
     ms = (lambda t: None if t is None else (t - t_inj) * 1e-6)
-    reacts = [(c.first_non_active[0], f"gateway {MODE_NAME[c.first_non_active[1]]}")] if c.first_non_active else []
+    reacts = [(c.first_non_active[0], f"gateway {m.MODE_NAMES[c.first_non_active[1]]}")] if c.first_non_active else []
     if c.first_abort is not None:
         reacts.append((c.first_abort, "controller ABORT"))
     if c.ecu_fallback is not None:
@@ -235,8 +234,7 @@ def run_fault(fault: Fault, *, scenario: str = "figure8", at_s: float = 20.0, af
     rows = c.truth_rows
     rest = next((t for t, v, _b, _g in rows if abs(v) < 0.1), None)
     max_beta = max((abs(b) for _t, _v, b, _g in rows), default=0.0)
-    final_mode = MODE_NAME.get(rows[-1][3], str(rows[-1][3])) if rows else "?"
-    gw_lines = [e for e in c.fault_events]
+    final_mode = m.MODE_NAMES.get(rows[-1][3], str(rows[-1][3])) if rows else "?"
     if fault.tolerated:
         ok = first is None and not c.active_after_reaction
         outcome = ("rejected, drift continued" if ok else "NOT tolerated") + f" (peak beta {max_beta:.2f} rad)"
@@ -247,7 +245,7 @@ def run_fault(fault: Fault, *, scenario: str = "figure8", at_s: float = 20.0, af
     return FaultResult(
         fault=fault.name, what=fault.what, injected_at_s=at_s,
         detected_after_ms=ms(first[0]) if first else None, first_reaction=first[1] if first else "none",
-        gateway="; ".join(_short(e) for e in gw_lines[:2]) or "-",
+        gateway="; ".join(_short(e) for e in c.fault_events[:2]) or "-",
         controller_abort_after_ms=ms(c.first_abort), ecu_fallback_after_ms=ms(c.ecu_fallback),
         at_rest_after_s=None if rest is None else (rest - t_inj) * 1e-9, max_beta_after_rad=max_beta,
         active_again=c.active_after_reaction, final_gateway_mode=final_mode, outcome=outcome, ok=ok)

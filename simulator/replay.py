@@ -336,6 +336,3 @@ def report(results: list[CoreResult]) -> tuple[str, bool]:
             lines.append(r.divergence.line() + f" (after {counts} equal)")
     return "\n".join(lines), ok
 
-
-def msgspec_fields(x: msgspec.Struct) -> tuple[str, ...]:
-    return x.__struct_fields__

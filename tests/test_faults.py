@@ -12,8 +12,9 @@ from driftgate.bus import messages as m
 from driftgate.bus.messages import MODE_ACTIVE, MODE_SAFE_STOP, ControlCommand
 from driftgate.controller.node import ControllerNode
 from driftgate.estimator.core import TIME_JUMP_MS, EstimatorCore
-from driftgate.estimator.ncom import I_CHK1, I_CHK2, I_CHK3, checksum
+from driftgate.estimator.ncom import I_CHK2
 from driftgate.gateway.core import GatewayConfig
+from driftgate.simulator.faults import _shift_ncom_time  # the packet-time jump `driftgate faults` injects
 from driftgate.simulator.ncom_emulator import NcomEmulator
 
 from test_estimator_core import ORIGIN  # tests/ is on the path
@@ -62,14 +63,6 @@ def test_the_ins_watch_is_quiet_outside_control():
     assert ControllerNode(_Core()).on_timer(10_000 * MS) is None  # no state ever: nothing to judge
 
 
-def _shift(packet: bytes, dt_ms: int) -> bytes:
-    b = bytearray(packet)
-    b[1:3] = ((int.from_bytes(b[1:3], "little") + dt_ms) % 60000).to_bytes(2, "little")
-    for i in (I_CHK1, I_CHK2, I_CHK3):
-        b[i] = checksum(b, i)
-    return bytes(b)
-
-
 @pytest.mark.parametrize("jump_ms, invalid", [(+1000, True), (-500, True), (+150, True), (+60, False), (-60, False)])
 def test_an_ins_packet_time_jump_publishes_that_state_invalid(jump_ms, invalid):
     """Packets every 10 ms of arrival time; the third one's NCOM time moved by jump_ms: beyond
@@ -80,7 +73,7 @@ def test_an_ins_packet_time_jump_publishes_that_state_invalid(jump_ms, invalid):
     for k in range(5):
         t = 5000 * MS + k * 10 * MS
         pkt = em.packet(t, 0.1 * k, 0.0, 0.0, 10.0, 0.0, 0.0)
-        out.append(es.on_ncom(_shift(pkt, jump_ms) if k == 2 else pkt, t))
+        out.append(es.on_ncom(_shift_ncom_time(pkt, jump_ms) if k == 2 else pkt, t))
     assert abs(jump_ms) - 10 > TIME_JUMP_MS or not invalid
     assert [s.valid for s in out] == [True, True, not invalid, not invalid, True]
     assert es.stats.time_jumps == (2 if invalid else 0)  # into the jump, and back out of it
@@ -189,7 +182,7 @@ def test_garbage_passing_checksum_1_cannot_make_the_next_true_packet_a_time_jump
     next true packet is valid, no time jump."""
     em, es = NcomEmulator(ORIGIN), EstimatorCore(ORIGIN)
     assert es.on_ncom(*_stream_at(em, 5000, 0.0)).valid
-    junk = bytearray(_shift(em.packet(5010 * MS, 0.1, 0.0, 0.0, 10.0, 0.0, 0.0), 30_000))
+    junk = bytearray(_shift_ncom_time(em.packet(5010 * MS, 0.1, 0.0, 0.0, 10.0, 0.0, 0.0), 30_000))
     junk[I_CHK2] ^= 0xFF  # batch B broken: batch A alone passes
     assert es.on_ncom(bytes(junk), 5010 * MS) is None and es.stats.partial_a_only == 1
     s = es.on_ncom(*_stream_at(em, 5020, 0.2))
