@@ -1,14 +1,15 @@
 """The default trackside blueprint (layout as code, next to the logging in rerun_bridge.py).
 
-    +---------------------------------+-------------------+-------------------+
-    |                                 | sideslip β, ref   | road-wheel angle  |
-    |  world: track, trail, car,      | yaw rate r, ref   | engine torque     |
-    |         predicted horizon       | speed V, ref, eq  | brake torque      |
-    +----------------+----------------+ lateral error     | rear wheel speed, |
-    | tangent space  | controller,    | rear slip angle   |   its demand      |
-    | (scaled, axes  | gateway,       |   demand γ_des    | rear force demand |
-    |  in units)     | events | health|                   |                   |
-    +----------------+----------------+-------------------+-------------------+
+    +--------------------+------------+-------------------+-------------------+
+    | world: track,      | car view:  | sideslip β, ref   | road-wheel angle  |
+    | trail, car,        | the car at | yaw rate r, ref   | engine torque     |
+    | predicted horizon  | 5x scale,  | speed V, ref, eq  | brake torque      |
+    |                    | heading up | lateral error     | rear wheel speed, |
+    +-------------+------+------------+ rear slip angle   |   its demand      |
+    | tangent     | controller,       |   demand γ_des    | rear force demand |
+    | space       | gateway,          | friction μ        |                   |
+    | (scaled)    | events | health   |                   |                   |
+    +-------------+-------------------+-------------------+-------------------+
 
 The time-series panels show the last 20 s of message time before the cursor (time since the
 drive began: the live monitor counts from its first message, not the machine's clock).
@@ -18,7 +19,11 @@ that logs them, so the two files name them from the same constants (`ENTITY_*` /
 
 Rerun's 2-D view draws y downwards (rerun issue #1387: ViewCoordinates are ignored in 2-D views).
 The world (ISO 8855, y left) and the tangent space (phi_dot up) are therefore logged under a
-static mirror transform at `world` / `tangent_space` (rerun_bridge.Y_UP). The tangent space is
+static mirror transform at `world` / `tangent_space` (rerun_bridge.Y_UP). The car view draws the
+same world entities in the car's own frame (`world/car/frame`: the car at the origin, its heading
+up, left on the left), ~15 m across: the body's attitude against its velocity arrow (the sideslip),
+the steered front wheels, the predicted horizon and the car where the predictor puts it.
+The tangent space is
 drawn scaled (x = r_dot / TS_SCALE[0], y = phi_dot / TS_SCALE[1]): its two quantities differ by
 an order of magnitude, and one scale for both made the region a sliver; its own axes carry the
 ticks in the true units.
@@ -27,13 +32,17 @@ ticks in the true units.
 from __future__ import annotations
 
 import rerun.blueprint as rrb
+import rerun.blueprint.archetypes as rrba
+import rerun.blueprint.encodings as rrbe
 
 # Entity paths (DESIGN.md "Rerun"). Scalar plots: one entity per panel, one child per series.
 WORLD = "world"
 TRACK = "world/track"
 CAR = "world/car"
+CAR_FRAME = "world/car/frame"  # the car's frame (heading up on screen): the car view's origin
 TRAIL = "world/trail"
 PREDICTION = "world/prediction"
+PREDICTED_CAR = "world/prediction/car"  # the car's outline at the end of the predictor's horizon
 TANGENT_SPACE = "tangent_space"
 TS_BOUNDARY = "tangent_space/boundary"
 TS_FOLD = "tangent_space/fold"
@@ -49,7 +58,10 @@ STATUS = "status"
 STATUS_MODE = "status/mode"
 STATUS_GATEWAY = "status/gateway"  # live only (monitor service)
 STATUS_HEALTH = "status/health"  # the services' heartbeats (live)
-STATUS_EVENTS = "status/events"  # the mode timeline: every change of the controller's mode and the gateway's state
+STATUS_EVENTS = "status/events"  # the mode timeline: the controller's mode, the gateway's state, the path segment
+# the car view's extent in the car's frame [m] (x right, y down on screen: ahead is -y)
+CAR_VIEW_X = (-7.0, 7.0)
+CAR_VIEW_Y = (-10.0, 6.0)
 
 # panel -> (title, series children). Units in the series names (SI, radians).
 PLOTS: dict[str, tuple[str, tuple[str, ...]]] = {
@@ -71,9 +83,13 @@ PLOT_COLUMNS = (("plots/sideslip", "plots/yaw_rate", "plots/speed", "plots/later
                 ("plots/steering", "plots/torque", "plots/brake", "plots/wheel_speed", "plots/rear_force"))
 
 
-def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bool = False) -> rrb.Blueprint:
+def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bool = False,
+                      status_tab: str = "events") -> rrb.Blueprint:
     """The trackside layout. plot_window_s: the time-series panels show the last that many seconds
-    of sim_time before the time cursor (None: the whole recording)."""
+    of sim_time before the time cursor (None: the whole recording). status_tab: "events" or
+    "health", the tab shown first below the gateway panel."""
+    if status_tab not in ("events", "health"):
+        raise ValueError(f"status_tab={status_tab!r}: expected 'events' or 'health'")
     time_ranges = None
     if plot_window_s is not None:
         time_ranges = rrb.VisibleTimeRange(
@@ -86,18 +102,27 @@ def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bo
         origin="/",
         contents=[f"+ {WORLD}/**"],
     )
+    car_view = rrb.Spatial2DView(
+        name="car view (heading up) [m]",
+        origin=f"/{CAR_FRAME}",
+        contents=[f"+ {WORLD}/**"],
+        visual_bounds=rrb.VisualBounds2D(x_range=list(CAR_VIEW_X), y_range=list(CAR_VIEW_Y)),
+    )
     tangent = rrb.Spatial2DView(
-        name=f"tangent space: x r_dot (1 = {TS_SCALE[0]:g} rad/s²), y phi_dot (1 = {TS_SCALE[1]:g} rad/s)",
+        name="tangent space (r_dot, phi_dot)",
         origin="/",
         contents=[f"+ {TANGENT_SPACE}/**"],
         visual_bounds=rrb.VisualBounds2D(x_range=[-1.3, 1.3], y_range=[-1.25, 1.25]),
     )
+    events = rrb.TextLogView(name="events (mode, segment)", origin=STATUS_EVENTS, columns=rrba.TextLogColumns(
+        text_log_columns=[rrbe.TextLogColumn("EntityPath", visible=False), rrbe.TextLogColumn("LogLevel"),
+                          rrbe.TextLogColumn("Body")]))
+    health = rrb.TextDocumentView(name="health", origin=STATUS_HEALTH)
     status = rrb.Vertical(
         rrb.TextDocumentView(name="controller", origin=STATUS_MODE),
         rrb.TextDocumentView(name="gateway", origin=STATUS_GATEWAY),
-        rrb.Tabs(rrb.TextLogView(name="events (mode timeline)", origin=STATUS_EVENTS),
-                 rrb.TextDocumentView(name="health", origin=STATUS_HEALTH)),
-        row_shares=[3, 3, 4],
+        rrb.Tabs(events, health, active_tab=0 if status_tab == "events" else 1),
+        row_shares=[3, 4, 5],
     )
     # legends at the bottom left: the oldest data of the window, never the newest at the cursor
     legend = rrb.PlotLegend(visible=True, corner=rrb.Corner2D.LeftBottom)
@@ -108,11 +133,11 @@ def default_blueprint(*, plot_window_s: float | None = 20.0, collapse_panels: bo
     ]
     layout = rrb.Horizontal(
         rrb.Vertical(
-            world,
-            rrb.Horizontal(tangent, status, column_shares=[1, 1]),
-            row_shares=[1, 1],
+            rrb.Horizontal(world, car_view, column_shares=[3, 2]),
+            rrb.Horizontal(tangent, status, column_shares=[2, 3]),
+            row_shares=[4, 5],
         ),
         *columns,
-        column_shares=[5, 3, 3],
+        column_shares=[6, 3, 3],
     )
     return rrb.Blueprint(layout, auto_views=False, collapse_panels=collapse_panels)

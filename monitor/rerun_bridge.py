@@ -9,9 +9,12 @@ nothing from the controller. Never in the control path: the bridge only reads wh
 Entity tree (DESIGN.md "Rerun"; constants in blueprint.py)::
 
     world/track                 static reference path (drift segments highlighted)
-    world/car                   oriented car outline (+ world/car/velocity: course-angle arrow)
+    world/car                   oriented car outline with its wheels, the front ones steered
+                                (+ world/car/velocity: course-angle arrow; world/car/frame: the
+                                car's frame, heading up, which the car view looks from)
     world/trail                 recent CG path, decimated
-    world/prediction            the predictor's horizon (x, y)
+    world/prediction            the predictor's horizon (x, y); world/prediction/car: the car's
+                                outline where the predictor puts it at the horizon's end
     tangent_space/boundary      achievable (r_dot, phi_dot) set, closed polyline
     tangent_space/fold          fold line of the NMI map (NaN-split)
     tangent_space/demand        (r_dot_des, phi_dot_des)
@@ -19,6 +22,8 @@ Entity tree (DESIGN.md "Rerun"; constants in blueprint.py)::
     plots/<panel>/<series>      scalars, every step (see blueprint.PLOTS)
     status/mode                 controller mode and NMI status (markdown, on change)
     status/gateway              gateway state and counters (markdown; live, monitor service)
+    status/health               the services' heartbeats: state, stage latency, misses, errors
+    status/events               the timeline: controller mode, gateway state, path segment
 
 Time: one timeline, "sim_time" (a duration in seconds, from the step / message time). Rerun's
 automatic wall-clock `log_time` and `log_tick` timelines are switched off.
@@ -41,6 +46,7 @@ from __future__ import annotations
 import ipaddress
 import math
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -64,7 +70,11 @@ Y_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
 
 CAR_LENGTH_M = 5.05  # AMG GT 63 S 4-door outline (drawing only)
 CAR_WIDTH_M = 1.95
-VELOCITY_ARROW_S = 0.3  # the course arrow is V * this long [m]
+# wheels (drawing only): axle positions from the CG [m], half track [m], tire length and width [m]
+WHEEL_X_M = (1.55, -1.50)
+WHEEL_Y_M = 0.83
+WHEEL_SIZE_M = (0.72, 0.30)
+VELOCITY_ARROW_S = 0.5  # the course arrow is V * this long [m] (beyond the predicted car)
 STATUS_PERIOD_S = 0.5  # the text panels are redrawn at most this often (and at every change of state)
 
 _COL_TRACK = (150, 150, 150)
@@ -119,7 +129,9 @@ def _drift_mode(mode: int) -> bool:
     return int(mode) in _DRIFT_MODES
 
 
-_TS_STATUS_NAMES = {0: "inside (exact inversion)", 1: "YSPP projection", 2: "closest r_dot", 3: "no solution"}
+# the NMI's solution kinds (controller/nmi.py STATUS_*): exact inversion inside the region, the
+# YSPP projection onto its boundary, the closest achievable r_dot, none
+_TS_STATUS_NAMES = {0: "inside", 1: "YSPP", 2: "closest r_dot", 3: "none"}
 
 
 def parse_grpc_addr(addr: str) -> tuple[str, Any]:
@@ -186,6 +198,83 @@ def _car_outline(x: float, y: float, psi: float, length: float, width: float) ->
     body = np.array([[-hl, -hw], [hl - 0.6, -hw], [hl, 0.0], [hl - 0.6, hw], [-hl, hw], [-hl, -hw]])
     rot = np.array([[c, -s], [s, c]])
     return body @ rot.T + np.array([x, y])
+
+
+def _car_drawing(x: float, y: float, psi: float, delta: float) -> list[np.ndarray]:
+    """The car outline and its four wheels (the front ones turned by the road-wheel angle delta),
+    closed polylines in the track frame."""
+    c, s = math.cos(psi), math.sin(psi)
+    rot_t = np.array([[c, s], [-s, c]])  # row vectors @ rot_t = rotation by psi
+    hl, hw = 0.5 * WHEEL_SIZE_M[0], 0.5 * WHEEL_SIZE_M[1]
+    tire = np.array([[-hl, -hw], [hl, -hw], [hl, hw], [-hl, hw], [-hl, -hw]])
+    cd, sd = math.cos(delta), math.sin(delta)
+    steered = tire @ np.array([[cd, sd], [-sd, cd]])
+    strips = [_car_outline(x, y, psi, CAR_LENGTH_M, CAR_WIDTH_M)]
+    for ax, shape in ((WHEEL_X_M[0], steered), (WHEEL_X_M[1], tire)):
+        for side in (WHEEL_Y_M, -WHEEL_Y_M):
+            strips.append((shape + np.array([ax, side])) @ rot_t + np.array([x, y]))
+    return strips
+
+
+def car_frame_transform(x: float, y: float, psi: float) -> rr.Transform3D:
+    """world_from_frame of the car view's frame (bp.CAR_FRAME): origin at the CG; on screen (x
+    right, y down) the car's heading points up and its left to the left, i.e. the frame's (u, v)
+    is the car's (x, y) = (-v, -u): a rotation by psi after a reflection, so that the picture is
+    not mirrored (the world is drawn under the Y_UP mirror)."""
+    c, s = math.cos(psi), math.sin(psi)
+    m = np.eye(3)
+    m[:2, :2] = np.array([[c, -s], [s, c]]) @ np.array([[0.0, -1.0], [-1.0, 0.0]])
+    return rr.Transform3D(translation=[x, y, 0.0], mat3x3=m)
+
+
+_LAT_RE = re.compile(r"lat_ms p50/p99/max=([0-9.]+)/([0-9.]+)/([0-9.]+)")
+
+
+def _health_latency(note: str) -> str:
+    """"p50 / p99" of the stage latency a service reports in its heartbeat's note, or "-"."""
+    mt = _LAT_RE.search(note or "")
+    return f"{float(mt.group(1)):.2f} / {float(mt.group(2)):.2f}" if mt else "-"
+
+
+def _md_lines(lines: list[str]) -> str:
+    """Markdown lines with hard line breaks (no paragraph gaps: the text panels are short)."""
+    return "  \n".join(lines)
+
+
+class _Segments:
+    """The reference path's segments (reference.parquet's `segment` column, in order along s)
+    and which one a path progress s lies in, with 0.5 m of hysteresis at each boundary so that
+    path-matching jitter at a boundary does not log the same change twice."""
+
+    HYSTERESIS_M = 0.5
+
+    def __init__(self, s: np.ndarray, names: np.ndarray, drift: np.ndarray):
+        change = np.flatnonzero(names[1:] != names[:-1]) + 1
+        first = np.concatenate([[0], change]).astype(int)
+        self.start = np.asarray(s, float)[first]
+        self.names = [str(names[i]) for i in first]
+        self.drift = [bool(drift[i]) for i in first]
+        self.current: int | None = None
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def update(self, s_m: float) -> int | None:
+        """The segment index now, if it changed (else None)."""
+        i = int(np.searchsorted(self.start, s_m, side="right")) - 1
+        i = min(max(i, 0), len(self.names) - 1)
+        if i == self.current:
+            return None
+        if self.current is not None:  # inside the new segment by the hysteresis, or stay
+            lo = self.start[i] + (self.HYSTERESIS_M if i > 0 else -math.inf)
+            hi = self.start[i + 1] - self.HYSTERESIS_M if i + 1 < len(self.start) else math.inf
+            if not lo <= s_m <= hi:
+                return None
+        self.current = i
+        return i
+
+    def label(self, i: int) -> str:
+        return f"segment {i + 1}/{len(self.names)} {self.names[i]}" + (" (drift)" if self.drift[i] else "")
 
 
 def _nan_split(points: np.ndarray) -> list[np.ndarray]:
@@ -273,6 +362,11 @@ class RerunBridge:
         self._t0: float | None = None  # time origin (rebase_time): the first message's time
         self._ts_shown = False
         self._car_kind: str | None = None
+        self._mode: int | None = None  # the last commanded mode (the car's colour)
+        self._delta = 0.0  # the last measured road-wheel angle (feedback), for the car's front wheels
+        self._segments: _Segments | None = None
+        self._segment_line = ""
+        self._monitor_counts: tuple[int, int] | None = None
         self._closed = False
         self._log_static_styles()
 
@@ -283,12 +377,14 @@ class RerunBridge:
         log(bp.TANGENT_SPACE, Y_UP, static=True)
         # Styles once, static; the per-step logs carry geometry only (each extra component costs).
         log(bp.CAR, rr.LineStrips2D.from_fields(draw_order=10.0, radii=rr.Radius.ui_points(2.0)), static=True)
-        log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(draw_order=11.0, radii=rr.Radius.ui_points(1.5)),
+        log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(draw_order=13.0, radii=rr.Radius.ui_points(1.5)),
             static=True)
         log(bp.TRAIL, rr.LineStrips2D.from_fields(colors=[_COL_TRAIL], draw_order=5.0), static=True)
         # the predicted horizon above the car (it starts under it) and wider than the trail
         log(bp.PREDICTION, rr.LineStrips2D.from_fields(colors=[_COL_PRED], draw_order=12.0,
                                                        radii=rr.Radius.ui_points(2.5)), static=True)
+        log(bp.PREDICTED_CAR, rr.LineStrips2D.from_fields(colors=[_COL_PRED], draw_order=9.0,
+                                                          radii=rr.Radius.ui_points(1.0)), static=True)
         self._log_tangent_axes()
         log(bp.TS_SEGMENT, rr.LineStrips2D.from_fields(colors=[_COL_DEMAND], draw_order=19.0,
                                                        radii=rr.Radius.ui_points(1.5)), static=True)
@@ -391,6 +487,8 @@ class RerunBridge:
                 strips.append(seg)
                 colours.append(_COL_TRACK_DRIFT if drift[a] else _COL_TRACK)
         self.rec.log(bp.TRACK, rr.LineStrips2D(strips, colors=colours, draw_order=1.0), static=True)
+        if "segment" in reference and "s" in reference and len(xy):
+            self._segments = _Segments(np.asarray(reference["s"], float), np.asarray(reference["segment"]), drift)
 
     def log_step(self, t_s: float, state: Mapping[str, float], cmd: ControlCommand | None = None,
                  debug: ControlDebug | None = None) -> None:
@@ -409,6 +507,10 @@ class RerunBridge:
         if cmd is not None:
             self._log_command_scalars(cmd)
         mode = cmd.mode if cmd is not None else g("mode")
+        if g("delta") is not None:
+            self._delta = float(g("delta"))
+        if debug is not None:
+            self._segment(debug.s_m)
         if full:
             self._log_car(float(g("x", 0.0)), float(g("y", 0.0)), float(g("psi", 0.0)), float(g("beta", 0.0)),
                           float(g("V", 0.0)), mode)
@@ -432,6 +534,7 @@ class RerunBridge:
         if _drift_mode(msg.mode):
             sc("plots/speed/V_eq", msg.v_eq_mps)
         sc("plots/lateral_error/e_lat", msg.e_lat_m)
+        self._segment(msg.s_m)
         self._inner_loop(msg)
         self._log_status(msg.mode, msg.ts_status)
         self._tick()
@@ -446,12 +549,13 @@ class RerunBridge:
         self._scalar("plots/yaw_rate/r", msg.yaw_rate_radps)
         self._scalar("plots/speed/V", msg.speed_mps)
         if full:
-            self._log_car(msg.x_m, msg.y_m, msg.psi_rad, msg.beta_rad, msg.speed_mps, None)
+            self._log_car(msg.x_m, msg.y_m, msg.psi_rad, msg.beta_rad, msg.speed_mps, self._mode)
         self._tick()
 
     def log_command(self, cmd: ControlCommand) -> None:
         """The live path: one `control/command` message."""
         self._set_time(cmd.t_ns * 1e-9)
+        self._mode = int(cmd.mode)
         self._log_command_scalars(cmd)
         self._log_status(cmd.mode, None)
         self._tick()
@@ -461,6 +565,7 @@ class RerunBridge:
         commands (steering, engine torque, brake)."""
         self._set_time(msg.t_ns * 1e-9)
         self._scalar("plots/steering/delta", msg.steer_angle_rad)
+        self._delta = float(msg.steer_angle_rad)
         self._scalar("plots/torque/tau", msg.engine_torque_nm)
         self._scalar("plots/brake/brake", msg.brake_torque_nm)
         self._scalar("plots/wheel_speed/omega", msg.wheel_speed_rear_radps)
@@ -481,15 +586,27 @@ class RerunBridge:
         if msg.safe_stop_reason:
             lines.append(f"safe stop: **{msg.safe_stop_reason}**")
         lines += [
-            f"commands {msg.commands_rx}: rejected {msg.commands_rejected}, ignored while not ACTIVE "
-            f"{msg.commands_ignored}; frames tx {msg.frames_tx} rx {msg.frames_rx}",
-            f"watchdog trips {msg.watchdog_trips}, saturations {msg.saturations}",
-            f"CRC errors {msg.crc_errors}, counter errors {msg.counter_errors}, frame timeouts {msg.frame_timeouts}, "
-            f"decode errors {msg.decode_errors}",
+            f"commands {msg.commands_rx} · rejected {msg.commands_rejected} · ignored while not ACTIVE "
+            f"{msg.commands_ignored}",
+            f"watchdog trips {msg.watchdog_trips} · saturations {msg.saturations} · frames tx {msg.frames_tx} "
+            f"rx {msg.frames_rx}",
+            f"CRC errors {msg.crc_errors} · counter errors {msg.counter_errors} · frame timeouts "
+            f"{msg.frame_timeouts} · decode errors {msg.decode_errors}",
         ]
-        self._log(bp.STATUS_GATEWAY, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+        self._log(bp.STATUS_GATEWAY, rr.TextDocument(_md_lines(lines), media_type=rr.MediaType.MARKDOWN))
 
     # -- pieces ------------------------------------------------------------------------
+    def _segment(self, s_m: float) -> None:
+        """The path segment the controller is in (from its path progress s): an event at each
+        change and a line of the controller panel."""
+        if self._segments is None or not math.isfinite(s_m):
+            return
+        i = self._segments.update(s_m)
+        if i is not None:
+            self._log(bp.STATUS_EVENTS, rr.TextLog(f"{self._segments.label(i)} at s = {s_m:.0f} m", level="INFO"))
+        if self._segments.current is not None:
+            self._segment_line = f"{self._segments.label(self._segments.current)}, s = {s_m:.0f} m"
+
     def _inner_loop(self, msg: ControlDebug) -> None:
         """The drift controller's inner loop (drift modes only): the rear slip angle and force it
         asks of the tire model and the wheel speed the slip mapping turns them into."""
@@ -512,7 +629,8 @@ class RerunBridge:
             self._car_kind = kind
             log(bp.CAR, rr.LineStrips2D.from_fields(colors=[_COL_CAR[kind]]))
             log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(colors=[_COL_CAR[kind]]))
-        log(bp.CAR, rr.LineStrips2D.from_fields(strips=[_car_outline(x, y, psi, CAR_LENGTH_M, CAR_WIDTH_M)]))
+        log(bp.CAR, rr.LineStrips2D.from_fields(strips=_car_drawing(x, y, psi, self._delta)))
+        log(bp.CAR_FRAME, car_frame_transform(x, y, psi))
         course = psi + beta
         L = V * VELOCITY_ARROW_S
         log(f"{bp.CAR}/velocity", rr.Arrows2D.from_fields(origins=[[x, y]],
@@ -526,6 +644,9 @@ class RerunBridge:
         if msg.pred_x_m:
             pred = np.column_stack([msg.pred_x_m, msg.pred_y_m])
             log(bp.PREDICTION, rr.LineStrips2D.from_fields(strips=[pred]))
+            if msg.pred_psi_rad:
+                log(bp.PREDICTED_CAR, rr.LineStrips2D.from_fields(strips=[_car_outline(
+                    msg.pred_x_m[-1], msg.pred_y_m[-1], msg.pred_psi_rad[-1], CAR_LENGTH_M, CAR_WIDTH_M)]))
         has_ts = bool(msg.ts_boundary_rdot_radps2) or bool(msg.ts_demand)
         if not has_ts:
             if self._ts_shown:  # left the drift modes: do not leave a stale tangent space on screen
@@ -568,16 +689,18 @@ class RerunBridge:
             return
         self._status_next = self._t_s + STATUS_PERIOD_S
         lines = [f"**{_mode_name(m)}**"]
+        if self._segment_line:
+            lines.append(self._segment_line)
         if self._ts_recent:
             n = len(self._ts_recent)
             counts = {k: sum(1 for x in self._ts_recent if x == k) for k in sorted(set(self._ts_recent))}
-            share = ", ".join(f"{_TS_STATUS_NAMES.get(k, str(k))} {100.0 * c / n:.0f} %" for k, c in counts.items())
-            lines.append(f"NMI, last {n} solutions: {share}")
+            share = " · ".join(f"{_TS_STATUS_NAMES.get(k, str(k))} {100.0 * c / n:.0f} %" for k, c in counts.items())
+            lines.append(f"NMI (last {n} steps): {share}")
         key = (m, tuple(lines))
         if key != self._status_key:
             self._status_key = key
             self._status_mode = m
-            self._log(bp.STATUS_MODE, rr.TextDocument("\n\n".join(lines), media_type=rr.MediaType.MARKDOWN))
+            self._log(bp.STATUS_MODE, rr.TextDocument(_md_lines(lines), media_type=rr.MediaType.MARKDOWN))
 
     def log_truth(self, msg: Any) -> None:
         """Simulation only (`sim/truth`): the true friction under the rear wheels beside the estimate."""
@@ -600,15 +723,34 @@ class RerunBridge:
         if self._t_s < self._health_next:
             return
         self._health_next = self._t_s + STATUS_PERIOD_S
-        rows = ["| service | state | deadline misses | decode errors |", "|---|---|---|---|"]
+        self._draw_health()
+
+    def set_monitor_counts(self, received: int, dropped: int) -> None:
+        """The monitor's own counts (messages drawn, messages dropped because the view could not
+        keep up), shown under the health table at its next redraw."""
+        self._monitor_counts = (int(received), int(dropped))
+
+    def _draw_health(self) -> None:
+        rows = ["| service | state | latency p50 / p99 [ms] | deadline misses | decode errors |",
+                "|---|---|---|---|---|"]
         newest = max(x.t_ns for x in self._health.values())
+        notes = []
         for name in sorted(self._health):
             x = self._health[name]
             state = {0: "OK", 1: "DEGRADED", 2: "FAULT"}.get(int(x.status), str(x.status))
             if newest - x.t_ns > 500_000_000:
-                state = f"STALE ({(newest - x.t_ns) * 1e-9:.1f} s)"
-            rows.append(f"| {name} | {state} | {x.deadline_misses} | {x.decode_errors} |")
-        self._log(bp.STATUS_HEALTH, rr.TextDocument("\n".join(rows), media_type=rr.MediaType.MARKDOWN))
+                state = f"**STALE** ({(newest - x.t_ns) * 1e-9:.1f} s)"
+            elif int(x.status) != 0:
+                state = f"**{state}**"
+            rows.append(f"| {name} | {state} | {_health_latency(x.note)} | {x.deadline_misses} | {x.decode_errors} |")
+            if x.note:
+                notes.append(f"- {name}: `{x.note}`")
+        text = "\n".join(rows)
+        if self._monitor_counts is not None:
+            text += f"\n\nmonitor: drawn {self._monitor_counts[0]}, dropped {self._monitor_counts[1]} (view behind)"
+        if notes:
+            text += "\n\n" + "\n".join(notes)
+        self._log(bp.STATUS_HEALTH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
 
     # -- lifetime ------------------------------------------------------------------------
     def close(self, timeout_s: float = 30.0) -> None:

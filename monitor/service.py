@@ -190,7 +190,9 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
             if t >= next_flush:
                 bridge.flush_scalars()
                 next_flush = t + period_ns
-            shell.beat(t, m.HEALTH_OK, note=f"received={sum(core.counts.values())} dropped={dropped[0]}")
+            received = sum(core.counts.values())
+            bridge.set_monitor_counts(received, dropped[0])  # the health panel's own line
+            shell.beat(t, m.HEALTH_OK, note=f"received={received} dropped={dropped[0]}")
             shell.keepalive_tick()
         return 0
     finally:

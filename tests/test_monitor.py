@@ -23,8 +23,12 @@ from driftgate.bus.messages import ControllerMode as Mode  # noqa: E402
 from driftgate.monitor import blueprint as bp  # noqa: E402
 from driftgate.monitor.rerun_bridge import (  # noqa: E402
     RerunBridge,
+    _car_drawing,
     _car_outline,
+    _health_latency,
     _nan_split,
+    _Segments,
+    car_frame_transform,
     parse_grpc_addr,
 )
 
@@ -66,8 +70,8 @@ def test_sim_rrd_written_and_valid(sim_rrd):
 
 def test_sim_rrd_entity_tree(sim_rrd):
     ents = _entities(sim_rrd)
-    for path in ("world/track", "world/car", "world/trail", "world/prediction",
-                 "tangent_space/boundary", "tangent_space/fold", "tangent_space/demand",
+    for path in ("world/track", "world/car", "world/car/frame", "world/trail", "world/prediction",
+                 "world/prediction/car", "status/events", "tangent_space/boundary", "tangent_space/fold", "tangent_space/demand",
                  "tangent_space/projected", "status/mode"):
         assert f"/{path}" in ents, path
     for panel, (_title, series) in bp.PLOTS.items():
@@ -256,3 +260,95 @@ def test_text_panels_are_live_but_throttled(tmp_path):
     gw = [t for p, t in calls if p == bp.STATUS_GATEWAY]
     assert gw == pytest.approx([0.0, 0.5, 1.0, 1.5, 2.01])  # 2 Hz, and the safe stop at once
     assert [p for p, _t in calls].count(bp.STATUS_HEALTH) == 1  # the second heartbeat within 0.5 s
+
+
+def test_sim_rrd_segment_timeline(sim_rrd):
+    """The events panel names each path segment as the controller enters it (from control/debug's
+    s), in order, once each: the 12 s run drives the approach and enters the drift."""
+    out = _rrd("print", "-vvv", str(sim_rrd))
+    seen = re.findall(r"segment (\d+)/(\d+) (\w+)(?: \(drift\))? at s = ", out)  # the events, not the panel
+    assert seen[:2] == [("1", "12", "approach"), ("2", "12", "entry")], seen
+    assert len(seen) == len(set(seen))  # no segment logged twice (the boundary hysteresis)
+
+
+def test_car_drawing_wheels_follow_the_steering():
+    """Body + 4 wheels; the front wheels turn by delta (left positive, ISO), the rear ones do not."""
+    from driftgate.monitor.rerun_bridge import WHEEL_SIZE_M, WHEEL_X_M
+
+    strips = _car_drawing(0.0, 0.0, 0.0, 0.3)
+    assert len(strips) == 5 and all(np.allclose(s[0], s[-1]) for s in strips)
+    front, rear = strips[1], strips[3]
+    assert front[:-1].mean(axis=0)[0] == pytest.approx(WHEEL_X_M[0])
+    assert rear[:-1].mean(axis=0)[0] == pytest.approx(WHEEL_X_M[1])  # (the closing corner counted once)
+    # a wheel's long edge (corners 0 -> 1) points along the car for the rear, turned by +0.3 for the front
+    d = front[1] - front[0]
+    assert math.atan2(d[1], d[0]) == pytest.approx(0.3)
+    d = rear[1] - rear[0]
+    assert math.atan2(d[1], d[0]) == pytest.approx(0.0) and np.hypot(*d) == pytest.approx(WHEEL_SIZE_M[0])
+    # the whole drawing turns with the heading: at psi = pi/2 a front wheel's long edge points at pi/2 + delta
+    f2 = _car_drawing(5.0, -2.0, math.pi / 2, 0.3)[1]
+    d = f2[1] - f2[0]
+    assert math.atan2(d[1], d[0]) == pytest.approx(math.pi / 2 + 0.3)
+    assert f2[:-1].mean(axis=0) == pytest.approx([5.0 - 0.83, -2.0 + WHEEL_X_M[0]])  # right front: -y of the car
+
+
+def test_car_frame_puts_the_heading_up_without_mirroring():
+    """The car view's frame: its origin is the CG; screen up (frame -v) is the heading, screen left
+    (frame -u) the car's left; the map from the frame to the (y-up) track frame is a rotation after a
+    reflection (det -1), which with Rerun's y-down screen shows the world unmirrored."""
+    psi = 0.7
+    tf = car_frame_transform(3.0, 4.0, psi)
+    m = np.asarray(tf.mat3x3.as_arrow_array().to_pylist()[0], float).reshape(3, 3).T  # column-major
+    t = np.asarray(tf.translation.as_arrow_array().to_pylist()[0], float)
+    assert t == pytest.approx([3.0, 4.0, 0.0])
+    heading = np.array([math.cos(psi), math.sin(psi), 0.0])
+    left = np.array([-math.sin(psi), math.cos(psi), 0.0])
+    assert m @ np.array([0.0, -1.0, 0.0]) == pytest.approx(heading)  # screen up
+    assert m @ np.array([-1.0, 0.0, 0.0]) == pytest.approx(left)  # screen left
+    assert np.linalg.det(m[:2, :2]) == pytest.approx(-1.0)
+
+
+def test_segments_lookup_and_hysteresis():
+    s = np.arange(0.0, 30.0, 1.0)
+    names = np.array(["approach"] * 10 + ["entry"] * 10 + ["circle_ccw"] * 10)
+    seg = _Segments(s, names, np.array([False] * 10 + [True] * 20))
+    assert len(seg) == 3 and list(seg.start) == [0.0, 10.0, 20.0]
+    assert seg.update(0.0) == 0 and seg.update(5.0) is None
+    assert seg.update(10.2) is None  # 0.2 m past the boundary: within the hysteresis, still approach
+    assert seg.update(10.6) == 1 and seg.label(1) == "segment 2/3 entry (drift)"
+    assert seg.update(9.8) is None  # jitter back across the boundary: no new event
+    assert seg.update(9.4) == 0  # really back
+    assert seg.update(35.0) == 2  # beyond the end: the last segment
+    assert seg.label(0) == "segment 1/3 approach"
+
+
+def test_health_table_latency_from_the_note():
+    assert _health_latency("steps=5 lat_ms p50/p99/max=0.421/0.670/0.733 (n=1000)") == "0.42 / 0.67"
+    assert _health_latency("t=1.0s ecu=ACTIVE") == "-" and _health_latency("") == "-"
+
+
+def test_health_panel_rows_and_monitor_counts():
+    from driftgate.bus import messages as m
+
+    docs = []
+    with RerunBridge("test-health") as bridge:
+        orig = bridge._log
+        bridge._log = lambda path, ent: (docs.append((path, ent)), orig(path, ent))
+        bridge.set_monitor_counts(1234, 5)
+        bridge.log_health(m.Heartbeat(t_ns=1_000_000_000, service="controller", seq=1, deadline_misses=3,
+                                      note="lat_ms p50/p99/max=0.400/0.900/1.000 (n=10)"))
+        bridge.log_health(m.Heartbeat(t_ns=1_600_000_000, service="gateway", seq=1, status=m.HEALTH_DEGRADED))
+        bridge.log_health(m.Heartbeat(t_ns=2_200_000_000, service="estimator", seq=1))
+    texts = [ent.text.as_arrow_array().to_pylist()[0] for path, ent in docs if path == bp.STATUS_HEALTH]
+    assert len(texts) == 3
+    assert "| controller | OK | 0.40 / 0.90 | 3 | 0 |" in texts[0]
+    assert "| gateway | **DEGRADED** | - | 0 | 0 |" in texts[1]
+    assert "monitor: drawn 1234, dropped 5" in texts[0]
+    assert "- controller: `lat_ms p50/p99/max=0.400/0.900/1.000 (n=10)`" in texts[0]
+    assert "| controller | **STALE** (1.2 s) |" in texts[2]  # silent 1.2 s against the newest heartbeat
+
+
+def test_blueprint_status_tab():
+    assert isinstance(bp.default_blueprint(status_tab="health"), rr.blueprint.Blueprint)
+    with pytest.raises(ValueError):
+        bp.default_blueprint(status_tab="plots")

@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+import msgspec
+import numpy as np
 import pytest
 
 from driftgate.bus import keys
@@ -172,6 +174,31 @@ def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(tmp_pat
     text, ok = report(results)
     assert ok, text
     assert {r.core: r.compared for r in results}["controller"]["control/command"] > 5000
+    _assert_scored_like_the_simulator(rec, tmp_path / "up" / "metrics.json", tmp_path / "score")
+
+
+# The INS's noise (simulator/scenario.py defaults: position 0.02 m, velocity 0.014 m/s, heading
+# 0.0017 rad, each 1 sigma): a maximum over ~4,000 drift rows moves by up to ~4 sigma
+_INS_TOLERANCE = {"max_lateral_error_m": 0.08, "max_sideslip_rad": 0.01, "max_sideslip_overshoot_rad": 0.01,
+                  "max_heading_error_rad": 0.01, "max_yaw_rate_radps": 0.005, "min_speed_mps": 0.06,
+                  "max_speed_mps": 0.06, "sideslip_error_rms_rad": 0.005, "max_speed_overshoot_mps": 0.06}
+
+
+def _assert_scored_like_the_simulator(rec: Path, sim_metrics: Path, out: Path) -> None:
+    """`driftgate report DIR` scores the drive from the INS alone (sim/truth is not used): the
+    simulator's own metrics within the INS's noise, the same verdicts, and its files written."""
+    r = subprocess.run([sys.executable, "-m", "driftgate", "report", str(rec), "--out", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    ins = json.loads((out / "metrics.json").read_text())
+    sim = json.loads(sim_metrics.read_text())
+    truth = json.loads((out / "truth_metrics.json").read_text())
+    assert {k: v for k, v in truth.items() if k != "wall_time_s"} == {k: v for k, v in sim.items()
+                                                                      if k != "wall_time_s"}  # exactly
+    for k, tol in _INS_TOLERANCE.items():
+        assert ins[k] == pytest.approx(sim[k], abs=tol), (k, ins[k], sim[k])
+    assert ins["spun_out"] is sim["spun_out"] is False and ins["completed"] is sim["completed"] is True
+    assert (out / "report.png").stat().st_size > 50_000 and (out / "log.parquet").exists()
 
 
 @pytest.mark.slow
@@ -230,3 +257,39 @@ def test_a_recording_becomes_a_rerun_recording_with_the_default_blueprint(tmp_pa
     ents = _entities(out)
     for path in ("/world/track", "/world/car", "/plots/speed/V", "/plots/steering/delta_cmd"):
         assert path in ents, (path, sorted(ents))
+
+
+def test_report_scores_the_committed_recording_from_the_ins_alone(tmp_path):
+    """Every INS state is one row (its pose as measured, matched against the mission's path); the
+    simulator's truth in the recording changes nothing in the score; without a mission.toml the
+    mission must be named."""
+    from driftgate.simulator.replay import load
+    from driftgate.simulator.score import score
+
+    rec = load(DATA)
+    states = [x for x in rec.get("ins/state") if x.valid]
+    res = score(rec)
+    assert res.invalid_states == 0 and res.unpaired_states == 0 and res.reason == ""
+    assert len(res.log["t"]) == len(states) == res.states
+    assert res.log["x"] == pytest.approx([x.x_m for x in states]) and res.log["V"] == pytest.approx(
+        [x.speed_mps for x in states])
+    cmd_of = {c.source_seq: c for c in rec.get("control/command")}
+    assert list(res.log["mode"]) == [cmd_of[x.seq].mode for x in states]
+    assert np.all(np.isnan(res.log["mu_rear"]))  # the surface is not measured on the car
+    assert res.truth_metrics is not None  # shown beside the score, never in it:
+    rec.msgs["sim/truth"] = [msgspec.structs.replace(t, x_m=t.x_m + 5.0, beta_rad=1.0) for t in rec.get("sim/truth")][:100]
+    res2 = score(rec)
+    for k in res.log:
+        assert np.array_equal(res.log[k], res2.log[k], equal_nan=res.log[k].dtype.kind == "f"), k
+    assert res2.metrics == res.metrics
+    assert res2.truth_metrics["sim_time_s"] < res.truth_metrics["sim_time_s"] - 0.5  # the altered truth was read
+    # a drive recorded without the mission: name it
+    d = tmp_path / "rec"
+    shutil.copytree(DATA, d)
+    (d / "mission.toml").unlink()
+    r = subprocess.run([sys.executable, "-m", "driftgate", "report", str(d)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--mission" in r.stderr
+    r = subprocess.run([sys.executable, "-m", "driftgate", "report", str(d), "--mission", "figure8"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert (d / "report" / "metrics.json").exists() and (d / "report" / "report.png").exists()

@@ -193,6 +193,26 @@ def cmd_replay(args) -> int:
     return 0 if ok else 1
 
 
+def cmd_report(args) -> int:
+    from driftgate.mission.config import SettingsError
+    from driftgate.simulator.score import score, table, write
+
+    try:
+        res = score(args.dir, args.mission or None, list(args.set or []))
+    except (FileNotFoundError, ValueError, SettingsError) as exc:
+        print(f"driftgate: error: report: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.dir) / "report"
+    paths = write(res, out, Path(args.dir).resolve().name)
+    print(f"report: {len(res.log['t'])} rows scored from {res.states} INS states ({res.invalid_states} invalid, "
+          f"{res.unpaired_states} without their command); "
+          + (f"the drive ended: {res.reason}" if res.reason else "the recording ended first"))
+    print(table(res))
+    for name, p in paths.items():
+        print(f"  wrote {name}: {p}")
+    return 0
+
+
 def cmd_sweep(args) -> int:
     from driftgate.simulator.scenario import ScenarioError
     from driftgate.simulator.sweep import SweepError, run_sweep
@@ -374,6 +394,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rrd", default="", metavar="FILE", help="also write the recording as a Rerun recording (.rrd) "
                                                               "with the default trackside blueprint")
     sp.set_defaults(func=cmd_replay)
+
+    sp = sub.add_parser("report", help="score a recorded drive from the INS (no simulator truth): metrics.json, "
+                                       "log.parquet, report.png")
+    sp.add_argument("dir", metavar="DIR", help="a folder written by `driftgate record` or `up --sim --record`")
+    sp.add_argument("--out", default="", metavar="OUT", help="output folder (default DIR/report)")
+    sp.add_argument("--mission", default="", metavar="NAME|FILE",
+                    help="the mission that was driven (default: DIR/mission.toml, which `up --sim --record` writes)")
+    sp.add_argument("--set", action="append", metavar="KEY=VALUE", help="mission override (repeatable)")
+    sp.set_defaults(func=cmd_report)
 
     sp = sub.add_parser("sweep", help="grid or Monte Carlo over scenario keys, in parallel")
     scenario_args(sp)
