@@ -162,7 +162,7 @@ class SimCar:
 
         sc = world.scenario
         self.plant = Plant(world.vp_plant, sc.plant, world.fmap)
-        self.sensors = Sensors(sc.plant.sensors, np.random.default_rng([sc.sim.seed, 0x5E75]))
+        self.sensors = Sensors(sc.plant.sensors.scaled(), np.random.default_rng([sc.sim.seed, 0x5E75]))
         x0, cmd0 = initial_plant_state(world)
         self.plant.reset(x0, cmd0)
         self.sensors.reset(float(self.plant.x[tt.S_W_R]))

@@ -32,8 +32,10 @@ DOPRI_ATOL = 1e-6
 MAX_DELAY_S = 1.0
 
 
-def perturbed_params(vp: VehicleParams, unc: UncertaintyConfig, rng: np.random.Generator | None) -> VehicleParams:
-    """The plant's parameters: nominal (controller's model) times the worst-case scales."""
+def perturbed_params(vp: VehicleParams, unc: UncertaintyConfig, rng: np.random.Generator | None,
+                     mass_kg: float = 0.0) -> VehicleParams:
+    """The plant's parameters: nominal (controller's model) times the worst-case scales; mass_kg > 0
+    sets the plant's mass instead of the mass scale (the random jitter applies to it too)."""
 
     def jitter() -> float:
         if rng is None or unc.random_frac <= 0.0:
@@ -44,7 +46,7 @@ def perturbed_params(vp: VehicleParams, unc: UncertaintyConfig, rng: np.random.G
     a = min(max(c.cg_to_front_axle_m + unc.cg_shift_rear_m * jitter(), 0.3 * c.wheelbase_m), 0.7 * c.wheelbase_m)
     chassis = msgspec.structs.replace(
         c,
-        mass_kg=c.mass_kg * unc.mass_scale * jitter(),
+        mass_kg=(mass_kg if mass_kg > 0.0 else c.mass_kg * unc.mass_scale) * jitter(),
         yaw_inertia_kgm2=c.yaw_inertia_kgm2 * unc.yaw_inertia_scale * jitter(),
         cg_to_front_axle_m=a,
         cg_height_m=c.cg_height_m * unc.cg_height_scale * jitter(),
@@ -78,7 +80,8 @@ def pack_plant(vp: VehicleParams, cfg: PlantConfig) -> PlantArrays:
         base = np.zeros(3, dtype=np.int64)
     else:
         base = np.array(
-            [act.delay_steps(sp[act.S_DEAD], TICK_S), act.delay_steps(ep[act.E_DEAD], TICK_S),
+            [act.delay_steps(sp[act.S_DEAD] + cfg.steer_dead_time_offset_s, TICK_S),
+             act.delay_steps(ep[act.E_DEAD], TICK_S),
              act.delay_steps(bp[act.B_DEAD], TICK_S)],
             dtype=np.int64,
         )

@@ -56,6 +56,18 @@ class SensorConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ins_lever_arm_y_m: float = 0.0
     wheel_speed_delay_s: float = 0.03  # rear wheel speed over the vehicle CAN
     wheel_speed_lsb_radps: float = 0.01
+    # scales every INS noise above (position, velocity, heading, rate, acceleration): robustness
+    # sweeps over a worse INS (issue 9: x1-2)
+    noise_scale: float = 1.0
+
+    def scaled(self) -> "SensorConfig":
+        """The configuration with noise_scale applied to each noise (noise_scale 1 after)."""
+        k = self.noise_scale
+        if k == 1.0:
+            return self
+        return msgspec.structs.replace(self, pos_noise_m=self.pos_noise_m * k, vel_noise_mps=self.vel_noise_mps * k,
+                                       yaw_noise_rad=self.yaw_noise_rad * k, rate_noise_radps=self.rate_noise_radps * k,
+                                       acc_noise_mps2=self.acc_noise_mps2 * k, noise_scale=1.0)
 
 
 class PlantConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -63,6 +75,12 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     surface: Literal["mixed", "uniform"] = "mixed"
     engine_rate_scale: float = 1.0  # scales the engine torque-rate limits
     extra_latency_s: float = 0.0  # synthetic dead time added to steering, engine and brake
+    # the steering's dead time against the identified 140 ms (robustness sweeps: +-0.02 s); the
+    # controller's model keeps its own
+    steer_dead_time_offset_s: float = 0.0
+    # the plant's mass [kg] (0: the mission's vehicle times uncertainty.mass_scale); the
+    # controller's model keeps the mission's vehicle.mass_kg
+    mass_kg: float = 0.0
     ideal_actuators: bool = False  # no dead time, no PT2, no rate limits (latency sweeps)
     integrator: Literal["rk4", "dopri"] = "rk4"
     worst_case: bool = True  # apply `uncertainty`; false: plant == controller model
@@ -187,6 +205,9 @@ _RANGES: dict[str, tuple[float, float]] = {
     "plant.mu": (0.2, 1.5),
     "plant.engine_rate_scale": (0.1, 10.0),
     "plant.extra_latency_s": (0.0, 0.5),
+    "plant.steer_dead_time_offset_s": (-0.1, 0.3),
+    "plant.mass_kg": (0.0, 4000.0),
+    "plant.sensors.noise_scale": (0.0, 10.0),
     "sim.max_time_s": (0.0, 3600.0),
     "sim.seed": (0, 2**31 - 1),
     "sim.plant_rate_hz": (1000.0, 1000.0),

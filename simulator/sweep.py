@@ -479,8 +479,10 @@ def run_sweep(
     plot_y: str,
     keep_logs: bool = False,
     mc_seed: int = 0,
+    map_xy: tuple[str, str] | None = None,
 ):
-    """Run the sweep; write runs.parquet, summary.csv, summary.png, sweep.json; return the runs table."""
+    """Run the sweep; write runs.parquet, summary.csv, summary.png, sweep.json (and with map_xy,
+    two numeric axes, the robustness map: map.png, map.md); return the runs table."""
     import pyarrow.parquet as pq
 
     plan = plan_sweep(base, grid, mc, n_mc, seeds, mc_seed)
@@ -494,6 +496,11 @@ def run_sweep(
         plot_x = plan.axis_keys[0] if plan.axis_keys else "seed"
     elif plot_x not in x_choices:
         raise SweepError(f"--plot-x {plot_x}: not a sweep axis (one of {', '.join(x_choices)})")
+    types = override_keys()
+    for k in map_xy or ():
+        if k not in plan.axis_keys or types.get(k) not in (int, float):
+            raise SweepError(f"--map {k}: not a numeric sweep axis (one of "
+                             f"{', '.join(a for a in plan.axis_keys if types.get(a) in (int, float))})")
 
     jobs = jobs or os.cpu_count() or 1
     jobs = max(1, min(jobs, len(plan.points)))
@@ -514,6 +521,13 @@ def run_sweep(
     title = (f"{base.name}: {plot_y} vs {plot_x} — {table.num_rows} runs, "
              f"{n_spun} spun out, {n_err} errors")
     plot_summary(table, plan, plot_x, plot_y, out / "summary.png", title)
+    map_text = None
+    if map_xy:
+        from .robustness import write_map
+
+        map_title = (f"{base.name}: {table.num_rows} runs, {n_spun} spun out, {n_err} errors — "
+                     f"{', '.join(a.key for a in plan.axes)}")
+        map_text = write_map(table, map_xy[0], map_xy[1], out, map_title, base.track.beta_ref_rad)[2]
     meta = {
         "base": msgspec.to_builtins(base),
         "grid": list(grid), "mc": list(mc), "n_mc": n_mc, "mc_seed": mc_seed, "seeds": seeds,
@@ -529,7 +543,9 @@ def run_sweep(
     if n_err:
         first = next(r for r in table.to_pylist() if r["error"] is not None)
         print(f"first error (run {first['run']}): {first['error']}")
-    for name in ("runs.parquet", "summary.csv", "summary.png", "sweep.json"):
+    if map_text is not None:
+        print(map_text)
+    for name in ("runs.parquet", "summary.csv", "summary.png", "sweep.json") + (("map.png", "map.md") if map_xy else ()):
         print(f"  wrote {out / name}")
     if keep_logs:
         print(f"  wrote {out / 'runs'}/NNNN/")

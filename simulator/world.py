@@ -11,7 +11,7 @@ from driftgate.vehicle.params import VehicleParams
 
 from .friction import FrictionMap, build_map, uniform_map
 from .plant import perturbed_params
-from .scenario import Scenario
+from .scenario import Scenario, UncertaintyConfig
 
 
 class World(msgspec.Struct):
@@ -37,7 +37,13 @@ def build_world(sc: Scenario) -> World:
     mission = build_mission(sc.mission())
     vp_model = mission.vp_model
     rng = np.random.default_rng([sc.sim.seed, 0x5EED])
-    vp_plant = perturbed_params(vp_model, sc.plant.uncertainty, rng) if sc.plant.worst_case else vp_model
+    if sc.plant.worst_case:
+        vp_plant = perturbed_params(vp_model, sc.plant.uncertainty, rng, sc.plant.mass_kg)
+    elif sc.plant.mass_kg > 0.0:  # the model's car, but of this mass
+        vp_plant = perturbed_params(vp_model, UncertaintyConfig(mass_scale=1.0, yaw_inertia_scale=1.0, cg_shift_rear_m=0.0,
+                                                                cg_height_scale=1.0, cornering_stiffness_scale=1.0), None, sc.plant.mass_kg)
+    else:
+        vp_plant = vp_model
     traj = mission.traj
     if sc.plant.surface == "uniform":
         fmap = uniform_map(sc.plant.mu)

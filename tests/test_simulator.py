@@ -62,6 +62,34 @@ def test_parameter_uncertainty_is_the_worst_case_scaling():
     assert a == b and a != p
 
 
+def test_robustness_keys_change_the_plant_and_never_the_controller():
+    """plant.mass_kg, plant.steer_dead_time_offset_s and plant.sensors.noise_scale (issue 9's
+    robustness map): the plant's mass, its steering dead time (1 ms ticks) and every INS noise
+    move; the mission the controller is given does not."""
+    from driftgate.simulator.plant import TICK_S, pack_plant
+    from driftgate.simulator.world import build_world
+
+    base = load_scenario("figure8")
+    keys = ["plant.mass_kg=2420", "plant.steer_dead_time_offset_s=-0.02", "plant.sensors.noise_scale=2"]
+    sc = apply_overrides(base, keys)
+    assert sc.mission() == base.mission()
+    w0, w = build_world(base), build_world(sc)
+    assert w0.vp_plant.chassis.mass_kg == pytest.approx(w0.vp_model.chassis.mass_kg * UncertaintyConfig().mass_scale)
+    assert w.vp_plant.chassis.mass_kg == 2420.0 and w.vp_model == w0.vp_model
+    d0, d = pack_plant(w0.vp_plant, base.plant).delay_n, pack_plant(w.vp_plant, sc.plant).delay_n
+    assert d[0] == d0[0] - round(0.02 / TICK_S) and list(d[1:]) == list(d0[1:])
+    n0, n = base.plant.sensors, sc.plant.sensors.scaled()
+    for f in ("pos_noise_m", "vel_noise_mps", "yaw_noise_rad", "rate_noise_radps", "acc_noise_mps2"):
+        assert getattr(n, f) == pytest.approx(2.0 * getattr(n0, f)), f
+    assert n.noise_scale == 1.0 and n.scaled() is n and n0.scaled() is n0
+    # without the worst case the plant is the model's car, of the mass asked for
+    ideal = build_world(apply_overrides(base, ["plant.worst_case=false", "plant.mass_kg=2100"]))
+    assert ideal.vp_plant.chassis.mass_kg == 2100.0
+    assert ideal.vp_plant.chassis.yaw_inertia_kgm2 == w0.vp_model.chassis.yaw_inertia_kgm2
+    with pytest.raises(ScenarioError, match="noise_scale"):
+        apply_overrides(base, ["plant.sensors.noise_scale=-1"])
+
+
 def test_sensors_quantise_and_delay_wheel_speed():
     sc = BUILTINS["figure8"].plant.sensors
     s = Sensors(sc, np.random.default_rng(0))

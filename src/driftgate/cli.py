@@ -213,6 +213,17 @@ def cmd_report(args) -> int:
     return 0
 
 
+def _map_axes(text: str | None) -> tuple[str, str] | None:
+    from driftgate.simulator.sweep import SweepError
+
+    if not text:
+        return None
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 2 or not all(parts):
+        raise SweepError(f"--map {text}: expected two sweep keys X,Y (e.g. plant.mu,plant.mass_kg)")
+    return parts[0], parts[1]
+
+
 def cmd_sweep(args) -> int:
     from driftgate.simulator.scenario import ScenarioError
     from driftgate.simulator.sweep import SweepError, run_sweep
@@ -221,7 +232,8 @@ def cmd_sweep(args) -> int:
         sc = _load(args)
         run_sweep(sc, grid=args.grid or [], mc=args.mc or [], n_mc=args.samples, seeds=args.seeds,
                   jobs=args.jobs, out_dir=Path(args.out), progress=not args.no_progress,
-                  plot_x=args.plot_x, plot_y=args.plot_y, keep_logs=args.keep_logs, mc_seed=args.mc_seed)
+                  plot_x=args.plot_x, plot_y=args.plot_y, keep_logs=args.keep_logs, mc_seed=args.mc_seed,
+                  map_xy=_map_axes(args.map))
     except (ScenarioError, SweepError) as exc:
         return _fail(str(exc))
     except KeyboardInterrupt:
@@ -416,6 +428,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--keep-logs", action="store_true", help="also keep each run's log under OUT/runs/NNNN/")
     sp.add_argument("--mc-seed", type=int, default=0, help="seed of the Monte Carlo sampler (default 0)")
     sp.add_argument("--plot-y", default="max_lateral_error_m", help="metric for the summary plot's y axis")
+    sp.add_argument("--map", default=None, metavar="X,Y", help="robustness map over two numeric axes (map.png: "
+                    "spin-outs and lateral error; map.md: the runs binned along X)")
     sp.add_argument("--no-progress", action="store_true", help="no progress bar")
     sp.set_defaults(func=cmd_sweep)
 
