@@ -132,6 +132,7 @@ class ControllerMode(enum.IntEnum):
     RETURN = 5  # Stanley return to start
     STOP = 6
     ABORT = 7  # spin-out or stale input: safe stop requested
+    RECOVERY = 8  # a drift being lost: back to grip driving, then a stop (controller/recovery.py)
 
 
 def controller_mode_name(mode: int) -> str:

@@ -100,6 +100,6 @@ def make_controller(mission: "Mission") -> ControllerCore:
         return DriftController(
             vp, mission.traj, predictor=c.predictor, brake=c.brake, dw_constraint=c.dw_constraint,
             horizon_s=c.horizon_s, extra_latency_s=c.extra_latency_s, mu_model=c.mu_model,
-            mu_r=mission.rear_friction, grip_mu=mc.track.grip_mu,
+            mu_r=mission.rear_friction, grip_mu=mc.track.grip_mu, recovery=c.recovery,
         )
     raise ValueError(f"controller.kind={c.kind!r}: unknown")

@@ -41,6 +41,7 @@ from .brake_control import BrakeGains, brake_command
 from .error_dynamics import IedGains, imposed_error_dynamics
 from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
 from .modes import Mode
+from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
 from .predictor import P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
 from .slip_mapping import (
@@ -70,9 +71,13 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
     rear_force: str = "mf"
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
+    # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
+    # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad
     abort_beta_rad: float = 1.0  # recoverable sideslip bound
     abort_yaw_rate_radps: float = 2.5
     abort_lateral_m: float = 9.0
+    recovery: RecoveryGains = RecoveryGains()
+    last_resort_beta_rad: float = 1.2  # (the spin-out bound of metrics.py: the ABORT brakes the front, which feeds a spin)
     stale_s: float = 0.05  # INS older than this (or a gap in t), or feedback invalid this long -> ABORT
     n_boundary: int = 24  # points per edge of the tangent-space boundary output
 
@@ -110,10 +115,13 @@ class DriftController:
         mu_r: float | None = None,
         gains: DriftGains | None = None,
         grip_mu: float = 0.7,
+        recovery: bool = True,
     ):
         self.vp = vp
         self.traj = traj
         self.g = gains or DriftGains()
+        if self.g.recovery.enabled != recovery:
+            self.g = msgspec.structs.replace(self.g, recovery=msgspec.structs.replace(self.g.recovery, enabled=recovery))
         self.use_brake = brake
         self.dw_constraint = dw_constraint
         self.mu_model = mu_model
@@ -150,6 +158,8 @@ class DriftController:
         # d r_ref / ds for r_dot_ref = V d r_ref/ds
         self._ss = np.ascontiguousarray(traj.s)
         self._dr_ds = np.ascontiguousarray(np.gradient(traj.r_ref, traj.s))
+        self._beta_ref_max = float(np.max(np.abs(traj.beta_ref)))  # the recovery's bounds (recovery.py)
+        self._r_ref_max = float(np.max(np.abs(traj.r_ref)))
         n = self.g.n_boundary
         self.debug = DriftDebug(
             demand=np.zeros(2), projected=np.zeros(2), boundary=np.zeros((4 * n, 2)), fold=np.zeros((n, 2))
@@ -162,6 +172,10 @@ class DriftController:
         self._last_delta = 0.0
         self._omega_des_dot = 0.0
         self._beta_int = 0.0
+        self._nmi_ok_t: float | None = None  # the last drift step whose NMI found a solution
+        self._mu_ok_t: float | None = None  # the last drift step with the grip estimate above collapse
+        self._in_grip = False  # RECOVERY: the sideslip was caught, the stop phase
+        self.recovery_reason = ""  # why the last RECOVERY began
         self.last_match = None
         self.x_pred = np.zeros(9)
 
@@ -178,6 +192,9 @@ class DriftController:
         self._omega_des_prev = None
         self._omega_des_dot = 0.0
         self._beta_int = 0.0
+        self._nmi_ok_t = self._mu_ok_t = None
+        self._in_grip = False
+        self.recovery_reason = ""
         self._last_delta = fb.steer_angle_rad
 
     def step(self, ins: InsState, fb: VehicleFeedback) -> ControlCommand:
@@ -211,11 +228,22 @@ class DriftController:
         m = self.matcher.update(float(xp[P_X]), float(xp[P_Y]), course)
         self.last_match = m
 
-        self._update_mode(ins, m, stale)
+        self._update_mode(ins, m, stale, t, V)
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT):
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
+            if self.debug.status != nmi.STATUS_NO_SOLUTION or self._nmi_ok_t is None:
+                self._nmi_ok_t = t
+            if self.mu_est.scale >= self.g.recovery.mu_collapse or self._mu_ok_t is None:
+                self._mu_ok_t = t
+        elif self.mode == Mode.RECOVERY:
+            self._in_grip = self._in_grip or abs(beta) < self.g.recovery.grip_beta_rad
+            delta, tau, brake = recovery_command(
+                self.g.recovery, V, beta, r, omega, self.vp.chassis.cg_to_front_axle_m,
+                self.vp.wheels.wheel_radius_m, self.vp.steering.lock_rad, self._in_grip)
         elif self.mode == Mode.ABORT:
             delta, tau, brake = fb.steer_angle_rad, 0.0, 2000.0 if ins.speed_mps > 0.2 else 1500.0
+        elif self.mode == Mode.STOP and self.recovery_reason:  # stopped by a recovery, off the path: hold
+            delta, tau, brake = 0.0, 0.0, self.g.recovery.hold_brake_nm
         else:
             delta, tau, brake = self._stanley_step(t, ins, m)
         self.predictor.push_command(delta, tau)
@@ -227,7 +255,7 @@ class DriftController:
         )
 
     # -- mode machine ----------------------------------------------------------------
-    def _update_mode(self, ins: InsState, m, stale: bool) -> None:
+    def _update_mode(self, ins: InsState, m, stale: bool, t: float, V: float) -> None:
         g = self.g
         if self.mode == Mode.ABORT:
             return
@@ -235,11 +263,25 @@ class DriftController:
         if stale and self.mode != Mode.STANDSTILL:
             self.mode = Mode.ABORT
             return
-        if drifting and (
-            abs(ins.beta_rad) > g.abort_beta_rad
-            or abs(ins.yaw_rate_radps) > g.abort_yaw_rate_radps
-            or abs(m.e) > g.abort_lateral_m
-        ):
+        if self.mode == Mode.RECOVERY:
+            if abs(ins.beta_rad) > g.last_resort_beta_rad:
+                self.mode = Mode.ABORT
+            elif self._in_grip and V < g.recovery.rest_speed_mps:
+                self.mode = Mode.STOP
+            return
+        beyond = drifting and (abs(ins.beta_rad) > g.abort_beta_rad or abs(ins.yaw_rate_radps) > g.abort_yaw_rate_radps
+                               or abs(m.e) > g.abort_lateral_m)
+        if drifting and g.recovery.enabled:
+            why = "bounds" if beyond else should_recover(
+                g.recovery, ins.beta_rad, ins.yaw_rate_radps, self._beta_ref_max, self._r_ref_max,
+                t - self._nmi_ok_t if self._nmi_ok_t is not None else 0.0,
+                t - self._mu_ok_t if self._mu_ok_t is not None else 0.0)
+            if why:
+                self.mode = Mode.ABORT if abs(ins.beta_rad) > g.last_resort_beta_rad else Mode.RECOVERY
+                self.recovery_reason = why
+                self._in_grip = False
+                return
+        elif beyond:
             self.mode = Mode.ABORT
             return
         prev = self.mode

@@ -54,6 +54,9 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # with ideal simulated actuators set this openly, e.g. the latency sweep)
     actuator_model: Literal["identified", "ideal"] = "identified"
     extra_latency_s: float = 0.0  # dead time the controller's model adds to every actuator
+    # a drift being lost is given up for grip and a stop (controller/recovery.py); false: ABORT
+    # (the gateway's safe stop) at the recoverable bounds, as before the recovery existed
+    recovery: bool = True
 
 
 class MissionConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):

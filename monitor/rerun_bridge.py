@@ -79,7 +79,8 @@ STATUS_PERIOD_S = 0.5  # the text panels are redrawn at most this often (and at 
 
 _COL_TRACK = (150, 150, 150)
 _COL_TRACK_DRIFT = (230, 140, 40)
-_COL_CAR = {"grip": (60, 140, 230), "drift": (240, 120, 30), "abort": (220, 40, 40), "idle": (160, 160, 160)}
+_COL_CAR = {"grip": (60, 140, 230), "drift": (240, 120, 30), "recovery": (240, 210, 40), "abort": (220, 40, 40),
+            "idle": (160, 160, 160)}
 _COL_TRAIL = (60, 200, 120)
 _COL_PRED = (220, 60, 200)
 _COL_BOUNDARY = (90, 160, 255)
@@ -120,6 +121,8 @@ def _mode_kind(mode: int) -> str:
         return "drift"
     if m == Mode.ABORT:
         return "abort"
+    if m == Mode.RECOVERY:
+        return "recovery"
     if m in _GRIP_MODES:
         return "grip"
     return "idle"

@@ -113,7 +113,7 @@ class MonitorCore:
                 was = "" if self._mode is None else f"{controller_mode_name(self._mode)} -> "
                 self._mode = msg.mode
                 b.log_event(msg.t_ns * 1e-9, f"controller {was}{controller_mode_name(msg.mode)}",
-                            "WARN" if msg.mode == int(Mode.ABORT) else "INFO")
+                            "WARN" if msg.mode in (int(Mode.ABORT), int(Mode.RECOVERY)) else "INFO")
         elif name == "control/debug":
             b.log_control_debug(msg)
         elif name == "vehicle/feedback":

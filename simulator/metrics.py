@@ -18,6 +18,9 @@ so anyone can recompute metrics.json from log.parquet + reference.parquet
                               of the latency sweep)
 * max_sideslip_error_rad      max |beta - beta_ref|
 * max_speed_overshoot_mps     max(V - V_ref) (the transitions' speed-up that brake control limits)
+* aborted                     the controller's ABORT at any time (the gateway's safe stop followed)
+* recovered                   the controller's RECOVERY at any time (a drift given up for grip and a
+                              stop); path loss from then on is no spin-out: the stop leaves the path
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import math
 from typing import Mapping
 
 import numpy as np
+
+from driftgate.bus.messages import ControllerMode
 
 SPIN_BETA_RAD = 1.2
 SPIN_LATERAL_M = 10.0
@@ -47,11 +52,21 @@ METRIC_KEYS = (
     "sideslip_error_rms_rad",
     "max_sideslip_error_rad",
     "max_speed_overshoot_mps",
+    "aborted",
+    "recovered",
 )
+MODE_ABORT = int(ControllerMode.ABORT)  # the log's `mode` column
+MODE_RECOVERY = int(ControllerMode.RECOVERY)
 
 
-def spin_out_mask(beta: np.ndarray, e_lat: np.ndarray, after_entry: np.ndarray) -> np.ndarray:
-    return after_entry & ((np.abs(beta) > SPIN_BETA_RAD) | (np.abs(e_lat) > SPIN_LATERAL_M))
+def spin_out_mask(beta: np.ndarray, e_lat: np.ndarray, after_entry: np.ndarray,
+                  following: np.ndarray | None = None) -> np.ndarray:
+    """following: the rows where the controller follows the path (before any RECOVERY); path loss
+    counts only there (all rows if None)."""
+    lost = np.abs(e_lat) > SPIN_LATERAL_M
+    if following is not None:
+        lost &= following
+    return after_entry & ((np.abs(beta) > SPIN_BETA_RAD) | lost)
 
 
 def compute_metrics(
@@ -69,7 +84,9 @@ def compute_metrics(
     V = np.asarray(log["V"], dtype=float)
     drift = np.asarray(log["in_drift_phase"], dtype=bool)
     after_entry = np.cumsum(drift) > 0
-    spun = bool(np.any(spin_out_mask(beta, e, after_entry)))
+    mode = np.asarray(log["mode"]) if "mode" in log else np.zeros(len(t), dtype=np.int16)
+    following = np.cumsum(mode == MODE_RECOVERY) == 0  # from the first RECOVERY row on: a stop off the path
+    spun = bool(np.any(spin_out_mask(beta, e, after_entry, following)))
 
     def mx(a: np.ndarray) -> float:
         return float(np.max(np.abs(a[drift]))) if drift.any() else 0.0
@@ -100,4 +117,6 @@ def compute_metrics(
         "sideslip_error_rms_rad": rms_err,
         "max_sideslip_error_rad": mx(beta_err),
         "max_speed_overshoot_mps": float(np.max((V - np.asarray(log["V_ref"], dtype=float))[drift])) if drift.any() else 0.0,
+        "aborted": bool(np.any(mode == MODE_ABORT)),
+        "recovered": bool(np.any(mode == MODE_RECOVERY)),
     }

@@ -19,6 +19,7 @@ manoeuvre or the time budget is spent (simulator/truthlog.py).
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -74,6 +75,18 @@ def initial_plant_state(world: World) -> tuple[np.ndarray, tuple[float, float, f
     beta = eq2.beta_rad
     psi = float(traj.psi_path[idx]) - beta
     xs = xs.copy()
+    st = sc.sim
+    if st.start_beta_offset_rad or st.start_yaw_rate_offset_radps or st.start_speed_offset_mps:
+        # perturbed: the course (psi + beta) stays the path's, the heading turns with the sideslip
+        v0 = math.hypot(float(xs[tt.S_VX]), float(xs[tt.S_VY]))
+        v = max(v0 + st.start_speed_offset_mps, 1.0)
+        beta = math.copysign(abs(beta) + st.start_beta_offset_rad, beta)
+        r0 = float(xs[tt.S_R])
+        xs[tt.S_R] = math.copysign(abs(r0) + st.start_yaw_rate_offset_radps, r0)
+        xs[tt.S_VX], xs[tt.S_VY] = v * math.cos(beta), v * math.sin(beta)
+        for w in (tt.S_W_FL, tt.S_W_FR, tt.S_W_R):
+            xs[w] *= v / v0
+        psi = float(traj.psi_path[idx]) - beta
     xs[tt.S_X] = traj.x[idx]
     xs[tt.S_Y] = traj.y[idx]
     xs[tt.S_PSI] = psi

@@ -115,6 +115,12 @@ class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ins_degrade_at_s: float = 0.0
     # fault injection: the INS stops sending (its NCOM stream, UDP) from then on (0: never)
     ins_dropout_at_s: float = 0.0
+    # a start in the drift (start = "drift") perturbed away from the steady state (recovery tests):
+    # the sideslip and yaw rate this much beyond the equilibrium's magnitude (in its direction),
+    # the speed this much above it; the wheel speed keeps the equilibrium's slip
+    start_beta_offset_rad: float = 0.0
+    start_yaw_rate_offset_radps: float = 0.0
+    start_speed_offset_mps: float = 0.0
 
 
 class Scenario(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -142,6 +148,9 @@ def _from_mission(m: MissionConfig, **kw: Any) -> Scenario:
                     track=m.track, vehicle=m.vehicle, controller=kw.pop("controller", m.controller), **kw)
 
 
+# The paper's experiments (goh-baseline, circle10-nopred, figure8-nobrake, latency) run without
+# driftgate's recovery (controller/recovery.py), as the paper's controller: their spin-outs are
+# the result they reproduce.
 _FIG8 = mcfg.BUILTINS["figure8"]
 _C10 = mcfg.BUILTINS["circle10"]
 
@@ -153,21 +162,21 @@ BUILTINS: dict[str, Scenario] = {
     "goh-baseline": _from_mission(
         _FIG8, name="goh-baseline",
         description="figure8 with the paper's adapted Goh baseline: predictor and brake control off",
-        controller=ControllerConfig(predictor=False, brake=False)),
+        controller=ControllerConfig(predictor=False, brake=False, recovery=False)),
     "circle10-nopred": _from_mission(
         _C10, name="circle10-nopred",
         description="circle10 without the predictor: the sideslip oscillation grows until spin-out (paper Fig. 6)",
-        controller=ControllerConfig(predictor=False)),
+        controller=ControllerConfig(predictor=False, recovery=False)),
     "figure8-nobrake": _from_mission(
         _FIG8, name="figure8-nobrake", description="figure8 without brake velocity control (paper Figs. 7-8)",
-        controller=ControllerConfig(brake=False)),
+        controller=ControllerConfig(brake=False, recovery=False)),
     "latency": _from_mission(
         _C10, name="latency",
         description="circle10 with ideal actuators + a synthetic dead time (plant.extra_latency_s); the controller "
         "models ideal actuators and its horizon = latency (paper Fig. 4; sweep plant.extra_latency_s x "
         "controller.predictor)",
         plant=PlantConfig(ideal_actuators=True),
-        controller=ControllerConfig(actuator_model="ideal"),
+        controller=ControllerConfig(actuator_model="ideal", recovery=False),
         sim=SimConfig(controller_knows_latency=True)),
     "grip60": _from_mission(
         _FIG8, name="grip60",
@@ -219,6 +228,9 @@ _RANGES: dict[str, tuple[float, float]] = {
     "sim.feedback_dropout_at_s": (0.0, 3600.0),
     "sim.ins_degrade_at_s": (0.0, 3600.0),
     "sim.ins_dropout_at_s": (0.0, 3600.0),
+    "sim.start_beta_offset_rad": (-1.0, 1.0),
+    "sim.start_yaw_rate_offset_radps": (-2.0, 2.0),
+    "sim.start_speed_offset_mps": (-5.0, 5.0),
     "plant.sensors.ins_lever_arm_x_m": (-5.0, 5.0),
     "plant.sensors.ins_lever_arm_y_m": (-5.0, 5.0),
     "plant.uncertainty.random_frac": (0.0, 0.3),

@@ -5,7 +5,8 @@ carries, and the path-matching columns from its own PathMatcher (truth matched a
 reference, as the controller matches its measurements). It also decides when a run ends, with
 the DESIGN.md definitions: a spin-out (|beta| > 1.2 rad or |e| > 10 m after drift entry; the row
 that shows it is the last) or completion (path done and at rest for 1 s), or a stop (the
-gateway left ACTIVE, for a safe stop or for the driver, and the car has been at rest for 1 s),
+gateway left ACTIVE, for a safe stop or for the driver, or the controller's RECOVERY stopped the car,
+and the car has been at rest for 1 s),
 or the time budget.
 Rows after the end are ignored, so a recorder that keeps receiving truth cuts the log where the
 lockstep runner stopped.
@@ -17,7 +18,7 @@ import math
 
 import numpy as np
 
-from driftgate.bus.messages import MODE_ACTIVE, SimTruth
+from driftgate.bus.messages import MODE_ACTIVE, ControllerMode, SimTruth
 from driftgate.controller.path_matching import PathMatcher
 
 from .metrics import SPIN_BETA_RAD, SPIN_LATERAL_M
@@ -44,6 +45,7 @@ class TruthLog:
         self.cols.update({k: np.zeros(self.n_max, dtype=bool) for k in LOG_BOOL_COLUMNS})
         self.n = 0
         self.entered = False
+        self.recovering = False  # the controller gave the drift up (RECOVERY): it no longer follows the path
         self.spun_out = False
         self.completed = False
         self.rest_rows = 0
@@ -64,7 +66,8 @@ class TruthLog:
         if self.completed:
             return "scenario completed"
         if self.stopped:
-            return "the gateway left ACTIVE; the car is at rest"
+            return ("the controller recovered the car from the drift; it is at rest" if self.recovering
+                    else "the gateway left ACTIVE; the car is at rest")
         if self.n >= self.n_max:
             return "time budget spent"
         return ""
@@ -94,17 +97,20 @@ class TruthLog:
         c["path_done"][k] = mt.progress_done
         self.n = k + 1
         self.entered = self.entered or in_drift
+        self.recovering = self.recovering or tr.controller_mode == ControllerMode.RECOVERY
         # spun out: the sideslip beyond SPIN_BETA_RAD, or the path lost while the controller drives
-        # (after the gateway left ACTIVE the car stops where it is: its safe stop leaves the path)
+        # (after the gateway left ACTIVE the car stops where it is: its safe stop leaves the path; so
+        # does the controller's RECOVERY, a straight-line stop from where the slide was caught)
         if self.entered and (abs(beta) > SPIN_BETA_RAD
-                             or (abs(mt.e) > SPIN_LATERAL_M and tr.gateway_mode == MODE_ACTIVE)):
+                             or (abs(mt.e) > SPIN_LATERAL_M and tr.gateway_mode == MODE_ACTIVE
+                                 and not self.recovering)):
             self.spun_out = True
         if mt.progress_done and tr.speed_mps < 0.1:
             self.rest_rows += 1
             self.completed = self.rest_rows >= REST_ROWS
         else:
             self.rest_rows = 0
-        if tr.gateway_mode == MODE_ACTIVE:
+        if tr.gateway_mode == MODE_ACTIVE and not (self.recovering and tr.speed_mps < 0.1):
             self.was_active = True
             self.stop_rows = 0
         elif self.was_active and tr.speed_mps < 0.1:

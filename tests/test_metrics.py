@@ -98,14 +98,19 @@ def test_metrics_json_recomputed_by_hand(outputs):
     assert m["sim_time_s"] == pytest.approx(log["t"][-1] - log["t"][0], abs=1e-9)
     assert m["wall_time_s"] > 0.0
 
-    # spun_out: |beta| > 1.2 rad or |e| > 10 m at any row from the first drift row on
+    # spun_out: |beta| > 1.2 rad or |e| > 10 m at any row from the first drift row on (path loss
+    # only while the controller follows the path: before its first RECOVERY row, if any)
     first = int(np.flatnonzero(drift)[0])
     after = np.arange(len(beta)) >= first
-    spun = bool(np.any(after & ((np.abs(beta) > 1.2) | (np.abs(e) > 10.0))))
+    mode = log["mode"].astype(int)
+    rec_rows = np.flatnonzero(mode == 8)
+    following = np.arange(len(beta)) < (rec_rows[0] if rec_rows.size else len(beta))
+    bad = after & ((np.abs(beta) > 1.2) | ((np.abs(e) > 10.0) & following))
+    spun = bool(np.any(bad))
     assert m["spun_out"] is spun
     if spun:  # the run aborts on the first offending row
-        hit = np.flatnonzero(after & ((np.abs(beta) > 1.2) | (np.abs(e) > 10.0)))
-        assert hit[0] == len(beta) - 1
+        assert np.flatnonzero(bad)[0] == len(beta) - 1
+    assert m["aborted"] is bool(np.any(mode == 7)) and m["recovered"] is bool(rec_rows.size)
 
     # completed: path driven to the end, at rest near the start (reference's first point), not spun
     x0, y0 = float(ref["x"][0]), float(ref["y"][0])
