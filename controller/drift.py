@@ -231,7 +231,9 @@ class DriftController:
         self._update_mode(ins, m, stale, t, V)
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT):
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
-            if self.debug.status != nmi.STATUS_NO_SOLUTION or self._nmi_ok_t is None:
+            # the NMI's infeasibility counts once the drift is established: initiating it from grip
+            # (DRIFT_ENTRY) starts outside the tangent space by nature
+            if self.debug.status != nmi.STATUS_NO_SOLUTION or self.mode == Mode.DRIFT_ENTRY or self._nmi_ok_t is None:
                 self._nmi_ok_t = t
             if self.mu_est.scale >= self.g.recovery.mu_collapse or self._mu_ok_t is None:
                 self._mu_ok_t = t
