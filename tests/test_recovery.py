@@ -98,3 +98,11 @@ def test_path_loss_after_a_recovery_is_no_spin_out():
     log["e_lat"][10] = 0.0
     log["beta"][45] = 1.25  # a sideslip beyond 1.2 rad is one whatever the mode
     assert compute_metrics(log, 0.6, (0.0, 0.0))["spun_out"]
+
+
+def test_no_recovery_in_the_nominal_drift_nor_at_its_entry():
+    """circle10: the drift is initiated from grip (the NMI starts outside its tangent space, which
+    is no reason to recover) and held for three laps without a recovery or an abort."""
+    res = run(load_scenario("circle10"))
+    assert not res.metrics["recovered"] and not res.metrics["aborted"] and res.metrics["completed"]
+    assert int(Mode.RECOVERY) not in set(res.log["mode"].astype(int))
