@@ -43,6 +43,7 @@ from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
 from .modes import Mode
 from .path_matching import PathMatcher, interp_column
 from .predictor import P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
+from .reference_adapt import ReferenceAdapter, ReferenceAdaptGains, ScaledReference
 from .slip_mapping import (
     gamma_for_omega_tsm,
     gamma_interval_for_domega,
@@ -63,6 +64,7 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     d_omega_max_radps: float = 14.0  # Delta-omega constraint |omega_des - omega| (tuned on figure8, worst-case plant)
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
+    reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
     k_beta_i: float = 0.0  # [1/s^2] integral of the sideslip error
     beta_i_limit_radps: float = 0.15  # clamp of the integral's yaw-rate contribution
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
@@ -110,7 +112,13 @@ class DriftController:
         mu_r: float | None = None,
         gains: DriftGains | None = None,
         grip_mu: float = 0.7,
+        adapt_reference: bool = True,
+        mu_start: float | None = None,
+        mu_speed: list[list[float]] | None = None,
     ):
+        """mu_model: the prior surface friction; mu_start: the surface unknown, plan the launch and
+        the entry on this friction (and start the estimate there); mu_speed: the mission's drift
+        equilibrium speed over friction [[mu...], [V...]] (the adaptive reference's table)."""
         self.vp = vp
         self.traj = traj
         self.g = gains or DriftGains()
@@ -136,8 +144,16 @@ class DriftController:
         self.mu_est = RearFrictionEstimator(
             vp.chassis.mass_kg, vp.chassis.yaw_inertia_kgm2, vp.chassis.cg_to_front_axle_m,
             vp.chassis.cg_to_rear_axle_m, 0.5 * vp.chassis.air_density_kgpm3 * vp.chassis.drag_area_m2,
-            self.mu_r, self.g.friction,
+            self.mu_r, self.g.friction, wheel_radius_m=vp.wheels.wheel_radius_m,
         )
+        rg = self.g.reference
+        if not adapt_reference:
+            rg = msgspec.structs.replace(rg, enabled=False)
+        grid = (mu_speed[0], mu_speed[1]) if mu_speed is not None else (None, None)
+        self.ref_adapt = ReferenceAdapter(mu_model, mu_start if rg.enabled else None, grid[0], grid[1], rg)
+        if rg.enabled and mu_start is not None and mu_model > 0.0:
+            self.mu_est.initial_scale = mu_start / mu_model
+            self.mu_est.reset()
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         c = vp.chassis
@@ -171,6 +187,7 @@ class DriftController:
         self.stanley.reset(fb.steer_angle_rad)
         self.predictor.reset()
         self.mu_est.reset()
+        self.ref_adapt.reset()
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev = None
@@ -212,12 +229,15 @@ class DriftController:
         self.last_match = m
 
         self._update_mode(ins, m, stale)
+        self.mu_est.active = False  # set by this period's update (in the drift modes only)
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT):
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
         elif self.mode == Mode.ABORT:
             delta, tau, brake = fb.steer_angle_rad, 0.0, 2000.0 if ins.speed_mps > 0.2 else 1500.0
         else:
             delta, tau, brake = self._stanley_step(t, ins, m)
+        # the reference's speed scale for the next period from this period's estimate
+        self.ref_adapt.update(self.mu_est.surface_scale * self.mu_model, self.mu_est.active)
         self.predictor.push_command(delta, tau)
         self._last_delta = float(delta)
         self.seq += 1
@@ -260,7 +280,8 @@ class DriftController:
 
     # -- transitional controller ------------------------------------------------------
     def _stanley_step(self, t: float, ins: InsState, m):
-        return self.stanley.step_grip(ins, m, self.grip_mu)
+        ra = self.ref_adapt
+        return self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
@@ -270,7 +291,8 @@ class DriftController:
         cp = self.cp
         wheel_loads(cp, ins.ax_mps2, ins.ay_mps2, self.fz)
         beta_dot_ref = m.dbeta_ref_ds * V
-        r_dot_ref = interp_column(self._ss, self._dr_ds, m.s) * V
+        k_ref = self.ref_adapt.k  # the friction-adaptive reference: V_ref and r_ref scaled by k
+        r_dot_ref = k_ref * interp_column(self._ss, self._dr_ds, m.s) * V
         phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
             m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref, beta_dot_ref, r_dot_ref,
             ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps,
@@ -300,7 +322,7 @@ class DriftController:
             )
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
-            f_model,
+            f_model, fb.brake_torque_nm,
         )
         if g.rear_force == "mf":
             # the saturated rear force magnitude the NMI inverts with: the controller's MF rear
@@ -376,7 +398,7 @@ class DriftController:
             dt_.drivetrain_efficiency, dt_.drift_gear_ratio, g.wheel.k_omega,
             dt_.engine_torque_min_nm, dt_.engine_torque_max_nm, dt_.engine_power_max_w, dt_.engine_idle_speed_radps,
         )
-        V_eq = m.V_ref
+        V_eq = k_ref * m.V_ref
         brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if self.use_brake else 0.0
         d = self.debug
         d.demand[0] = rdot_des

@@ -7,12 +7,19 @@ paper names sensor-based friction adaptation as future work; this is the simples
 version of it, from signals the INS already measures.
 
 Single-track force balance with the measured body accelerations and yaw
-acceleration (the front force eliminated):
+acceleration (the front force eliminated). The front wheels carry, besides their lateral
+force F_yf, the brake velocity control's force F_b = T_brk / R_w backwards in the wheel
+frame (the brake acts on the front axle); in body axes the front axle pushes
+(-F_b cos(delta) - F_yf sin(delta), F_yf cos(delta) - F_b sin(delta)):
 
-    m a_y = F_yf cos(delta) + F_yr,    I_z r_dot = a F_yf cos(delta) - b F_yr
-    =>  F_yr = (a m a_y - I_z r_dot) / L
-    m a_x = F_xr - F_yf sin(delta) - F_drag
-    =>  F_xr = m a_x + F_yf sin(delta) + F_drag,  F_yf cos(delta) = m a_y - F_yr
+    m a_y = Y_f + F_yr,    I_z r_dot = a Y_f - b F_yr,    Y_f = F_yf cos(delta) - F_b sin(delta)
+    =>  F_yr = (a m a_y - I_z r_dot) / L,   Y_f = m a_y - F_yr,
+        F_yf = (Y_f + F_b sin(delta)) / cos(delta)
+    m a_x = F_xr - F_b cos(delta) - F_yf sin(delta) - F_drag
+    =>  F_xr = m a_x + F_b cos(delta) + F_yf sin(delta) + F_drag
+
+(without the brake term the estimate read ~8 % low on a uniform dry surface, and lower still
+where the brake control works hardest).
 
     mu_r,meas = |(F_xr, F_yr)| / F_zr
 
@@ -47,49 +54,62 @@ class FrictionEstimatorGains(msgspec.Struct, forbid_unknown_fields=True, frozen=
     mode: str = "scale"  # "scale": surface friction scale vs the MF model; "force": force magnitude in use
     time_constant_s: float = 0.15
     rdot_filter_s: float = 0.05
-    min_scale: float = 0.7  # of the nominal mu_r
-    max_scale: float = 1.1
+    min_scale: float = 0.5  # of the nominal mu_r (surfaces down to half the prior)
+    max_scale: float = 1.2
     beta_min_rad: float = 0.25  # sliding rear axle only
 
 
 class RearFrictionEstimator:
     def __init__(self, mass_kg: float, yaw_inertia_kgm2: float, a_m: float, b_m: float,
                  drag_coeff: float, mu_nominal: float, gains: FrictionEstimatorGains | None = None,
-                 dt: float = 0.01):
+                 dt: float = 0.01, wheel_radius_m: float = 0.0):
         self.m = mass_kg
         self.iz = yaw_inertia_kgm2
         self.a = a_m
         self.b = b_m
         self.drag = drag_coeff
+        self.rw = wheel_radius_m  # 0: no brake force term
         self.mu_nominal = mu_nominal
         self.g = gains or FrictionEstimatorGains()
         self.dt = dt
+        self.initial_scale = 1.0  # where a reset starts the estimate (an unknown surface: below 1)
         self.reset()
 
     def reset(self) -> None:
-        self.mu = self.mu_nominal
-        self.mu_meas = self.mu_nominal
-        self.scale = 1.0
+        self.mu = self.initial_scale * self.mu_nominal
+        self.mu_meas = self.mu
+        self.scale = self.initial_scale
+        self.active = False  # the last update measured (rear axle sliding)
         self._r_prev: float | None = None
         self._rdot = 0.0
 
+    @property
+    def surface_scale(self) -> float:
+        """The filtered estimate as a scale of the nominal (times the prior: the surface's mu)."""
+        return self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0
+
     def update(self, r: float, ax: float, ay: float, V: float, beta: float, delta: float, fz_rear: float,
-               f_model: float = 0.0) -> float:
+               f_model: float = 0.0, brake_nm: float = 0.0) -> float:
         """f_model: the model's rear force magnitude [N] at the measured state (mode "scale";
-        <= 0 falls back to "force")."""
+        <= 0 falls back to "force"); brake_nm: the front axle's brake torque (measured)."""
         g = self.g
         dt = self.dt
         if self._r_prev is not None:
             raw = (r - self._r_prev) / dt
             self._rdot += dt / (dt + g.rdot_filter_s) * (raw - self._rdot)
         self._r_prev = r
+        self.active = False
         if not g.enabled or fz_rear <= 0.0 or abs(beta) < g.beta_min_rad:
             return self.mu
+        self.active = True
         L = self.a + self.b
         fyr = (self.a * self.m * ay - self.iz * self._rdot) / L
-        fyf_cos = self.m * ay - fyr
-        fyf = fyf_cos / max(math.cos(delta), 0.2)
-        fxr = self.m * ax + fyf * math.sin(delta) + self.drag * V * V
+        fb = max(brake_nm, 0.0) / self.rw if self.rw > 0.0 else 0.0
+        sd = math.sin(delta)
+        cd = math.cos(delta)
+        yf = self.m * ay - fyr
+        fyf = (yf + fb * sd) / max(cd, 0.2)
+        fxr = self.m * ax + fb * cd + fyf * sd + self.drag * V * V
         f_meas = math.hypot(fxr, fyr)
         self.mu_meas = f_meas / fz_rear
         if g.mode == "scale" and f_model > 0.0:

@@ -37,6 +37,9 @@ class Mission(msgspec.Struct):
     vp_model: VehicleParams  # what the controller believes
     traj: trj.Trajectory
     equilibrium: DriftEquilibrium | None  # at the track's radius and sideslip, controller.mu_model
+    # the drift equilibrium speed of the track's circle over surface friction: [[mu...], [V_eq...]]
+    # (the friction-adaptive reference, controller/reference_adapt.py); None without a drift
+    mu_speed: list[list[float]] | None = None
 
     @property
     def rear_friction(self) -> float | None:
@@ -125,11 +128,33 @@ def _build(mc: MissionConfig, vp_model: VehicleParams) -> Mission:
         ) if mc.track.beta_ref_rad > 0 else None
     except NoEquilibrium:
         eq = None
-    return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq)
+    return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq, mu_speed=mu_speed_table(mc))
+
+
+MU_SPEED_GRID = tuple(round(0.40 + 0.05 * i, 2) for i in range(19))  # 0.40 ... 1.30
+
+
+def mu_speed_table(mc: MissionConfig) -> list[list[float]] | None:
+    """[[mu...], [V_eq...]]: the drift equilibrium speed at the track's radius and sideslip over
+    surface friction (the points the solver finds), or None (no drift, or fewer than two points)."""
+    if mc.track.beta_ref_rad <= 0.0:
+        return None
+    mus, vs = [], []
+    for mu in MU_SPEED_GRID:
+        try:
+            eq = _equilibrium_cached(mc.vehicle.params_file, mc.vehicle.mass_kg, mc.track.radius_m,
+                                     -mc.track.beta_ref_rad, mu)
+        except NoEquilibrium:
+            continue
+        if vs and eq.speed_mps <= vs[-1]:
+            continue  # keep the table increasing (the speed grows with the friction)
+        mus.append(float(mu))
+        vs.append(float(eq.speed_mps))
+    return [mus, vs] if len(mus) >= 2 else None
 
 
 # --- the disk cache --------------------------------------------------------------------------------
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 
 
 def _cache_folder() -> Path | None:
@@ -171,7 +196,8 @@ def _store(folder: Path, key: str, mission: Mission) -> None:
     t = mission.traj
     meta = {"format": CACHE_FORMAT, "name": t.name, "params": t.params, "segment_labels": list(t.segment_labels),
             "elements": msgspec.to_builtins(t.elements),
-            "equilibrium": msgspec.to_builtins(mission.equilibrium) if mission.equilibrium is not None else None}
+            "equilibrium": msgspec.to_builtins(mission.equilibrium) if mission.equilibrium is not None else None,
+            "mu_speed": mission.mu_speed}
     arrays = {f"a_{k}": getattr(t, k) for k in _ARRAYS}
     arrays["element_s"] = t.element_s
     tmp = folder / f".{key}.{os.getpid()}"
@@ -202,7 +228,10 @@ def _load(folder: Path, key: str, mc: MissionConfig, vp_model: VehicleParams) ->
         return None  # absent or unreadable: build afresh
     traj = trj.Trajectory(name=meta["name"], params=meta["params"], elements=elements, element_s=element_s,
                           arrays=arrays, segment_labels=tuple(meta["segment_labels"]))
-    return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq)
+    mu_speed = meta.get("mu_speed")
+    if mu_speed is not None:
+        mu_speed = [[float(v) for v in row] for row in mu_speed]
+    return Mission(config=mc, vp_model=vp_model, traj=traj, equilibrium=eq, mu_speed=mu_speed)
 
 
 _ARRAYS = ("s", "x", "y", "psi_path", "kappa", "beta_ref", "dbeta_ref_ds", "r_ref", "V_ref", "a_ref", "phi_dot_ref",

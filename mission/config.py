@@ -49,7 +49,15 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     brake: bool = True
     dw_constraint: bool = True
     horizon_s: float = 0.17
-    mu_model: float = 1.0  # friction the controller assumes
+    mu_model: float = 1.0  # friction the controller assumes (a prior: the estimate takes over)
+    # the friction-adaptive reference (controller/reference_adapt.py): V_ref re-planned from the
+    # controller's own friction estimate
+    adapt_reference: bool = True
+    # "known": the surface is the prior mu_model (launch and entry planned on it); "unknown": the
+    # launch and entry are planned on the conservative mu_launch and the plan rises as the
+    # estimator learns the surface during the entry
+    surface: Literal["known", "unknown"] = "known"
+    mu_launch: float = 0.75
     # the controller's actuator model: the identified AMG actuators, or ideal ones (experiments
     # with ideal simulated actuators set this openly, e.g. the latency sweep)
     actuator_model: Literal["identified", "ideal"] = "identified"
@@ -192,6 +200,7 @@ MISSION_RANGES: dict[str, tuple[float, float]] = {
     "vehicle.mass_kg": (0.0, 5000.0),
     "controller.horizon_s": (0.0, 0.5),
     "controller.mu_model": (0.2, 1.5),
+    "controller.mu_launch": (0.2, 1.5),
     "controller.extra_latency_s": (0.0, 0.5),
 }
 

@@ -20,7 +20,7 @@ from driftgate.vehicle import two_track as tt
 from driftgate.vehicle.params import C_A, C_B, C_GEAR, C_TF, C_TR, VehicleParams, pack_chassis
 from driftgate.vehicle.tire import load_tire, rolling_resistance
 
-from .friction import FrictionMap, friction_at, uniform_map
+from .friction import F_BASE, FrictionMap, friction_at, uniform_map
 from .integrators import dopri_advance, make_aux, make_work, rk4_step
 from .scenario import PlantConfig, UncertaintyConfig
 
@@ -156,6 +156,7 @@ class Plant:
         self.cmd = np.zeros(3)
         self.t = 0.0
         self.nfev = 0
+        self._mu_stepped = False
 
     def reset(self, x0: np.ndarray, cmd0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         self.x = np.array(x0, dtype=np.float64)
@@ -170,6 +171,13 @@ class Plant:
         tt.two_track_rhs(self.x, self.u, self.mu, a.cp, a.tp, a.sp, a.ep, a.bp, self.work[11], self.aux)
 
     def advance(self, steer_cmd: float, torque_cmd: float, brake_cmd: float, n_ticks: int) -> None:
+        step_at = self.cfg.mu_step_at_s
+        if step_at > 0.0 and not self._mu_stepped and self.t >= step_at - 1e-9:
+            self._mu_stepped = True  # the step in friction (scenario plant.mu_step_at_s)
+            f = self.cfg.mu_step_to / self.cfg.mu if self.cfg.mu > 0.0 else 1.0
+            h = self.fmap.header.copy()
+            h[F_BASE] *= f
+            self.fmap = FrictionMap(header=h, grid=np.ascontiguousarray(self.fmap.grid * f))
         self.cmd[0] = steer_cmd
         self.cmd[1] = torque_cmd
         self.cmd[2] = brake_cmd

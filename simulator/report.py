@@ -9,7 +9,9 @@
 
 Layout (16 x 10 in, 110 dpi): left, the track (reference path thin grey, the driven path
 coloured by |beta|, start / end / spin-out markers, equal aspect); right, stacked time series
-sharing t: beta, e_lat, dphi, V, delta (deg), engine torque, brake torque, with the drift phase
+sharing t: beta, e_lat, dphi, V, the rear axle's friction (the truth under the rear wheels beside the
+controller's estimate and the friction its reference is planned on, from controller.parquet when
+the run wrote one), delta (deg), engine torque, brake torque, with the drift phase
 (``in_drift_phase``) shaded. Spin thresholds are drawn only where they fall inside the data's
 own limits (they never stretch an axis). Missing columns are skipped, so older logs still plot.
 
@@ -98,8 +100,10 @@ def plot_log(
     metrics: Mapping[str, Any],
     title: str,
     path: str | Path,
+    controller_log: Mapping[str, Any] | None = None,
 ) -> Path:
-    """Write the report PNG for one run from column dicts (log.parquet / reference.parquet)."""
+    """Write the report PNG for one run from column dicts (log.parquet / reference.parquet, and
+    the controller's own trace controller.parquet if given)."""
     plt = _mpl()
     from matplotlib.collections import LineCollection
     from matplotlib.gridspec import GridSpec
@@ -129,7 +133,7 @@ def plot_log(
 
     fig = plt.figure(figsize=FIGSIZE_IN, dpi=DPI)
     panels = [
-        "beta", "e_lat", "dphi", "V", "delta", "tau", "brake",
+        "beta", "e_lat", "dphi", "V", "mu", "delta", "tau", "brake",
     ]
     gs = GridSpec(
         len(panels), 2, figure=fig, width_ratios=[1.0, 1.05],
@@ -189,7 +193,22 @@ def plot_log(
     a["dphi"].set_ylabel("Δφ [rad]")
     line(a["V"], "V", "V", color="tab:blue", lw=1.1)
     line(a["V"], "V_ref", "V_ref", color="k", lw=0.9, ls="--")
+    cl = controller_log or {}
+    tc = _col(cl, "t")
+
+    def cline(ax, key, label, **kw):
+        v = _col(cl, key)
+        if tc is None or v is None or len(v) != len(tc) or not len(tc):
+            return False
+        ax.plot(tc, v, label=label, **kw)
+        return True
+
+    cline(a["V"], "V_ref_ctrl", "V_ref (adapted)", color="tab:green", lw=0.9)
     a["V"].set_ylabel("V [m/s]")
+    line(a["mu"], "mu_rear", "μ true (rear)", color="k", lw=1.1)
+    cline(a["mu"], "mu_est", "μ̂ estimate", color="tab:red", lw=1.0)
+    cline(a["mu"], "mu_plan", "μ_plan (reference)", color="tab:green", lw=1.0, ls="--")
+    a["mu"].set_ylabel("μ rear")
     line(a["delta"], "delta", "δ", scale=deg, color="tab:blue", lw=1.1)
     line(a["delta"], "delta_cmd", "δ_cmd", scale=deg, color="tab:red", lw=0.8, alpha=0.8)
     a["delta"].set_ylabel("δ road wheel [deg]")
@@ -239,7 +258,8 @@ def plot_log(
 def plot_run(result, path: str | Path) -> Path:
     """Report PNG for a `runner.SimResult` (used by ``driftgate sim --plot``)."""
     name = getattr(result.scenario, "name", "run")
-    return plot_log(result.log, result.reference, result.metrics, metrics_title(name, result.metrics), path)
+    return plot_log(result.log, result.reference, result.metrics, metrics_title(name, result.metrics), path,
+                    controller_log=getattr(result, "controller_log", None))
 
 
 def _read_parquet(p: Path) -> dict[str, np.ndarray]:
@@ -265,7 +285,8 @@ def plot_dir(out_dir: str | Path, path: str | Path | None = None) -> Path:
             name = json.loads(scen.read_text())["scenario"]["name"]
         except (KeyError, TypeError, ValueError):
             pass
-    return plot_log(log, ref, metrics, metrics_title(name, metrics), path or d / "report.png")
+    ctrl = _read_parquet(d / "controller.parquet") if (d / "controller.parquet").exists() else None
+    return plot_log(log, ref, metrics, metrics_title(name, metrics), path or d / "report.png", controller_log=ctrl)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -58,6 +58,41 @@ class SimResult(msgspec.Struct):
     equilibrium: dict | None
     plant_nfev: int
     chain: dict[str, int] = {}
+    # the controller's own view, one row per controller step (ControllerTrace): its friction
+    # estimate and the adapted reference; empty for a controller without them
+    controller_log: dict[str, np.ndarray] = {}
+
+
+TRACE_COLUMNS = ("t", "mu_est", "mu_meas", "mu_plan", "k_ref", "V_ref_ctrl", "mu_active")
+
+
+class ControllerTrace:
+    """What the drift controller believes, per step (written as controller.parquet beside the truth's
+    log): mu_est its filtered friction estimate (the surface's mu, the plant's units), mu_meas the
+    unfiltered measurement, mu_plan the friction its reference is planned on, k_ref the reference's
+    speed scale, V_ref_ctrl the speed reference it drives to, mu_active 1 when the estimator measured."""
+
+    def __init__(self, n_max: int):
+        self.rows = np.full((int(n_max), len(TRACE_COLUMNS)), np.nan)
+        self.n = 0
+
+    def add(self, t_ns: int, core) -> None:
+        fe = getattr(core, "mu_est", None)
+        ra = getattr(core, "ref_adapt", None)
+        if fe is None or ra is None or self.n >= self.rows.shape[0] or t_ns < 0:
+            return
+        mu0 = float(getattr(core, "mu_model", 1.0))
+        mt = getattr(core, "last_match", None)
+        drifting = int(getattr(core, "mode", 0)) in (2, 3, 4)  # DRIFT_ENTRY, DRIFT, EXIT
+        v_ref = float("nan") if mt is None else (ra.k if drifting else ra.k_grip) * float(mt.V_ref)
+        self.rows[self.n] = (t_ns * 1e-9, fe.surface_scale * mu0, fe.scale * mu0, ra.mu_plan, ra.k, v_ref,
+                             1.0 if fe.active else 0.0)
+        self.n += 1
+
+    def log(self) -> dict[str, np.ndarray]:
+        if self.n == 0:
+            return {}
+        return {k: np.ascontiguousarray(self.rows[: self.n, i]) for i, k in enumerate(TRACE_COLUMNS)}
 
 
 def initial_plant_state(world: World) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -99,6 +134,7 @@ class Chain:
         self.op_timer = PeriodicTimer(op.PERIOD_NS, op.PHASE_NS)
         self.ctrl_timer = PeriodicTimer(CONTROLLER_TICK_NS)
         self.events: list[str] = []
+        self.trace: ControllerTrace | None = None  # set by `run`
 
     def _see(self, name: str, msg) -> None:
         if self.observer is not None:
@@ -164,6 +200,8 @@ class Chain:
     def _ins_state(self, ins: m.InsState, t: int) -> None:
         self._see("ins/state", ins)
         cmd, debug = self.ctrl.on_ins(ins)
+        if self.trace is not None:
+            self.trace.add(ins.t_ns, self.ctrl.core)
         self._command(cmd, t, debug)
 
     def _command(self, cmd: m.ControlCommand, t: int, debug: m.ControlDebug | None = None) -> None:
@@ -220,6 +258,7 @@ def run(
     arm_at = t0 + int(round(sc.sim.arm_at_s * 1e9)) if not drift_start else t0
     chain = (chain_cls or Chain)(car, est, node, gw, op.OperatorScript(arm_at, name="sim"), truth_log, observer,
                   progress=None if progress is None else (lambda t: progress(t, t_max)))
+    chain.trace = ControllerTrace(max_rows(t_max, period_ns * 1e-9) + 10)
     drive(car, chain, period_ns=period_ns, feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000, t0_ns=t0,
           hold_until_ns=0)
     log = truth_log.log()
@@ -238,6 +277,7 @@ def run(
         equilibrium=msgspec.to_builtins(world.equilibrium) if world.equilibrium is not None else None,
         plant_nfev=car.plant.nfev,
         chain=stats,
+        controller_log=chain.trace.log(),
     )
 
 
@@ -258,6 +298,9 @@ def write_outputs(result: SimResult, out_dir: str | Path) -> dict[str, Path]:
     pq.write_table(pa.table(result.log), paths["log"])
     pq.write_table(pa.table(result.reference), paths["reference"])
     paths["metrics"].write_text(json.dumps(result.metrics, indent=2) + "\n")
+    if result.controller_log:
+        paths["controller"] = out / "controller.parquet"
+        pq.write_table(pa.table(result.controller_log), paths["controller"])
     meta = {
         "scenario": msgspec.to_builtins(result.scenario),
         "start_xy": result.start_xy,

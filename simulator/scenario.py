@@ -69,6 +69,10 @@ class PlantConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     sensors: SensorConfig = SensorConfig()
     surface_patches: SurfaceConfig = SurfaceConfig()
+    # a step in friction: from this simulated time on (0: never) the whole surface is scaled by
+    # mu_step_to / mu (a uniform surface becomes mu_step_to)
+    mu_step_at_s: float = 0.0
+    mu_step_to: float = 0.75
 
 
 class SimConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -156,6 +160,11 @@ BUILTINS: dict[str, Scenario] = {
         description="60 s of grip driving on the figure-eight (3 laps) with the Stanley controller only",
         controller=ControllerConfig(kind="stanley"), sim=SimConfig(max_time_s=60.0)),
 }
+BUILTINS["circle10-mustep"] = _from_mission(
+    _C10, name="circle10-mustep",
+    description="circle10 on a uniform mu 1.0 that steps to 0.75 halfway round the first drift lap (t = 11 s): "
+    "the friction-adaptive reference follows the estimate",
+    plant=PlantConfig(surface="uniform", mu=1.0, mu_step_at_s=11.0, mu_step_to=0.75))
 BUILTINS["grip60"] = msgspec.structs.replace(BUILTINS["grip60"], track=msgspec.structs.replace(_FIG8.track, laps=3))
 
 
@@ -187,6 +196,8 @@ _RANGES: dict[str, tuple[float, float]] = {
     "plant.mu": (0.2, 1.5),
     "plant.engine_rate_scale": (0.1, 10.0),
     "plant.extra_latency_s": (0.0, 0.5),
+    "plant.mu_step_at_s": (0.0, 3600.0),
+    "plant.mu_step_to": (0.2, 1.5),
     "sim.max_time_s": (0.0, 3600.0),
     "sim.seed": (0, 2**31 - 1),
     "sim.plant_rate_hz": (1000.0, 1000.0),
