@@ -217,7 +217,7 @@ class DriftController:
         xp = self.predictor.predict(
             ins.yaw_rate_radps, ins.beta_rad, ins.speed_mps, fb.wheel_speed_rear_radps,
             ins.x_m, ins.y_m, ins.psi_rad, fb.steer_angle_rad, fb.engine_torque_nm,
-            ins.ax_mps2, ins.ay_mps2, self.mu_model,
+            ins.ax_mps2, ins.ay_mps2, self.ref_adapt.mu_predictor,
         )
         self.x_pred[:] = xp
         r, beta, V = float(xp[P_R]), float(xp[P_BETA]), float(xp[P_V])
@@ -332,6 +332,7 @@ class DriftController:
             ctx[nmi.N_MUFR] = (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
         else:
             ctx[nmi.N_MUFR] = mu_r * fzr
+        ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
         ctx[nmi.N_V] = V
         ctx[nmi.N_BETA] = beta
         ctx[nmi.N_R] = r

@@ -24,9 +24,14 @@ moves it while a lasting change of the surface does:
 
     mu_f    <- mu_f + dt / (dt + T) (mu_hat - mu_f)        only while the estimator measures
                                                           (the rear axle sliding)
-    mu_plan <- mu_plan + clip(mu_f - mu_plan, -rate_down dt, rate_up dt)
+    mu_t    = mu_prior + dz(mu_f - mu_prior, band)         dz(e, b) = e - b sign(e) for |e| > b,
+                                                          else 0 (a soft deadband around the prior)
+    mu_plan <- mu_plan + clip(mu_t - mu_plan, -rate_down dt, rate_up dt)
 
-with a faster way down than up (a wrong high plan risks a spin, a wrong low one a slow drift).
+with a faster way down than up (a wrong high plan risks a spin, a wrong low one a slow drift);
+the plan stays where it started until the estimator has measured (the rear axle sliding), and on
+an unknown surface the first `learn_s` of measurement (the entry) may raise it at
+`rate_up_learn_per_s`.
 On a known surface mu_plan starts at the prior (k = 1: the mission's own reference); on an
 unknown surface (`controller.surface = "unknown"`) at the conservative `controller.mu_launch`,
 so the launch and the entry are planned for that friction and the plan rises as the estimator
@@ -46,6 +51,19 @@ class ReferenceAdaptGains(msgspec.Struct, forbid_unknown_fields=True, frozen=Tru
     time_constant_s: float = 0.8  # low-pass of the estimate before it moves the plan
     rate_down_per_s: float = 0.15  # [mu/s] the plan's fastest fall
     rate_up_per_s: float = 0.06  # [mu/s] and rise
+    # an unknown surface: the first learn_s of measurement (the entry) may raise the plan faster
+    learn_s: float = 2.0
+    rate_up_learn_per_s: float = 0.3
+    # the prior is kept while the filtered estimate stays within this band of it (the estimator's
+    # accuracy on the default plant: -0.04 on dry asphalt, damp patches of -0.08): a soft
+    # deadband, the plan follows the estimate beyond it, offset by the band
+    prior_band: float = 0.06
+    # the planned friction also replaces the prior in the models of the whole car the controller
+    # runs on the same surface: the NMI's front tyre and the predictor (the rear force has the fast
+    # estimate already)
+    models: bool = True
+    models_predictor: bool = True
+    models_band: float = 0.08  # a further soft deadband on mu_plan before the models take it
 
 
 def interp_table(x: float, xs, ys) -> float:
@@ -64,6 +82,11 @@ def interp_table(x: float, xs, ys) -> float:
             hi = mid
     t = (x - xs[lo]) / (xs[hi] - xs[lo])
     return float(ys[lo] + t * (ys[hi] - ys[lo]))
+
+
+def _deadzone(e: float, band: float) -> float:
+    """dz(e, b) = e - b sign(e) for |e| > b, else 0."""
+    return e - band if e > band else (e + band if e < -band else 0.0)
 
 
 class ReferenceAdapter:
@@ -89,6 +112,7 @@ class ReferenceAdapter:
         self.mu_f = self.mu_start
         self.mu_plan = self.mu_start if self.g.enabled else self.mu_prior
         self.k = self.scale(self.mu_plan)
+        self.measured_s = 0.0  # time the estimator has measured since the reset
 
     def v_eq(self, mu: float) -> float:
         """The drift equilibrium speed at surface friction mu (the table; sqrt law without one)."""
@@ -109,11 +133,28 @@ class ReferenceAdapter:
         dt = self.dt
         if measuring:
             self.mu_f += dt / (dt + g.time_constant_s) * (mu_hat - self.mu_f)
-        d = self.mu_f - self.mu_plan
-        lo, hi = -g.rate_down_per_s * dt, g.rate_up_per_s * dt
+            self.measured_s += dt
+        if self.measured_s <= 0.0:
+            return self.k  # nothing learnt yet: the plan stays where it started
+        target = self.mu_prior + _deadzone(self.mu_f - self.mu_prior, g.prior_band)
+        d = target - self.mu_plan
+        learning = self.mu_start != self.mu_prior and self.measured_s <= g.learn_s
+        lo = -g.rate_down_per_s * dt
+        hi = (g.rate_up_learn_per_s if learning else g.rate_up_per_s) * dt
         self.mu_plan += hi if d > hi else (lo if d < lo else d)
         self.k = self.scale(self.mu_plan)
         return self.k
+
+    @property
+    def mu_models(self) -> float:
+        """The friction of the front tyre and predictor models: mu_plan (or the prior)."""
+        if not (self.g.enabled and self.g.models):
+            return self.mu_prior
+        return self.mu_prior + _deadzone(self.mu_plan - self.mu_prior, self.g.models_band)
+
+    @property
+    def mu_predictor(self) -> float:
+        return self.mu_models if self.g.models_predictor else self.mu_prior
 
     @property
     def k_grip(self) -> float:

@@ -109,7 +109,7 @@ def test_friction_estimate_from_the_force_balance():
     fxr = m * ax + fyf * math.sin(delta)
     expect = math.hypot(fxr, fyr) / fzr
     assert est.mu_meas == pytest.approx(expect, rel=1e-9)
-    assert mu == pytest.approx(min(max(expect, 0.7 * 0.8), 1.1 * 0.8), rel=1e-6)
+    assert mu == pytest.approx(min(max(expect, 0.5 * 0.8), 1.2 * 0.8), rel=1e-6)
     # gripping rear axle (small sideslip): no update
     est.reset()
     assert est.update(0.6, 5.0, 9.0, 13.0, -0.05, delta, fzr) == pytest.approx(0.8)
@@ -133,15 +133,18 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
     for _ in range(300):
         mu = est.update(0.6, ax, ay, 13.0, -0.6, delta, fzr * 0.7, f_meas / 0.9)
     assert mu == pytest.approx(0.9 * 0.8, rel=1e-6)
-    # clamped to [0.7, 1.1] of the nominal value
+    # clamped to [0.5, 1.2] of the nominal value
     for _ in range(300):
         mu = est.update(0.6, ax, ay, 13.0, -0.6, delta, fzr, f_meas / 0.3)
-    assert mu == pytest.approx(0.7 * 0.8, rel=1e-6)
+    assert mu == pytest.approx(0.5 * 0.8, rel=1e-6)
+    for _ in range(300):
+        mu = est.update(0.6, ax, ay, 13.0, -0.6, delta, fzr, f_meas / 1.5)
+    assert mu == pytest.approx(1.2 * 0.8, rel=1e-6)
     # no model force: the force-magnitude reading
     est.reset()
     for _ in range(300):
         mu = est.update(0.6, ax, ay, 13.0, -0.6, delta, fzr)
-    assert mu == pytest.approx(min(max(f_meas / fzr, 0.7 * 0.8), 1.1 * 0.8), rel=1e-6)
+    assert mu == pytest.approx(min(max(f_meas / fzr, 0.5 * 0.8), 1.2 * 0.8), rel=1e-6)
 
 
 @pytest.mark.slow
