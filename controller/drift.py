@@ -117,7 +117,8 @@ class DriftController:
         mu_speed: list[list[float]] | None = None,
     ):
         """mu_model: the prior surface friction; mu_start: the surface unknown, plan the launch and
-        the entry on this friction (and start the estimate there); mu_speed: the mission's drift
+        the entry's speed on this friction (the NMI's front and predictor models keep the prior until
+        the estimator has measured, its rear force starts part of the way down); mu_speed: the mission's drift
         equilibrium speed over friction [[mu...], [V...]] (the adaptive reference's table)."""
         self.vp = vp
         self.traj = traj
@@ -152,7 +153,10 @@ class DriftController:
         grid = (mu_speed[0], mu_speed[1]) if mu_speed is not None else (None, None)
         self.ref_adapt = ReferenceAdapter(mu_model, mu_start if rg.enabled else None, grid[0], grid[1], rg)
         if rg.enabled and mu_start is not None and mu_model > 0.0:
-            self.mu_est.initial_scale = mu_start / mu_model
+            # an unknown surface: the friction estimate (the NMI's rear force) starts between the
+            # prior and mu_launch
+            w = rg.start_estimate
+            self.mu_est.initial_scale = 1.0 + w * (mu_start / mu_model - 1.0)
             self.mu_est.reset()
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)

@@ -54,6 +54,9 @@ class ReferenceAdaptGains(msgspec.Struct, forbid_unknown_fields=True, frozen=Tru
     # an unknown surface: the first learn_s of measurement (the entry) may raise the plan faster
     learn_s: float = 2.0
     rate_up_learn_per_s: float = 0.3
+    # an unknown surface: the friction estimate starts this fraction of the way from the prior to
+    # mu_launch (1: at mu_launch)
+    start_estimate: float = 0.5
     # the prior is kept while the filtered estimate stays within this band of it (the estimator's
     # accuracy on the default plant: -0.04 on dry asphalt, damp patches of -0.08): a soft
     # deadband, the plan follows the estimate beyond it, offset by the band
@@ -148,7 +151,7 @@ class ReferenceAdapter:
     @property
     def mu_models(self) -> float:
         """The friction of the front tyre and predictor models: mu_plan (or the prior)."""
-        if not (self.g.enabled and self.g.models):
+        if not (self.g.enabled and self.g.models) or self.measured_s <= 0.0:
             return self.mu_prior
         return self.mu_prior + _deadzone(self.mu_plan - self.mu_prior, self.g.models_band)
 

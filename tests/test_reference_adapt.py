@@ -90,6 +90,7 @@ def test_the_plan_waits_for_a_measurement_and_learns_faster_on_an_unknown_surfac
     ra = ReferenceAdapter(1.0, mu_start=0.7, gains=g)
     ra.update(0.9, False)
     assert ra.mu_plan == 0.7 and ra.mu_f == 0.7  # nothing measured: the plan stays at mu_start
+    assert ra.mu_models == 1.0  # and the models keep the prior
     ra.update(0.9, True)  # learning: 0.3 * 0.01
     assert ra.mu_f == 0.9 and ra.mu_plan == pytest.approx(0.703)
     ra.update(0.9, True)
@@ -202,7 +203,9 @@ def test_an_unknown_surface_plans_the_launch_on_mu_launch():
     ctrl = make_controller(B.build_mission(sc.mission()))
     ra = ctrl.ref_adapt
     assert ra.mu_plan == 0.7 and ra.k == pytest.approx(ra.v_eq(0.7) / ra.v_eq(1.0)) and ra.k < 0.9
-    assert ctrl.mu_est.surface_scale == pytest.approx(0.7)  # the estimate starts there too
+    # the NMI's rear force starts half-way (start_estimate 0.5): 1 + 0.5 (0.7 - 1) = 0.85; its front
+    # tyre and the predictor keep the prior until the estimator has measured
+    assert ctrl.mu_est.surface_scale == pytest.approx(0.85) and ra.mu_models == 1.0
     known = make_controller(B.build_mission(base.mission()))
     assert known.ref_adapt.mu_plan == 1.0 and known.ref_adapt.k == 1.0 and known.mu_est.surface_scale == 1.0
 
