@@ -227,3 +227,27 @@ def test_the_plant_steps_its_friction_at_the_given_time():
     p.advance(0.0, 0.0, 0.0, 10)
     assert np.allclose(p.mu, 0.6)
     assert load_scenario("circle10-mustep").plant.mu_step_to == 0.75
+
+
+# --- closed loop: the step in friction ----------------------------------------------------------------
+def test_a_step_in_friction_halfway_round_the_circle_is_followed_without_a_spin():
+    """circle10-mustep: uniform mu 1.0 stepping to 0.75 at t = 11 s (halfway round the first drift
+    lap). The estimate follows within 0.5 s, the reference's plan within 3 s, the drift holds (the
+    figures reached here with a small margin: max beta 0.78 rad, lateral error 1.73 m)."""
+    from driftgate.simulator.runner import run
+
+    res = run(load_scenario("circle10-mustep"))
+    m, log, cl = res.metrics, res.log, res.controller_log
+    assert not m["spun_out"] and m["completed"]
+    assert m["max_sideslip_rad"] <= 0.81 and m["max_lateral_error_m"] <= 1.9
+    t = cl["t"]
+    assert np.all(log["mu_rear"][log["t"] > 11.05] == pytest.approx(0.75))
+    before = (t > 9.0) & (t < 10.9) & (cl["mu_active"] > 0)
+    assert np.all(cl["mu_est"][before] > 0.9) and np.all(cl["mu_plan"][before] == 1.0)
+    later = (t > 11.5) & (t < 30.0) & (cl["mu_active"] > 0)
+    assert np.all(np.abs(cl["mu_est"][later] - 0.75) < 0.1)  # detected within 0.5 s
+    plan = (t > 14.0) & (t < 30.0)
+    assert np.all(np.abs(cl["mu_plan"][plan] - 0.75) < 0.07)  # the reference re-planned within 3 s
+    assert np.all(cl["k_ref"][plan] < 0.93)
+    drift = (t > 14.0) & (t < 30.0)
+    assert np.all(cl["V_ref_ctrl"][drift] < 0.93 * res.reference["V_ref"].max())
