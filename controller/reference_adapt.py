@@ -54,9 +54,10 @@ class ReferenceAdaptGains(msgspec.Struct, forbid_unknown_fields=True, frozen=Tru
     # an unknown surface: the first learn_s of measurement (the entry) may raise the plan faster
     learn_s: float = 2.0
     rate_up_learn_per_s: float = 0.3
-    # an unknown surface: the friction estimate starts this fraction of the way from the prior to
-    # mu_launch (1: at mu_launch)
-    start_estimate: float = 0.5
+    # an unknown surface: the friction estimate (the NMI's rear force) starts this fraction of the
+    # way from the prior to mu_launch. 1 (at mu_launch): no spin-out in 40 Monte Carlo runs over
+    # mu 0.7-1.05, worst beta 0.74 rad; 0.5: the low-mu entries reached beta 0.98 rad and 8.8 m
+    start_estimate: float = 1.0
     # the prior is kept while the filtered estimate stays within this band of it (the estimator's
     # accuracy on the default plant: -0.04 on dry asphalt, damp patches of -0.08): a soft
     # deadband, the plan follows the estimate beyond it, offset by the band

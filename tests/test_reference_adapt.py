@@ -203,9 +203,17 @@ def test_an_unknown_surface_plans_the_launch_on_mu_launch():
     ctrl = make_controller(B.build_mission(sc.mission()))
     ra = ctrl.ref_adapt
     assert ra.mu_plan == 0.7 and ra.k == pytest.approx(ra.v_eq(0.7) / ra.v_eq(1.0)) and ra.k < 0.9
-    # the NMI's rear force starts half-way (start_estimate 0.5): 1 + 0.5 (0.7 - 1) = 0.85; its front
-    # tyre and the predictor keep the prior until the estimator has measured
-    assert ctrl.mu_est.surface_scale == pytest.approx(0.85) and ra.mu_models == 1.0
+    # the NMI's rear force starts at mu_launch too (start_estimate 1); its front tyre and the
+    # predictor keep the prior until the estimator has measured
+    assert ctrl.mu_est.surface_scale == pytest.approx(0.7) and ra.mu_models == 1.0
+    # the fraction is a gain: half-way from the prior, 1 + 0.5 (0.7 - 1) = 0.85
+    from driftgate.controller.drift import DriftController, DriftGains
+
+    g = msgspec.structs.replace(DriftGains(), reference=ReferenceAdaptGains(start_estimate=0.5))
+    m = B.build_mission(sc.mission())
+    half = DriftController(m.vp_model, m.traj, mu_model=1.0, mu_r=m.rear_friction, mu_start=0.7, mu_speed=m.mu_speed,
+                           gains=g)
+    assert half.mu_est.surface_scale == pytest.approx(0.85) and half.ref_adapt.mu_plan == 0.7
     known = make_controller(B.build_mission(base.mission()))
     assert known.ref_adapt.mu_plan == 1.0 and known.ref_adapt.k == 1.0 and known.mu_est.surface_scale == 1.0
 
