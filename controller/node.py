@@ -134,11 +134,15 @@ def debug_message(ctrl: Any, t_ns: int, *, tangent_space: bool = True, seq: int 
             pred_psi_rad=h[:, P_PSI].tolist(), pred_beta_rad=h[:, P_BETA].tolist(),
         )
     fe = getattr(ctrl, "mu_est", None)
-    if fe is not None and hasattr(fe, "scale"):
-        kw["mu_est"] = float(fe.scale * getattr(ctrl, "mu_model", 1.0))
+    if fe is not None and hasattr(fe, "surface_scale"):  # the filtered estimate the controller uses
+        kw["mu_est"] = float(fe.surface_scale * getattr(ctrl, "mu_model", 1.0))
     mt = getattr(ctrl, "last_match", None)
     if mt is not None:
-        kw.update(r_ref_radps=float(mt.r_ref), beta_ref_rad=float(mt.beta_ref), v_ref_mps=float(mt.V_ref),
+        # the reference as the controller drives it: speed and yaw rate scaled by the friction-adaptive
+        # reference (controller/reference_adapt.py), k <= 1 outside the drift
+        ra = getattr(ctrl, "ref_adapt", None)
+        k = 1.0 if ra is None else (ra.k if mode in DRIFT_MODES else ra.k_grip)
+        kw.update(r_ref_radps=float(k * mt.r_ref), beta_ref_rad=float(mt.beta_ref), v_ref_mps=float(k * mt.V_ref),
                   e_lat_m=float(mt.e), dphi_rad=float(mt.dphi), s_m=float(mt.s))
     d = getattr(ctrl, "debug", None)
     if d is not None and mode in DRIFT_MODES:

@@ -259,3 +259,19 @@ def test_a_step_in_friction_halfway_round_the_circle_is_followed_without_a_spin(
     assert np.all(cl["k_ref"][plan] < 0.93)
     drift = (t > 14.0) & (t < 30.0)
     assert np.all(cl["V_ref_ctrl"][drift] < 0.93 * res.reference["V_ref"].max())
+
+
+def test_the_debug_message_shows_the_adapted_reference_and_the_filtered_estimate():
+    from driftgate.controller.node import debug_message
+
+    ctrl = make_controller(B.build_mission(load_scenario("circle10").mission()))
+    ctrl.last_match = MatchResult(s=1.0, e=0.2, dphi=0.01, kappa=0.1, beta_ref=-0.6, r_ref=1.2, V_ref=12.0,
+                                  psi_ref=0.3, idx=4, segment_id=2, in_drift=True, progress_done=False)
+    ctrl.ref_adapt.k = 0.8
+    ctrl.mu_est.mu = 0.9 * ctrl.mu_est.mu_nominal
+    d = debug_message(ctrl, 0, tangent_space=False, mode=3)  # DRIFT
+    assert d.v_ref_mps == pytest.approx(9.6) and d.r_ref_radps == pytest.approx(0.96)
+    assert d.mu_est == pytest.approx(0.9)
+    ctrl.ref_adapt.k = 1.1
+    assert debug_message(ctrl, 0, tangent_space=False, mode=3).v_ref_mps == pytest.approx(13.2)
+    assert debug_message(ctrl, 0, tangent_space=False, mode=1).v_ref_mps == pytest.approx(12.0)  # LAUNCH: k <= 1
