@@ -50,6 +50,7 @@ from .slip_mapping import (
     gamma_interval_mf,
     omega_des_mf,
     omega_des_tsm,
+    rear_force_and_moment,
     rear_force_angle,
 )
 from .stanley import StanleyController
@@ -71,6 +72,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
     rear_force: str = "mf"
+    # the NMI's rear force: the estimated one times this margin (the estimator is unbiased since it
+    # counts the brake force and the locked axle's yaw moment; the drift was tuned on an estimate
+    # ~5 % low, and a rear believed a little weaker than it is keeps the sideslip from overshooting)
+    rear_force_margin: float = 0.95
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     abort_beta_rad: float = 1.0  # recoverable sideslip bound
     abort_yaw_rate_radps: float = 2.5
@@ -317,25 +322,27 @@ class DriftController:
         b = vp.chassis.cg_to_rear_axle_m
         tr = vp.chassis.track_rear_m
         f_model = 0.0
+        mz_model = 0.0
         if g.friction.mode == "scale":
             # the model's rear force magnitude at the measured state (present wheel speed
-            # from the pre-predictor): the estimate becomes the surface's friction scale
-            _, f_model = rear_force_angle(
+            # from the pre-predictor): the estimate becomes the surface's friction scale; and the yaw
+            # moment of its longitudinal forces (the estimator's force balance)
+            f_model, mz_model = rear_force_and_moment(
                 self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, b, tr, R,
                 self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low,
             )
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
-            f_model, fb.brake_torque_nm,
+            f_model, fb.brake_torque_nm, mz_model,
         )
         if g.rear_force == "mf":
             # the saturated rear force magnitude the NMI inverts with: the controller's MF rear
             # axle at the predicted state (its slip, its loads) times the estimated surface scale
             # mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre
             _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            ctx[nmi.N_MUFR] = (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
+            ctx[nmi.N_MUFR] = g.rear_force_margin * (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
         else:
-            ctx[nmi.N_MUFR] = mu_r * fzr
+            ctx[nmi.N_MUFR] = g.rear_force_margin * mu_r * fzr
         ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
         ctx[nmi.N_V] = V
         ctx[nmi.N_BETA] = beta

@@ -12,14 +12,18 @@ force F_yf, the brake velocity control's force F_b = T_brk / R_w backwards in th
 frame (the brake acts on the front axle); in body axes the front axle pushes
 (-F_b cos(delta) - F_yf sin(delta), F_yf cos(delta) - F_b sin(delta)):
 
-    m a_y = Y_f + F_yr,    I_z r_dot = a Y_f - b F_yr,    Y_f = F_yf cos(delta) - F_b sin(delta)
-    =>  F_yr = (a m a_y - I_z r_dot) / L,   Y_f = m a_y - F_yr,
+    m a_y = Y_f + F_yr,    I_z r_dot = a Y_f - b F_yr + M_x,    Y_f = F_yf cos(delta) - F_b sin(delta)
+    =>  F_yr = (a m a_y + M_x - I_z r_dot) / L,   Y_f = m a_y - F_yr,
         F_yf = (Y_f + F_b sin(delta)) / cos(delta)
     m a_x = F_xr - F_b cos(delta) - F_yf sin(delta) - F_drag
     =>  F_xr = m a_x + F_b cos(delta) + F_yf sin(delta) + F_drag
 
-(without the brake term the estimate read ~8 % low on a uniform dry surface, and lower still
-where the brake control works hardest).
+with M_x the yaw moment of the rear wheels' longitudinal forces (the locked axle: the outer wheel
+runs faster over the ground at the same wheel speed, so the two forces differ), from the
+controller's MF rear axle at the measured state times the current surface scale (`mz_model`).
+Without the brake term the estimate read ~8 % low on a uniform dry surface (lower still where the
+brake control works hardest); without M_x ~5 % low: on circle10, nominal plant, ~980 Nm of
+M_x against a rear lateral force of ~6.4 kN.
 
     mu_r,meas = |(F_xr, F_yr)| / F_zr
 
@@ -89,9 +93,11 @@ class RearFrictionEstimator:
         return self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0
 
     def update(self, r: float, ax: float, ay: float, V: float, beta: float, delta: float, fz_rear: float,
-               f_model: float = 0.0, brake_nm: float = 0.0) -> float:
+               f_model: float = 0.0, brake_nm: float = 0.0, mz_model: float = 0.0) -> float:
         """f_model: the model's rear force magnitude [N] at the measured state (mode "scale";
-        <= 0 falls back to "force"); brake_nm: the front axle's brake torque (measured)."""
+        <= 0 falls back to "force"); brake_nm: the front axle's brake torque (measured); mz_model: the
+        model's yaw moment of the rear longitudinal forces [Nm] at the measured state (scaled here by
+        the current surface scale)."""
         g = self.g
         dt = self.dt
         if self._r_prev is not None:
@@ -103,7 +109,8 @@ class RearFrictionEstimator:
             return self.mu
         self.active = True
         L = self.a + self.b
-        fyr = (self.a * self.m * ay - self.iz * self._rdot) / L
+        mz = mz_model * (self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0)
+        fyr = (self.a * self.m * ay + mz - self.iz * self._rdot) / L
         fb = max(brake_nm, 0.0) / self.rw if self.rw > 0.0 else 0.0
         sd = math.sin(delta)
         cd = math.cos(delta)

@@ -275,3 +275,41 @@ def test_the_debug_message_shows_the_adapted_reference_and_the_filtered_estimate
     ctrl.ref_adapt.k = 1.1
     assert debug_message(ctrl, 0, tangent_space=False, mode=3).v_ref_mps == pytest.approx(13.2)
     assert debug_message(ctrl, 0, tangent_space=False, mode=1).v_ref_mps == pytest.approx(12.0)  # LAUNCH: k <= 1
+
+
+def test_the_locked_axles_yaw_moment_from_its_longitudinal_forces():
+    """M_x = (t_r / 2) (F_x,rr - F_x,rl) from the MF at each rear wheel's own slip and load; in a CCW
+    drift (r > 0) the right (outer) wheel carries more load and drives harder: M_x > 0 (the plant
+    shows ~ +980 Nm on circle10)."""
+    from driftgate.controller.slip_mapping import KAPPA_MAX, rear_force_and_moment, rear_force_angle
+    from driftgate.vehicle.params import load_params
+    from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy
+
+    vp = load_params()
+    tp = load_tire(vp=vp)
+    b, tr, R, vlow = vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m, vp.wheels.wheel_radius_m, float(tp[T_VXLOW])
+    V, beta, r, omega, fzl, fzr = 12.0, -0.6, 0.55, 40.0, 5000.0, 6500.0
+    f, mz = rear_force_and_moment(omega, V, beta, r, b, tr, R, fzl, fzr, tp, 1.0, vlow)
+    assert f == pytest.approx(rear_force_angle(omega, V, beta, r, b, tr, R, fzl, fzr, tp, 1.0, vlow)[1], rel=1e-12)
+    vx, vy = V * math.cos(beta), V * math.sin(beta) - b * r
+    fx = []
+    for vxi, fz in ((vx - r * tr / 2, fzl), (vx + r * tr / 2, fzr)):
+        kap = min(max((R * omega - vxi) / vxi, -KAPPA_MAX), KAPPA_MAX)
+        fx.append(mf_fx_fy(tp, fz, kap, math.atan(-vy / vxi), 0.0, 1.0)[0])
+    assert mz == pytest.approx(0.5 * tr * (fx[1] - fx[0]), rel=1e-12)
+    assert mz > 0.0
+    _, mz0 = rear_force_and_moment(omega, V, beta, 0.0, b, tr, R, fzl, fzl, tp, 1.0, vlow)
+    assert mz0 == pytest.approx(0.0, abs=1e-9)  # no yaw rate, equal loads: equal forces
+
+
+def test_friction_estimator_counts_the_yaw_moment_of_the_rear_longitudinal_forces():
+    """F_yr = (a m a_y + s M_x - I_z r_dot) / L with s the current surface scale: m = 2000 kg,
+    a = 1.4, b = 1.6, a_y = 5, M_x = -900 Nm at s = 0.8 (the estimate's start), no brake, delta = 0."""
+    fe = RearFrictionEstimator(2000.0, 3000.0, 1.4, 1.6, 0.0, 0.8, FrictionEstimatorGains(mode="force"))
+    fe.initial_scale = 0.8
+    fe.reset()
+    fe.update(0.5, 0.0, 5.0, 10.0, -0.6, 0.0, 10_000.0, 0.0, 0.0, -900.0)
+    fe.mu = 0.8 * fe.mu_nominal  # hold the scale for the hand value
+    fe.update(0.5, 0.0, 5.0, 10.0, -0.6, 0.0, 10_000.0, 0.0, 0.0, -900.0)
+    fyr = (1.4 * 2000.0 * 5.0 + 0.8 * -900.0) / 3.0
+    assert fe.mu_meas == pytest.approx(math.hypot(0.0, fyr) / 10_000.0, rel=1e-12)
