@@ -241,13 +241,13 @@ def test_the_plant_steps_its_friction_at_the_given_time():
 def test_a_step_in_friction_halfway_round_the_circle_is_followed_without_a_spin():
     """circle10-mustep: uniform mu 1.0 stepping to 0.75 at t = 11 s (halfway round the first drift
     lap). The estimate follows within 0.5 s, the reference's plan within 3 s, the drift holds (the
-    figures reached here with a small margin: max beta 0.78 rad, lateral error 1.73 m)."""
+    figures reached here with a small margin: max beta 0.75 rad, lateral error 1.66 m)."""
     from driftgate.simulator.runner import run
 
     res = run(load_scenario("circle10-mustep"))
     m, log, cl = res.metrics, res.log, res.controller_log
     assert not m["spun_out"] and m["completed"]
-    assert m["max_sideslip_rad"] <= 0.81 and m["max_lateral_error_m"] <= 1.9
+    assert m["max_sideslip_rad"] <= 0.78 and m["max_lateral_error_m"] <= 1.75
     t = cl["t"]
     assert np.all(log["mu_rear"][log["t"] > 11.05] == pytest.approx(0.75))
     before = (t > 9.0) & (t < 10.9) & (cl["mu_active"] > 0)
