@@ -44,12 +44,14 @@ from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
 from .predictor import P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
+from .reference_adapt import ReferenceAdapter, ReferenceAdaptGains, ScaledReference
 from .slip_mapping import (
     gamma_for_omega_tsm,
     gamma_interval_for_domega,
     gamma_interval_mf,
     omega_des_mf,
     omega_des_tsm,
+    rear_force_and_moment,
     rear_force_angle,
 )
 from .stanley import StanleyController
@@ -64,12 +66,17 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     d_omega_max_radps: float = 14.0  # Delta-omega constraint |omega_des - omega| (tuned on figure8, worst-case plant)
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
+    reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
     k_beta_i: float = 0.0  # [1/s^2] integral of the sideslip error
     beta_i_limit_radps: float = 0.15  # clamp of the integral's yaw-rate contribution
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
     rear_force: str = "mf"
+    # the NMI's rear force: the estimated one times this margin (the estimator is unbiased since it
+    # counts the brake force and the locked axle's yaw moment; the drift was tuned on an estimate
+    # ~5 % low, and a rear believed a little weaker than it is keeps the sideslip from overshooting)
+    rear_force_margin: float = 0.95
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
     # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad
@@ -116,7 +123,14 @@ class DriftController:
         gains: DriftGains | None = None,
         grip_mu: float = 0.7,
         recovery: bool = True,
+        adapt_reference: bool = True,
+        mu_start: float | None = None,
+        mu_speed: list[list[float]] | None = None,
     ):
+        """mu_model: the prior surface friction; mu_start: the surface unknown, plan the launch and
+        the entry's speed on this friction (the NMI's front and predictor models keep the prior until
+        the estimator has measured, its rear force starts part of the way down); mu_speed: the mission's drift
+        equilibrium speed over friction [[mu...], [V...]] (the adaptive reference's table)."""
         self.vp = vp
         self.traj = traj
         self.g = gains or DriftGains()
@@ -144,8 +158,19 @@ class DriftController:
         self.mu_est = RearFrictionEstimator(
             vp.chassis.mass_kg, vp.chassis.yaw_inertia_kgm2, vp.chassis.cg_to_front_axle_m,
             vp.chassis.cg_to_rear_axle_m, 0.5 * vp.chassis.air_density_kgpm3 * vp.chassis.drag_area_m2,
-            self.mu_r, self.g.friction,
+            self.mu_r, self.g.friction, wheel_radius_m=vp.wheels.wheel_radius_m,
         )
+        rg = self.g.reference
+        if not adapt_reference:
+            rg = msgspec.structs.replace(rg, enabled=False)
+        grid = (mu_speed[0], mu_speed[1]) if mu_speed is not None else (None, None)
+        self.ref_adapt = ReferenceAdapter(mu_model, mu_start if rg.enabled else None, grid[0], grid[1], rg)
+        if rg.enabled and mu_start is not None and mu_model > 0.0:
+            # an unknown surface: the friction estimate (the NMI's rear force) starts between the
+            # prior and mu_launch
+            w = rg.start_estimate
+            self.mu_est.initial_scale = 1.0 + w * (mu_start / mu_model - 1.0)
+            self.mu_est.reset()
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         c = vp.chassis
@@ -185,6 +210,7 @@ class DriftController:
         self.stanley.reset(fb.steer_angle_rad)
         self.predictor.reset()
         self.mu_est.reset()
+        self.ref_adapt.reset()
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev = None
@@ -217,7 +243,7 @@ class DriftController:
         xp = self.predictor.predict(
             ins.yaw_rate_radps, ins.beta_rad, ins.speed_mps, fb.wheel_speed_rear_radps,
             ins.x_m, ins.y_m, ins.psi_rad, fb.steer_angle_rad, fb.engine_torque_nm,
-            ins.ax_mps2, ins.ay_mps2, self.mu_model,
+            ins.ax_mps2, ins.ay_mps2, self.ref_adapt.mu_predictor,
         )
         self.x_pred[:] = xp
         r, beta, V = float(xp[P_R]), float(xp[P_BETA]), float(xp[P_V])
@@ -229,13 +255,14 @@ class DriftController:
         self.last_match = m
 
         self._update_mode(ins, m, stale, t, V)
+        self.mu_est.active = False  # set by this period's update (in the drift modes only)
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT):
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
             # the NMI's infeasibility counts once the drift is established: initiating it from grip
             # (DRIFT_ENTRY) starts outside the tangent space by nature
             if self.debug.status != nmi.STATUS_NO_SOLUTION or self.mode == Mode.DRIFT_ENTRY or self._nmi_ok_t is None:
                 self._nmi_ok_t = t
-            if self.mu_est.scale >= self.g.recovery.mu_collapse or self._mu_ok_t is None:
+            if self.mu_est.surface_scale >= self.g.recovery.mu_collapse or self._mu_ok_t is None:
                 self._mu_ok_t = t
         elif self.mode == Mode.RECOVERY:
             self._in_grip = self._in_grip or abs(beta) < self.g.recovery.grip_beta_rad
@@ -248,6 +275,8 @@ class DriftController:
             delta, tau, brake = 0.0, 0.0, self.g.recovery.hold_brake_nm
         else:
             delta, tau, brake = self._stanley_step(t, ins, m)
+        # the reference's speed scale for the next period from this period's estimate
+        self.ref_adapt.update(self.mu_est.surface_scale * self.mu_model, self.mu_est.active)
         self.predictor.push_command(delta, tau)
         self._last_delta = float(delta)
         self.seq += 1
@@ -304,7 +333,8 @@ class DriftController:
 
     # -- transitional controller ------------------------------------------------------
     def _stanley_step(self, t: float, ins: InsState, m):
-        return self.stanley.step_grip(ins, m, self.grip_mu)
+        ra = self.ref_adapt
+        return self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
@@ -314,7 +344,8 @@ class DriftController:
         cp = self.cp
         wheel_loads(cp, ins.ax_mps2, ins.ay_mps2, self.fz)
         beta_dot_ref = m.dbeta_ref_ds * V
-        r_dot_ref = interp_column(self._ss, self._dr_ds, m.s) * V
+        k_ref = self.ref_adapt.k  # the friction-adaptive reference: V_ref and r_ref scaled by k
+        r_dot_ref = k_ref * interp_column(self._ss, self._dr_ds, m.s) * V
         phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
             m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref, beta_dot_ref, r_dot_ref,
             ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps,
@@ -335,25 +366,28 @@ class DriftController:
         b = vp.chassis.cg_to_rear_axle_m
         tr = vp.chassis.track_rear_m
         f_model = 0.0
+        mz_model = 0.0
         if g.friction.mode == "scale":
             # the model's rear force magnitude at the measured state (present wheel speed
-            # from the pre-predictor): the estimate becomes the surface's friction scale
-            _, f_model = rear_force_angle(
+            # from the pre-predictor): the estimate becomes the surface's friction scale; and the yaw
+            # moment of its longitudinal forces (the estimator's force balance)
+            f_model, mz_model = rear_force_and_moment(
                 self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, b, tr, R,
                 self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low,
             )
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
-            f_model,
+            f_model, fb.brake_torque_nm, mz_model,
         )
         if g.rear_force == "mf":
             # the saturated rear force magnitude the NMI inverts with: the controller's MF rear
             # axle at the predicted state (its slip, its loads) times the estimated surface scale
             # mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre
             _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            ctx[nmi.N_MUFR] = (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
+            ctx[nmi.N_MUFR] = g.rear_force_margin * (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
         else:
-            ctx[nmi.N_MUFR] = mu_r * fzr
+            ctx[nmi.N_MUFR] = g.rear_force_margin * mu_r * fzr
+        ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
         ctx[nmi.N_V] = V
         ctx[nmi.N_BETA] = beta
         ctx[nmi.N_R] = r
@@ -420,7 +454,7 @@ class DriftController:
             dt_.drivetrain_efficiency, dt_.drift_gear_ratio, g.wheel.k_omega,
             dt_.engine_torque_min_nm, dt_.engine_torque_max_nm, dt_.engine_power_max_w, dt_.engine_idle_speed_radps,
         )
-        V_eq = m.V_ref
+        V_eq = k_ref * m.V_ref
         brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if self.use_brake else 0.0
         d = self.debug
         d.demand[0] = rdot_des
