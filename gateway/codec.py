@@ -164,13 +164,14 @@ class _Signal:
 
 class _Layout:
     __slots__ = ("msg", "name", "frame_id", "length", "signals", "payload", "payload_sigs", "crc_byte", "id_byte",
-                 "fast", "counter_shift", "crc_start")
+                 "fast", "counter_shift", "crc_start", "enc", "dec", "extended")
 
     def __init__(self, msg) -> None:
         self.msg = msg
         self.name = msg.name
         self.frame_id = msg.frame_id
         self.length = msg.length
+        self.extended = bool(msg.is_extended_frame)
         self.fast = not msg.is_multiplexed() and all(
             s.byte_order == "little_endian" and not s.conversion.is_float for s in msg.signals)
         self.signals = tuple(_Signal(s) for s in msg.signals) if self.fast else ()
@@ -180,6 +181,81 @@ class _Layout:
         self.crc_byte = msg.get_signal_by_name(CRC_SIGNAL).start // 8
         self.id_byte = bytes([msg.frame_id & 0xFF])
         self.crc_start = _J1850[0xFF ^ (msg.frame_id & 0xFF)]  # the CRC state after the id byte
+        self.enc = self.dec = None
+        if self.fast:
+            self.enc, self.dec = _compile_layout(self)
+
+
+def _crc_lines(lay: "_Layout", data: str) -> list[str]:
+    """Unrolled CRC over the bytes `data` of a frame except the Crc byte (the same result as
+    `_crc_layout`; c ^ 0xFF is the CRC)."""
+    return [f"    c = {lay.crc_start}"] + [f"    c = T[c ^ {data}[{i}]]" for i in range(lay.length) if i != lay.crc_byte]
+
+
+def _compile_layout(lay: "_Layout"):
+    """Straight-line Python for one frame layout (the same expressions as `Codec.encode_frame` /
+    `decode_frame`'s loops, unrolled with the layout's constants): `enc(values, counter)` returns
+    the frame's bytes, `dec(data)` the signal values, or None whenever any check fails, and the
+    caller then runs the general path, which raises the exact FrameError (or falls to cantools).
+    Conversions other than cantools' IdentityConversion / LinearConversion call cantools' own
+    `numeric_scaled_to_raw`, as the general path does."""
+    from cantools.database.conversion import IdentityConversion, LinearConversion
+
+    ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite, "PAYLOAD": lay.payload}
+    enc = ["def enc(values, counter):",
+           "    if values.keys() != PAYLOAD or type(counter) is not int or not 0 <= counter < 16:",
+           "        return None",
+           "    try:"]
+    names = []
+    for i, sig in enumerate(lay.payload_sigs):
+        names.append(f"v{i}")
+        enc.append(f"        v{i} = values[{sig.name!r}]")
+    if names:
+        enc.append(f"        if not ({' and '.join(f'isfinite({n})' for n in names)}):")
+        enc.append("            return None")
+    for i, sig in enumerate(lay.payload_sigs):
+        conv = getattr(sig.to_raw, "__self__", None)
+        ns[f"S{i}"], ns[f"O{i}"], ns[f"R{i}"], ns[f"C{i}"] = sig.scale, sig.offset, sig.to_raw, sig.choices
+        if type(conv) is IdentityConversion and not conv.is_float:
+            enc.append(f"        r{i} = round(v{i})")
+        elif type(conv) is LinearConversion and not conv.is_float:
+            enc.append(f"        r{i} = round((v{i} - O{i}) / S{i})")
+        else:  # incl. NamedSignalConversion's monkeypatched inner conversion: cantools' call
+            enc.append(f"        r{i} = R{i}(v{i})")
+        ns[f"L{i}"], ns[f"H{i}"] = sig.lo, sig.hi
+        cond = f"(v{i} < L{i} or v{i} > H{i})"
+        if sig.choices:
+            cond = f"({cond} and r{i} not in C{i})"
+        enc.append(f"        if {cond} or r{i} < {sig.raw_lo} or r{i} > {sig.raw_hi}:")
+        enc.append("            return None")
+    enc.append("    except Exception:")
+    enc.append("        return None")
+    word = [f"(counter << {lay.counter_shift})"] + [f"((r{i} & {sig.mask}) << {sig.shift})"
+                                                     for i, sig in enumerate(lay.payload_sigs)]
+    enc.append(f"    w = {' | '.join(word)}")
+    enc.append(f"    b = w.to_bytes({lay.length}, 'little')")
+    enc += _crc_lines(lay, "b")
+    enc.append(f"    return (w | ((c ^ 0xFF) << {8 * lay.crc_byte})).to_bytes({lay.length}, 'little')")
+
+    dec = ["def dec(data):", "    w = int.from_bytes(data, 'little')"]
+    dec += _crc_lines(lay, "data")
+    dec.append(f"    if data[{lay.crc_byte}] != c ^ 0xFF:")
+    dec.append("        return None")
+    items = []
+    for i, sig in enumerate(lay.signals):
+        ns[f"DS{i}"], ns[f"DO{i}"], ns[f"DL{i}"], ns[f"DH{i}"] = sig.scale, sig.offset, sig.dec_lo, sig.dec_hi
+        dec.append(f"    r = (w >> {sig.shift}) & {sig.mask}")
+        if sig.sign_bit:
+            dec.append(f"    if r & {sig.sign_bit}:")
+            dec.append(f"        r -= {sig.span}")
+        dec.append(f"    d{i} = r * DS{i} + DO{i}")
+        dec.append(f"    if d{i} < DL{i} or d{i} > DH{i}:")
+        dec.append("        return None")
+        items.append(f"{sig.name!r}: d{i}")
+    dec.append(f"    return {{{', '.join(items)}}}")
+    src = "\n".join(enc + [""] + dec) + "\n"
+    exec(compile(src, f"<codec {lay.name}>", "exec"), ns)
+    return ns["enc"], ns["dec"]
 
 
 def _crc_layout(lay: "_Layout", data: bytes | bytearray) -> int:
@@ -247,6 +323,14 @@ class Codec:
     def encode_frame(self, name: str, values: Mapping[str, float], counter: int) -> bytes:
         """Encode any frame (commands, and feedback for the ECU emulation)."""
         lay = self._layout.get(name)
+        if lay is not None and lay.enc is not None:
+            data = lay.enc(values, counter)
+            if data is not None:
+                return data
+        return self._encode_checked(lay, name, values, counter)
+
+    def _encode_checked(self, lay: "_Layout | None", name: str, values: Mapping[str, float], counter: int) -> bytes:
+        """The general path: every check with its FrameError (and cantools for other layouts)."""
         if lay is None:
             raise FrameError(UNKNOWN_ID, f"no frame {name!r} in the DBC") from None
         if lay.payload != values.keys():
@@ -304,12 +388,16 @@ class Codec:
         lay = self._layout_by_id.get(arbitration_id)
         if lay is None:
             raise FrameError(UNKNOWN_ID, f"id 0x{arbitration_id:X}")
-        msg = lay.msg
-        if bool(is_extended) != bool(msg.is_extended_frame):
+        if bool(is_extended) != lay.extended:
             raise FrameError(EXTENDED_MISMATCH, f"is_extended={is_extended}", lay.name)
-        data = bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)
         if len(data) != lay.length:
             raise FrameError(WRONG_LENGTH, f"{len(data)} bytes, expected {lay.length}", lay.name)
+        if lay.dec is not None:
+            values = lay.dec(data)
+            if values is not None:
+                return lay.name, values
         crc = data[lay.crc_byte]
         want = _crc_layout(lay, data)
         if crc != want:
@@ -376,9 +464,10 @@ class FrameSender:
 
     def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
         """(arbitration id, data); the counter advances only when encoding succeeded."""
-        data = self.codec.encode_frame(name, values, self.counters[name])
-        self.counters[name] = (self.counters[name] + 1) % COUNTER_MODULUS
-        return self.codec.frame_id(name), data
+        counter = self.counters[name]
+        data = self.codec.encode_frame(name, values, counter)
+        self.counters[name] = (counter + 1) % COUNTER_MODULUS
+        return self.codec._layout[name].frame_id, data
 
 
 

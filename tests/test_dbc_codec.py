@@ -408,3 +408,53 @@ def test_compiled_decoder_agrees_with_cantools_on_any_bytes(name, raw):
         assert ei.value.reason == C.OUT_OF_RANGE
     else:
         assert CODEC.decode_frame(msg.frame_id, data) == (name, dict(want))
+
+
+def _outcome(fn, *args):
+    try:
+        return ("ok", fn(*args))
+    except C.FrameError as exc:
+        return ("error", exc.reason, str(exc))
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=_ROUND, data=st.data(), counter=st.one_of(st.integers(-2, 18), st.sampled_from([1.0, 2.5, True])))
+def test_straight_line_codec_equals_the_general_path(name, data, counter):
+    """Each layout's straight-line encoder/decoder (codec._compile_layout) gives the general
+    path's result on anything: in-range and out-of-range values, NaN/inf, wrong types, bad
+    counters, missing signals; bytes with good and bad CRCs. Where the straight line declines
+    (returns None) the general path raises the FrameError, so both entry points agree."""
+    lay = CODEC._layout[name]
+    msg = lay.msg
+    values = {}
+    for sig in msg.signals:
+        if sig.name in ("Crc", "AliveCounter"):
+            continue
+        lo, hi = float(sig.minimum), float(sig.maximum)
+        span = hi - lo
+        values[sig.name] = data.draw(st.one_of(
+            st.floats(lo - 0.01 * span, hi + 0.01 * span),
+            st.integers(int(lo) - 2, int(hi) + 2),
+            st.sampled_from([lo, hi, float("inf"), "x", None])), label=sig.name)
+    if data.draw(st.booleans(), label="drop one") and values:
+        values.pop(sorted(values)[0])
+    general = _outcome(CODEC._encode_checked, lay, name, values, counter)
+    fast = lay.enc(values, counter)
+    if fast is not None:
+        assert general == ("ok", fast)
+    assert _outcome(CODEC.encode_frame, name, values, counter) == general
+
+    raw = data.draw(st.binary(min_size=8, max_size=8), label="raw")
+    if data.draw(st.booleans(), label="good crc"):
+        raw = bytes([C.crc8_j1850(bytes([msg.frame_id & 0xFF]) + raw[1:])]) + raw[1:]
+    got = lay.dec(raw)
+    saved, lay.dec = lay.dec, None  # the general path alone
+    try:
+        want = _outcome(CODEC.decode_frame, msg.frame_id, raw)
+    finally:
+        lay.dec = saved
+    if got is not None:
+        assert want == ("ok", (name, got)) and all(type(got[k]) is type(want[1][1][k]) for k in got)
+    else:
+        assert want[0] == "error"
+    assert _outcome(CODEC.decode_frame, msg.frame_id, raw) == want
