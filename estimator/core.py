@@ -127,6 +127,7 @@ class EstimatorStats:
 class EstimatorCore:
     def __init__(self, origin: frames.GeodeticOrigin, config: EstimatorConfig | None = None):
         self.origin = origin
+        self._plane = frames.tangent_plane(origin)
         self.cfg = config or EstimatorConfig()
         self.decoder = NcomDecoder()
         self.stats = EstimatorStats()
@@ -298,17 +299,15 @@ class EstimatorCore:
         a = b = self._p
         assert a is not None and b is not None
         # specific force and inertial rates -> level-frame kinematics, with this packet's attitude
-        iso = frames.oxts_to_level(b.heading_rad, b.pitch_rad, b.roll_rad,
-                                   a.acc_x_mps2, a.acc_y_mps2, a.acc_z_mps2,
-                                   a.rate_x_radps, a.rate_y_radps, a.rate_z_radps,
-                                   b.lat_rad, b.alt_m, b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
-        x, y, _z = frames.geodetic_to_track(b.lat_rad, b.lon_rad, b.alt_m, self.origin)
+        psi, _pitch, _roll, ax, ay, _az, _wx, _wy, rate_z = frames.oxts_to_level_fields(
+            b.heading_rad, b.pitch_rad, b.roll_rad, a.acc_x_mps2, a.acc_y_mps2, a.acc_z_mps2,
+            a.rate_x_radps, a.rate_y_radps, a.rate_z_radps, b.lat_rad, b.alt_m, b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
+        x, y, _z = self._plane.to_enu(b.lat_rad, b.lon_rad, b.alt_m)  # frames.geodetic_to_track
         ve, vn, _vu = frames.ned_to_enu(b.vel_n_mps, b.vel_e_mps, b.vel_d_mps)
-        vx, vy = frames.enu_to_body(ve, vn, iso.psi_rad)
-        ax, ay = iso.acc_x_mps2, iso.acc_y_mps2
+        vx, vy = frames.enu_to_body(ve, vn, psi)
         cfg = self.cfg
         if cfg.lever_arm_x_m or cfg.lever_arm_y_m:
-            x, y, vx, vy, ax, ay = frames.ins_to_cg(x, y, iso.psi_rad, vx, vy, iso.rate_z_radps, ax, ay,
+            x, y, vx, vy, ax, ay = frames.ins_to_cg(x, y, psi, vx, vy, rate_z, ax, ay,
                                                     cfg.lever_arm_x_m, cfg.lever_arm_y_m)
         speed, beta = frames.speed_and_sideslip(vx, vy, cfg.min_speed_for_beta_mps)
         nav = a.nav_status
@@ -325,10 +324,10 @@ class EstimatorCore:
             t_ns=t_ns,
             x_m=x,
             y_m=y,
-            psi_rad=iso.psi_rad,
+            psi_rad=psi,
             vx_mps=vx,
             vy_mps=vy,
-            yaw_rate_radps=iso.rate_z_radps,
+            yaw_rate_radps=rate_z,
             ax_mps2=ax,
             ay_mps2=ay,
             speed_mps=speed,

@@ -8,7 +8,7 @@ positive about body x.
 driftgate (ISO 8855, docs/CONVENTIONS.md): body x forward, y left, z up; track
 frame ENU; yaw psi counter-clockwise from east (track x).
 
-`oxts_to_iso` is the ONE place where the axis flip happens (y and z negate,
+`oxts_to_iso` (its tuple form `_flip`) is the ONE place where the axis flip happens (y and z negate,
 psi = pi/2 - heading, wrapped to [-pi, pi)); everything else works in ISO.
 The same rotation is its own inverse, `iso_to_oxts`.
 
@@ -83,26 +83,21 @@ def oxts_to_iso(heading_rad: float, pitch_rad: float, roll_rad: float,
     becomes ISO pitch about y-left with the opposite sign, roll keeps its sign
     (as in OxTS's own ISO 8855 outputs).
     """
-    return IsoKinematics(
-        psi_rad=wrap_angle(0.5 * math.pi - heading_rad),
-        pitch_rad=-pitch_rad,
-        roll_rad=roll_rad,
-        acc_x_mps2=acc_x,
-        acc_y_mps2=-acc_y,
-        acc_z_mps2=-acc_z,
-        rate_x_radps=rate_x,
-        rate_y_radps=-rate_y,
-        rate_z_radps=-rate_z,
-    )
+    return IsoKinematics(*_flip(heading_rad, pitch_rad, roll_rad, acc_x, acc_y, acc_z, rate_x, rate_y, rate_z))
+
+
+def _flip(h: float, p: float, r: float, ax: float, ay: float, az: float, wx: float, wy: float,
+          wz: float) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """`oxts_to_iso`'s flip as a tuple in IsoKinematics' field order (the per-packet paths use it
+    without building the dataclass; the flip is an involution, so it serves both directions)."""
+    return ((0.5 * math.pi - h) + math.pi) % TWO_PI - math.pi, -p, r, ax, -ay, -az, wx, -wy, -wz  # wrap_angle
 
 
 def iso_to_oxts(k: IsoKinematics) -> tuple[float, float, float, float, float, float, float, float, float]:
     """Inverse of `oxts_to_iso` (the flip is an involution): returns heading, pitch, roll,
     acc x/y/z, rate x/y/z in OxTS axes, heading wrapped to [-pi, pi)."""
-    o = oxts_to_iso(k.psi_rad, k.pitch_rad, k.roll_rad, k.acc_x_mps2, k.acc_y_mps2,
-                    k.acc_z_mps2, k.rate_x_radps, k.rate_y_radps, k.rate_z_radps)
-    return (o.psi_rad, o.pitch_rad, o.roll_rad, o.acc_x_mps2, o.acc_y_mps2, o.acc_z_mps2,
-            o.rate_x_radps, o.rate_y_radps, o.rate_z_radps)
+    return _flip(k.psi_rad, k.pitch_rad, k.roll_rad, k.acc_x_mps2, k.acc_y_mps2,
+                 k.acc_z_mps2, k.rate_x_radps, k.rate_y_radps, k.rate_z_radps)
 
 
 # --- position ---------------------------------------------------------------------------------
@@ -309,6 +304,15 @@ def oxts_to_level(heading_rad: float, pitch_rad: float, roll_rad: float,
       f_dn  = -sin p f_x + cos p (sin r f_y + cos r f_z)
     then a = f_level + (0, 0, g) - (2 w_ie + w_en) x v and w = R w_body - w_in, and the one axis
     flip (`oxts_to_iso`). At rest and level (f = (0, 0, -g)) this gives a = 0."""
+    return IsoKinematics(*oxts_to_level_fields(heading_rad, pitch_rad, roll_rad, f_x, f_y, f_z, w_x, w_y, w_z,
+                                               lat_rad, alt_m, vel_n, vel_e, vel_d))
+
+
+def oxts_to_level_fields(heading_rad: float, pitch_rad: float, roll_rad: float,
+                         f_x: float, f_y: float, f_z: float, w_x: float, w_y: float, w_z: float,
+                         lat_rad: float, alt_m: float, vel_n: float, vel_e: float,
+                         vel_d: float) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """`oxts_to_level` as a tuple in IsoKinematics' field order (the estimator's per-packet path)."""
     sp, cp = math.sin(pitch_rad), math.cos(pitch_rad)
     sr, cr = math.sin(roll_rad), math.cos(roll_rad)
     kx, ky, kz, ix, iy, iz = _nav_terms(heading_rad, lat_rad, alt_m, vel_n, vel_e, vel_d)
@@ -317,8 +321,8 @@ def oxts_to_level(heading_rad: float, pitch_rad: float, roll_rad: float,
     a_r = cr * f_y - sr * f_z - ky
     a_d = -sp * f_x + cp * t + normal_gravity(lat_rad, alt_m) - kz
     t = sr * w_y + cr * w_z
-    return oxts_to_iso(heading_rad, pitch_rad, roll_rad, a_f, a_r, a_d,
-                       cp * w_x + sp * t - ix, cr * w_y - sr * w_z - iy, -sp * w_x + cp * t - iz)
+    return _flip(heading_rad, pitch_rad, roll_rad, a_f, a_r, a_d,
+                 cp * w_x + sp * t - ix, cr * w_y - sr * w_z - iy, -sp * w_x + cp * t - iz)
 
 
 def level_to_oxts(k: IsoKinematics, lat_rad: float, alt_m: float, vel_n: float, vel_e: float,
@@ -328,7 +332,17 @@ def level_to_oxts(k: IsoKinematics, lat_rad: float, alt_m: float, vel_n: float, 
     heading, pitch, roll (OxTS) and the specific force and inertial rate in OxTS body axes:
     f_level = a - (0, 0, g) + (2 w_ie + w_en) x v, f_body = Rx(r)^T Ry(p)^T f_level; rates alike
     with + w_in."""
-    h, p, r, a_f, a_r, a_d, w_f, w_r, w_d = iso_to_oxts(k)
+    return level_to_oxts_fields(k.psi_rad, k.pitch_rad, k.roll_rad, k.acc_x_mps2, k.acc_y_mps2, k.acc_z_mps2,
+                                k.rate_x_radps, k.rate_y_radps, k.rate_z_radps, lat_rad, alt_m, vel_n, vel_e, vel_d)
+
+
+def level_to_oxts_fields(psi_rad: float, pitch_rad: float, roll_rad: float, acc_x: float, acc_y: float,
+                         acc_z: float, rate_x: float, rate_y: float, rate_z: float, lat_rad: float, alt_m: float,
+                         vel_n: float, vel_e: float,
+                         vel_d: float) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """`level_to_oxts` from the IsoKinematics fields (the emulator's per-packet path)."""
+    h, p, r, a_f, a_r, a_d, w_f, w_r, w_d = _flip(psi_rad, pitch_rad, roll_rad, acc_x, acc_y, acc_z,
+                                                  rate_x, rate_y, rate_z)
     sp, cp = math.sin(p), math.cos(p)
     sr, cr = math.sin(r), math.cos(r)
     kx, ky, kz, ix, iy, iz = _nav_terms(h, lat_rad, alt_m, vel_n, vel_e, vel_d)

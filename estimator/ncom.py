@@ -250,6 +250,38 @@ def encode_ncom_fields(time_ms: int, acc_x: float, acc_y: float, acc_z: float, r
         raise ValueError(f"NCOM time_ms={time_ms} outside uint16")
     if not 0 <= nav_status <= 0xFF or not 0 <= channel <= 0xFF:
         raise ValueError("NCOM nav_status / channel outside uint8")
+    # the usual packet (no INS-invalid field, every value in range): each batch's int24 fields
+    # packed into one little-endian word (two's complement, as int.to_bytes(signed=True)); anything
+    # else takes the field-by-field path below, which also raises the errors
+    if (type(time_ms) is int and type(nav_status) is int and acc_x == acc_x and acc_y == acc_y and acc_z == acc_z
+            and rate_x == rate_x and rate_y == rate_y and rate_z == rate_z and vel_n == vel_n and vel_e == vel_e
+            and vel_d == vel_d and heading == heading and pitch == pitch and roll == roll):
+        a, w, v, g = ACC_LSB_MPS2, RATE_LSB_RADPS, VEL_LSB_MPS, ANGLE_LSB_RAD
+        raw = (round(acc_x / a), round(acc_y / a), round(acc_z / a), round(rate_x / w), round(rate_y / w),
+               round(rate_z / w), round(vel_n / v), round(vel_e / v), round(vel_d / v), round(heading / g),
+               round(pitch / g), round(roll / g))
+        if -INT24_MAX <= min(raw) and max(raw) <= INT24_MAX:
+            m = 0xFFFFFF
+            r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11 = raw
+            batch_a = (time_ms | (r0 & m) << 16 | (r1 & m) << 40 | (r2 & m) << 64 | (r3 & m) << 88
+                       | (r4 & m) << 112 | (r5 & m) << 136 | nav_status << 160).to_bytes(21, "little")
+            c1 = sum(batch_a) & 0xFF
+            batch_b = _LLA.pack(lat_rad, lon_rad, alt_m) + (
+                (r6 & m) | (r7 & m) << 24 | (r8 & m) << 48 | (r9 & m) << 72 | (r10 & m) << 96
+                | (r11 & m) << 120).to_bytes(18, "little")
+            c2 = (2 * c1 + sum(batch_b)) & 0xFF
+            batch_s = bytes((channel,)) + status
+            c3 = (2 * c2 + sum(batch_s)) & 0xFF
+            return b"".join((_SYNC, batch_a, bytes((c1,)), batch_b, bytes((c2,)), batch_s, bytes((c3,))))
+    return _encode_fields_one_by_one(time_ms, acc_x, acc_y, acc_z, rate_x, rate_y, rate_z, nav_status, lat_rad,
+                                     lon_rad, alt_m, vel_n, vel_e, vel_d, heading, pitch, roll, channel, status)
+
+
+def _encode_fields_one_by_one(time_ms: int, acc_x: float, acc_y: float, acc_z: float, rate_x: float, rate_y: float,
+                              rate_z: float, nav_status: int, lat_rad: float, lon_rad: float, alt_m: float,
+                              vel_n: float, vel_e: float, vel_d: float, heading: float, pitch: float, roll: float,
+                              channel: int, status: bytes) -> bytes:
+    """`encode_ncom_fields`' general path: field by field, NaN as the invalid marker, errors."""
     a = ACC_LSB_MPS2
     w = RATE_LSB_RADPS
     batch_a = b"".join((_H.pack(time_ms), _i24(acc_x, a, 0), _i24(acc_y, a, 1), _i24(acc_z, a, 2),

@@ -73,9 +73,8 @@ class NcomEmulator:
         minutes, time_ms = divmod(gps_ms, 60_000)
         lat, lon, alt = self._plane.to_geodetic(x_m, y_m, 0.0)
         # the plant's level-frame kinematics -> the IMU's specific force and inertial rate (OxTS axes)
-        heading, pitch, roll, fx, fy, fz, wx, wy, wz = frames.level_to_oxts(
-            frames.IsoKinematics(psi_rad, pitch_rad, roll_rad, ax_mps2, ay_mps2, 0.0, 0.0, 0.0, yaw_rate_radps),
-            lat, alt, vn_mps, ve_mps, 0.0)
+        heading, pitch, roll, fx, fy, fz, wx, wy, wz = frames.level_to_oxts_fields(
+            psi_rad, pitch_rad, roll_rad, ax_mps2, ay_mps2, 0.0, 0.0, 0.0, yaw_rate_radps, lat, alt, vn_mps, ve_mps, 0.0)
         if self._count % max(c.channel0_every, 1) == 0:
             if 0 <= c.degrade_at_ns <= t_ns:
                 status = status_channel0(minutes, 4, POSITION_MODES["sps"], POSITION_MODES["sps"])

@@ -217,3 +217,27 @@ def test_single_corrupted_byte_in_batch_b_keeps_batch_a(p, index, delta):
     for name in ("acc_x_mps2", "acc_y_mps2", "acc_z_mps2", "rate_x_radps", "rate_y_radps", "rate_z_radps"):
         assert getattr(q, name) == getattr(ref, name)
     assert (q.time_ms, q.nav_status) == (p.time_ms, p.nav_status)
+
+
+def _encode_outcome(fn, p, values):
+    try:
+        return fn(p.time_ms, *values[:6], p.nav_status, p.lat_rad, p.lon_rad, p.alt_m, *values[6:], p.channel, p.status)
+    except (ValueError, OverflowError) as exc:
+        return type(exc)
+
+
+_FIELD_VALUE = st.one_of(st.floats(-1000.0, 1000.0), st.floats(allow_nan=True, allow_infinity=True),
+                         st.sampled_from([math.nan, 838.8607, -838.8607, 838.86075, 1e9]))
+
+
+@settings(max_examples=400, deadline=None)
+@given(packets, st.lists(_FIELD_VALUE, min_size=12, max_size=12), st.booleans())
+def test_word_packed_encoder_equals_the_field_by_field_path(p, values, mixed):
+    """encode_ncom_fields' packed path gives the field-by-field path's bytes (or its error) for
+    any values: in range, beyond the int24 range, NaN (the invalid marker) and inf."""
+    order = ("acc_x_mps2", "acc_y_mps2", "acc_z_mps2", "rate_x_radps", "rate_y_radps", "rate_z_radps",
+             "vel_n_mps", "vel_e_mps", "vel_d_mps", "heading_rad", "pitch_rad", "roll_rad")
+    if not mixed:  # the emulator's case: every field a plausible value
+        values = [getattr(p, k) for k in order]
+    got = _encode_outcome(ncom.encode_ncom_fields, p, values)
+    assert got == _encode_outcome(ncom._encode_fields_one_by_one, p, values)
