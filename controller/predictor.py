@@ -126,7 +126,7 @@ from driftgate.vehicle.params import (
     VehicleParams,
     pack_chassis,
 )
-from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy, rolling_resistance
+from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy, mf_fy, rolling_resistance
 from driftgate.vehicle.two_track import (
     BRAKE_OMEGA_EPS,
     KAPPA_BOUND,
@@ -197,8 +197,9 @@ def _clip(v, lo, hi):
 
 
 @njit(cache=True)
-def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f):
-    """Steady-state-slip tyre forces of the four wheels into f (F_* layout, loads too)."""
+def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f, first):
+    """Steady-state-slip tyre forces of the four wheels into f (F_* layout, loads too);
+    `first` = 2: the rear wheels only (and all four loads), what the wheel's ODE needs."""
     vlow = tp[T_VXLOW]
     rw = cp[C_RW]
     vx = V * math.cos(beta)
@@ -206,7 +207,7 @@ def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f):
     cd = math.cos(delta)
     sd = math.sin(delta)
     wheel_loads(cp, ax, ay, f[F_FZ0:F_FZ0 + 4])
-    for i in range(4):
+    for i in range(first, 4):
         _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, r, cd, sd)
         den = max(abs(vxw), vlow)
         if i < 2:
@@ -214,11 +215,14 @@ def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f):
         else:
             kap = _clip((rw * omega - vxw) / den, -KAPPA_BOUND, KAPPA_BOUND)
         alpha = math.atan(_clip(-vyw / den, -TAN_ALPHA_BOUND, TAN_ALPHA_BOUND))
-        fxw, fyw = mf_fx_fy(tp, f[F_FZ0 + i], kap, alpha, 0.0, mu)
         if i < 2:
             # free rolling front wheel (kappa = 0): the tyre only balances the wheel's rolling
-            # resistance torque, F_x = -c_rr F_z (quasi-static limit of the plant's wheel ODE)
+            # resistance torque, F_x = -c_rr F_z (quasi-static limit of the plant's wheel ODE);
+            # its combined-slip Fy is mf_fx_fy's, without the Fx that is not used
+            fyw = mf_fy(tp, f[F_FZ0 + i], kap, alpha, 0.0, mu)
             fxw = -cp[C_ROLL_RES] * f[F_FZ0 + i] * math.tanh(vxw / (rw * BRAKE_OMEGA_EPS))
+        else:
+            fxw, fyw = mf_fx_fy(tp, f[F_FZ0 + i], kap, alpha, 0.0, mu)
         f[F_FX0 + i] = fxw
         f[F_FY0 + i] = fyw
         f[F_KAPPA0 + i] = kap
@@ -234,8 +238,9 @@ def _omega_dot_from_forces(cp, omega, tau, f):
 
 @njit(cache=True)
 def omega_dot(cp, tp, r, beta, V, omega, delta, ax, ay, tau, mu, f):
-    """Rear-axle acceleration [rad/s^2] at a state (loads from a_x, a_y); f is scratch (N_F)."""
-    _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f)
+    """Rear-axle acceleration [rad/s^2] at a state (loads from a_x, a_y); f is scratch (N_F):
+    the loads and the rear wheels' entries are written, the front wheels' are not."""
+    _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f, 2)
     return _omega_dot_from_forces(cp, omega, tau, f)
 
 
@@ -255,7 +260,7 @@ def f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, dx, f):
     delta = x[P_DELTA]
     cd = math.cos(delta)
     sd = math.sin(delta)
-    _tyre_forces(cp, tp, r, beta, V, omega, delta, x[P_AX], x[P_AY], mu, f)
+    _tyre_forces(cp, tp, r, beta, V, omega, delta, x[P_AX], x[P_AY], mu, f, 0)
 
     # body-frame Newton–Euler sums (as the plant: wheel_kinematics positions)
     vx = V * math.cos(beta)

@@ -596,6 +596,29 @@ def mf_fx_fy(tp, fz, kappa, alpha, gamma, mu):
 
 
 @njit(cache=True, fastmath=False)
+def mf_fy(tp, fz, kappa, alpha, gamma, mu):
+    """`mf_fx_fy`'s Fy alone (the same operations; Fx, which Fy does not depend on, not
+    computed): for a wheel whose longitudinal force the caller takes from elsewhere."""
+    if fz <= 0.0:
+        return 0.0
+    if mu < 0.0:
+        mu = 0.0
+    dfz = (fz - tp[T_FZ0P]) * tp[T_INV_FZ0P]
+    k = _clamp(kappa, tp[T_KPUMIN], tp[T_KPUMAX])
+    a = _clamp(tp[T_ALPHA_SIGN] * alpha, tp[T_ALPMIN], tp[T_ALPMAX])
+    g = _clamp(tp[T_GAMMA_SIGN] * gamma, tp[T_CAMMIN], tp[T_CAMMAX])
+    fy = 0.0
+    if tp[T_USE_FY] != 0.0:
+        fy0, muy = _fy0(tp, fz, dfz, a, g, mu)
+        if tp[T_COMBINED] != 0.0:
+            fy = fy0 * _gyk(tp, dfz, k, a) + _svyk(tp, fz, dfz, k, a, g, muy)
+        else:
+            fy = fy0
+        fy *= tp[T_FY_SIGN]
+    return fy
+
+
+@njit(cache=True, fastmath=False)
 def mf_fx_pure(tp, fz, kappa, gamma, mu):
     """Pure longitudinal slip force Fx0 [N] (alpha = 0, no combined weighting)."""
     if fz <= 0.0:
