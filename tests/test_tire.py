@@ -353,3 +353,19 @@ def test_property_finite_and_bounded_by_peak(fz, kappa, alpha, gamma, mu, sym):
     assert abs(fy) <= 1.05 * T.mf_peak_fy(tp, fz, mu) + 1e-9
     if fz <= 0.0 or mu == 0.0:
         assert abs(fx) < 1e-6 and abs(fy) < 1e-6
+
+
+_TP_AMG = T.load_tire()
+_TP_PURE = _TP_AMG.copy()
+_TP_PURE[T.T_COMBINED] = 0.0
+
+
+@settings(max_examples=300, deadline=None)
+@given(fz=st.floats(-100.0, 12000.0), kappa=st.floats(-2.0, 2.0), alpha=st.floats(-1.6, 1.6),
+       gamma=st.floats(-0.1, 0.1), mu=st.floats(-0.1, 1.5), which=st.sampled_from(["combined", "pure"]))
+def test_fy_alone_is_the_combined_fy_bit_for_bit(fz, kappa, alpha, gamma, mu, which):
+    """mf_fy (the predictor's front wheels) computes exactly mf_fx_fy's Fy."""
+    tp = _TP_AMG if which == "combined" else _TP_PURE
+    fy = T.mf_fy(tp, fz, kappa, alpha, gamma, mu)
+    want = T.mf_fx_fy(tp, fz, kappa, alpha, gamma, mu)[1]
+    assert fy == want or (math.isnan(fy) and math.isnan(want))
