@@ -444,6 +444,22 @@ class FrameReceiver:
         self.errors: dict[str, int] = {}
 
     def receive(self, arbitration_id: int, data: bytes, *, is_extended: bool = False) -> tuple[str, dict[str, float]]:
+        # the usual frame, inline: a known id, its length, a good CRC, values in range, the next
+        # counter (CounterCheck.check's "ok" case, the same state change); anything else below
+        lay = self.codec._layout_by_id.get(arbitration_id)
+        if (lay is not None and lay.dec is not None and type(data) is bytes and len(data) == lay.length
+                and not is_extended and not lay.extended):
+            values = lay.dec(data)
+            if values is not None:
+                chk = self.counters[lay.name]
+                last = chk.last
+                if last is not None and chk._sync_left == 0:
+                    counter = values[COUNTER_SIGNAL]
+                    delta = (counter - last) % chk.modulus
+                    if 0 < delta <= chk.max_delta and 0 <= counter < chk.modulus:
+                        chk.last = counter
+                        chk.lost += delta - 1
+                        return lay.name, values
         try:
             name, values = self.codec.decode_frame(arbitration_id, data, is_extended=is_extended)
             status = self.counters[name].check(int(values[COUNTER_SIGNAL]))

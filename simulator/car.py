@@ -233,26 +233,27 @@ class SimCar:
     def finite(self) -> bool:
         # a NaN or inf anywhere in the state reaches the velocities and the pose within one tick
         # (every state feeds the body's equations): the sum of those tells, at a tenth of np.isfinite's cost
-        x = self.plant.x
-        return math.isfinite(float(x[tt.S_VX]) + float(x[tt.S_VY]) + float(x[tt.S_R]) + float(x[tt.S_X])
-                             + float(x[tt.S_Y]) + float(x[tt.S_W_R]) + float(x[tt.S_DELTA]) + float(x[tt.S_TAU]))
+        x = self.plant.x.tolist()
+        return math.isfinite(x[tt.S_VX] + x[tt.S_VY] + x[tt.S_R] + x[tt.S_X] + x[tt.S_Y] + x[tt.S_W_R]
+                             + x[tt.S_DELTA] + x[tt.S_TAU])
 
     def truth(self, t_ns: int) -> m.SimTruth:
         """Ground truth of the control period starting at t_ns (call after `apply`)."""
         p = self.plant
-        x, aux = p.x, p.aux
-        vx, vy = float(x[tt.S_VX]), float(x[tt.S_VY])
+        x, aux = p.x.tolist(), p.aux.tolist()  # Python floats: the same values, cheaper to read
+        vx, vy = x[tt.S_VX], x[tt.S_VY]
         V = math.hypot(vx, vy)
         steer, tau, brake = self.set_points
         ecu = self.ecu
         self.truth_seq += 1
+        mu = p.mu
         return m.SimTruth(
-            t_ns=int(t_ns), seq=self.truth_seq, x_m=float(x[tt.S_X]), y_m=float(x[tt.S_Y]),
-            psi_rad=float(x[tt.S_PSI]), vx_mps=vx, vy_mps=vy, yaw_rate_radps=float(x[tt.S_R]), speed_mps=V,
-            beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=float(x[tt.S_W_R]),
-            omega_rear_meas_radps=float(self.wheel_meas), steer_angle_rad=float(x[tt.S_DELTA]),
-            engine_torque_nm=float(x[tt.S_TAU]), brake_torque_nm=float(x[tt.S_TB]), steer_cmd_rad=steer,
-            engine_torque_cmd_nm=tau, brake_cmd_nm=brake, ax_mps2=float(aux[tt.A_AX]), ay_mps2=float(aux[tt.A_AY]),
-            fz_rl_n=float(aux[tt.A_FZ0 + 2]), fz_rr_n=float(aux[tt.A_FZ0 + 3]),
-            mu=float(0.5 * (p.mu[2] + p.mu[3])), ecu_mode=int(ecu.mode), gateway_mode=int(ecu.requested_mode),
+            t_ns=int(t_ns), seq=self.truth_seq, x_m=x[tt.S_X], y_m=x[tt.S_Y],
+            psi_rad=x[tt.S_PSI], vx_mps=vx, vy_mps=vy, yaw_rate_radps=x[tt.S_R], speed_mps=V,
+            beta_rad=math.atan2(vy, vx) if V > 0.5 else 0.0, omega_rear_radps=x[tt.S_W_R],
+            omega_rear_meas_radps=float(self.wheel_meas), steer_angle_rad=x[tt.S_DELTA],
+            engine_torque_nm=x[tt.S_TAU], brake_torque_nm=x[tt.S_TB], steer_cmd_rad=steer,
+            engine_torque_cmd_nm=tau, brake_cmd_nm=brake, ax_mps2=aux[tt.A_AX], ay_mps2=aux[tt.A_AY],
+            fz_rl_n=aux[tt.A_FZ0 + 2], fz_rr_n=aux[tt.A_FZ0 + 3],
+            mu=float(0.5 * (mu[2] + mu[3])), ecu_mode=int(ecu.mode), gateway_mode=int(ecu.requested_mode),
             controller_mode=int(ecu.controller_mode))

@@ -61,20 +61,22 @@ class Sensors:
         encoder rounds to the LSBs): x, y [m], yaw [rad, wrapped], velocity east, north [m/s], yaw
         rate [rad/s], ax, ay [m/s^2] (body). The same draws as `ins`."""
         c = self.cfg
-        g = self.rng.standard_normal(8)
-        psi = x[tt.S_PSI]
-        px, py, vx, vy, r = x[tt.S_X], x[tt.S_Y], x[tt.S_VX], x[tt.S_VY], x[tt.S_R]
-        ax, ay = aux[tt.A_AX], aux[tt.A_AY]
+        # Python floats throughout (numpy scalars give the same IEEE results, at several times the cost)
+        g = self.rng.standard_normal(8).tolist()
+        xs = x.tolist()
+        psi = xs[tt.S_PSI]
+        px, py, vx, vy, r = xs[tt.S_X], xs[tt.S_Y], xs[tt.S_VX], xs[tt.S_VY], xs[tt.S_R]
+        ax, ay = float(aux[tt.A_AX]), float(aux[tt.A_AY])
         if c.ins_lever_arm_x_m or c.ins_lever_arm_y_m:  # the INS measures at its mount
-            px, py, vx, vy, ax, ay = cg_to_ins(float(px), float(py), float(psi), float(vx), float(vy), float(r),
-                                               float(ax), float(ay), c.ins_lever_arm_x_m, c.ins_lever_arm_y_m)
+            px, py, vx, vy, ax, ay = cg_to_ins(px, py, psi, vx, vy, r, ax, ay, c.ins_lever_arm_x_m,
+                                               c.ins_lever_arm_y_m)
         cs, sn = math.cos(psi), math.sin(psi)
         self._seq += 1
-        return (float(px + c.pos_noise_m * g[3]), float(py + c.pos_noise_m * g[4]),
+        return (px + c.pos_noise_m * g[3], py + c.pos_noise_m * g[4],
                 wrap_angle(psi + c.yaw_noise_rad * g[2]),
-                float(vx * cs - vy * sn + c.vel_noise_mps * g[0]), float(vx * sn + vy * cs + c.vel_noise_mps * g[1]),
-                float(r + c.rate_noise_radps * g[5]), float(ax + c.acc_noise_mps2 * g[6]),
-                float(ay + c.acc_noise_mps2 * g[7]))
+                vx * cs - vy * sn + c.vel_noise_mps * g[0], vx * sn + vy * cs + c.vel_noise_mps * g[1],
+                r + c.rate_noise_radps * g[5], ax + c.acc_noise_mps2 * g[6],
+                ay + c.acc_noise_mps2 * g[7])
 
     def ins(self, t: float, x: np.ndarray, aux: np.ndarray) -> InsState:
         c = self.cfg

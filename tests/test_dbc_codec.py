@@ -458,3 +458,33 @@ def test_straight_line_codec_equals_the_general_path(name, data, counter):
     else:
         assert want[0] == "error"
     assert _outcome(CODEC.decode_frame, msg.frame_id, raw) == want
+
+
+@settings(max_examples=200, deadline=None)
+@given(steps=st.lists(st.tuples(st.sampled_from(sorted(m.name for m in CODEC.db.messages)), st.integers(0, 15),
+                                st.integers(0, 3), st.booleans()), min_size=1, max_size=40))
+def test_receiver_inline_path_equals_the_general_path(steps):
+    """FrameReceiver's inline path (known frame, good CRC, the next counter) leaves the same
+    results, rejections, counter states and lost counts as decode_frame + CounterCheck alone,
+    over any sequence of frames: counters repeated, skipped, behind; corrupted bytes; extended."""
+    general = C.Codec()
+    for lay in general._layout.values():
+        lay.dec = None  # the general path only
+    fast_rx, slow_rx = C.FrameReceiver(CODEC), C.FrameReceiver(general)
+    for name, counter, corrupt, ext in steps:
+        msg = CODEC.message(name)
+        values = {s.name: (s.minimum if s.minimum is not None else 0) for s in msg.signals
+                  if s.name not in C.E2E_SIGNALS}
+        data = bytearray(CODEC.encode_frame(name, values, counter))
+        if corrupt == 1:
+            data[3] ^= 0x10
+        outs = []
+        for rx in (fast_rx, slow_rx):
+            try:
+                outs.append(rx.receive(msg.frame_id, bytes(data), is_extended=ext and corrupt == 2))
+            except C.FrameError as exc:
+                outs.append(exc.reason)
+        assert outs[0] == outs[1]
+        assert fast_rx.errors == slow_rx.errors
+        a, b = fast_rx.counters[name], slow_rx.counters[name]
+        assert (a.last, a._sync_left, a.lost) == (b.last, b._sync_left, b.lost)
