@@ -481,6 +481,12 @@ class FrameSender:
     def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
         """(arbitration id, data); the counter advances only when encoding succeeded."""
         counter = self.counters[name]
+        lay = self.codec._layout[name]
+        if lay.enc is not None:  # Codec.encode_frame's straight line, inline
+            data = lay.enc(values, counter)
+            if data is not None:
+                self.counters[name] = (counter + 1) % COUNTER_MODULUS
+                return lay.frame_id, data
         data = self.codec.encode_frame(name, values, counter)
         self.counters[name] = (counter + 1) % COUNTER_MODULUS
         return self.codec._layout[name].frame_id, data
