@@ -250,16 +250,18 @@ def encode_ncom_fields(time_ms: int, acc_x: float, acc_y: float, acc_z: float, r
         raise ValueError(f"NCOM time_ms={time_ms} outside uint16")
     if not 0 <= nav_status <= 0xFF or not 0 <= channel <= 0xFF:
         raise ValueError("NCOM nav_status / channel outside uint8")
-    # the usual packet (no INS-invalid field, every value in range): each batch's int24 fields
+    # the usual packet (every field finite, none INS-invalid, every value in range): each batch's int24 fields
     # packed into one little-endian word (two's complement, as int.to_bytes(signed=True)); anything
     # else takes the field-by-field path below, which also raises the errors
-    if (type(time_ms) is int and type(nav_status) is int and acc_x == acc_x and acc_y == acc_y and acc_z == acc_z
-            and rate_x == rate_x and rate_y == rate_y and rate_z == rate_z and vel_n == vel_n and vel_e == vel_e
-            and vel_d == vel_d and heading == heading and pitch == pitch and roll == roll):
+    if type(time_ms) is int and type(nav_status) is int and math.isfinite(
+            acc_x + acc_y + acc_z + rate_x + rate_y + rate_z + vel_n + vel_e + vel_d + heading + pitch + roll):
         a, w, v, g = ACC_LSB_MPS2, RATE_LSB_RADPS, VEL_LSB_MPS, ANGLE_LSB_RAD
-        raw = (round(acc_x / a), round(acc_y / a), round(acc_z / a), round(rate_x / w), round(rate_y / w),
-               round(rate_z / w), round(vel_n / v), round(vel_e / v), round(vel_d / v), round(heading / g),
-               round(pitch / g), round(roll / g))
+        try:
+            raw = (round(acc_x / a), round(acc_y / a), round(acc_z / a), round(rate_x / w), round(rate_y / w),
+                   round(rate_z / w), round(vel_n / v), round(vel_e / v), round(vel_d / v), round(heading / g),
+                   round(pitch / g), round(roll / g))
+        except OverflowError:  # a quotient beyond the floats: the field-by-field path says which
+            raw = (INT24_MAX + 1,)
         if -INT24_MAX <= min(raw) and max(raw) <= INT24_MAX:
             m = 0xFFFFFF
             r0, r1, r2, r3, r4, r5, r6, r7, r8, r9, r10, r11 = raw
@@ -325,14 +327,23 @@ def decode_ncom(buf: bytes | bytearray | memoryview, *, strict: bool = False) ->
     if strict and not valid_s:
         raise NcomError("checksum3")
 
+    u = _I32.unpack_from  # _get24, inline: the int32 ending with the field, shifted down a byte
+    inv = INT24_INVALID
     if valid_b:
         lat, lon, alt = _LLA.unpack_from(buf, I_LAT)
-        vn = _get24(buf, I_VEL + 0, VEL_LSB_MPS)
-        ve = _get24(buf, I_VEL + 3, VEL_LSB_MPS)
-        vd = _get24(buf, I_VEL + 6, VEL_LSB_MPS)
-        hdg = _get24(buf, I_ANG + 0, ANGLE_LSB_RAD)
-        pitch = _get24(buf, I_ANG + 3, ANGLE_LSB_RAD)
-        roll = _get24(buf, I_ANG + 6, ANGLE_LSB_RAD)
+        v, g = VEL_LSB_MPS, ANGLE_LSB_RAD
+        r = u(buf, I_VEL - 1)[0] >> 8
+        vn = _NAN if r == inv else r * v
+        r = u(buf, I_VEL + 2)[0] >> 8
+        ve = _NAN if r == inv else r * v
+        r = u(buf, I_VEL + 5)[0] >> 8
+        vd = _NAN if r == inv else r * v
+        r = u(buf, I_ANG - 1)[0] >> 8
+        hdg = _NAN if r == inv else r * g
+        r = u(buf, I_ANG + 2)[0] >> 8
+        pitch = _NAN if r == inv else r * g
+        r = u(buf, I_ANG + 5)[0] >> 8
+        roll = _NAN if r == inv else r * g
     else:
         lat = lon = alt = vn = ve = vd = hdg = pitch = roll = _NAN
     if valid_s:
@@ -341,14 +352,27 @@ def decode_ncom(buf: bytes | bytearray | memoryview, *, strict: bool = False) ->
     else:
         channel, status = -1, b""
 
+    a, w = ACC_LSB_MPS2, RATE_LSB_RADPS
+    r = u(buf, I_ACC - 1)[0] >> 8
+    ax = _NAN if r == inv else r * a
+    r = u(buf, I_ACC + 2)[0] >> 8
+    ay = _NAN if r == inv else r * a
+    r = u(buf, I_ACC + 5)[0] >> 8
+    az = _NAN if r == inv else r * a
+    r = u(buf, I_RATE - 1)[0] >> 8
+    wx = _NAN if r == inv else r * w
+    r = u(buf, I_RATE + 2)[0] >> 8
+    wy = _NAN if r == inv else r * w
+    r = u(buf, I_RATE + 5)[0] >> 8
+    wz = _NAN if r == inv else r * w
     return NcomPacket(
         time_ms=_H.unpack_from(buf, I_TIME)[0],
-        acc_x_mps2=_get24(buf, I_ACC + 0, ACC_LSB_MPS2),
-        acc_y_mps2=_get24(buf, I_ACC + 3, ACC_LSB_MPS2),
-        acc_z_mps2=_get24(buf, I_ACC + 6, ACC_LSB_MPS2),
-        rate_x_radps=_get24(buf, I_RATE + 0, RATE_LSB_RADPS),
-        rate_y_radps=_get24(buf, I_RATE + 3, RATE_LSB_RADPS),
-        rate_z_radps=_get24(buf, I_RATE + 6, RATE_LSB_RADPS),
+        acc_x_mps2=ax,
+        acc_y_mps2=ay,
+        acc_z_mps2=az,
+        rate_x_radps=wx,
+        rate_y_radps=wy,
+        rate_z_radps=wz,
         nav_status=buf[I_NAV],
         lat_rad=lat,
         lon_rad=lon,
