@@ -61,4 +61,41 @@ def _use_source_keyed_numba_cache() -> None:
         config.CACHE_DIR = str(folder)
 
 
+def _preload_scipy_blas_capsules() -> None:
+    """Load scipy's `cython_blas` extension module by itself, ahead of numba.
+
+    numba's first compile or cache load (its CPU target's registries) checks for a BLAS with
+    `import scipy.linalg.cython_blas`, which runs all of `scipy.linalg/__init__` (and through it
+    scipy's array-API layer and numpy.f2py): ~0.2 s of every process start (each service, each
+    sweep worker, every `driftgate sim`), for a package none of the in-car code or the lockstep
+    simulator uses. With the extension module already in sys.modules numba finds what it needs
+    (the same capsules: np.dot and friends keep working inside njit code), and a later
+    `import scipy.linalg` (scipy.optimize for a new mission) imports the package as usual.
+    Anything unexpected (no scipy, another layout): nothing is done."""
+    if "scipy.linalg" in sys.modules or "scipy.linalg.cython_blas" in sys.modules:
+        return
+    try:
+        spec = importlib.util.find_spec("scipy")
+        if spec is None or not spec.submodule_search_locations:
+            return
+        found = [p for loc in spec.submodule_search_locations for p in Path(loc, "linalg").glob("cython_blas.*")
+                 if p.suffix in (".so", ".pyd")]
+        if len(found) != 1:
+            return
+        blas = importlib.util.spec_from_file_location("scipy.linalg.cython_blas", found[0])
+        if blas is None or blas.loader is None:
+            return
+        mod = importlib.util.module_from_spec(blas)
+        sys.modules[blas.name] = mod
+        try:
+            blas.loader.exec_module(mod)
+        except BaseException:
+            del sys.modules[blas.name]
+            raise
+    except Exception:  # never let a start-up shortcut stop the program
+        return
+
+
 _use_source_keyed_numba_cache()
+if os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0"):
+    _preload_scipy_blas_capsules()
