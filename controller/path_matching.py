@@ -195,6 +195,15 @@ def interp_ref(ss, cols, s, idx, out):
 
 
 @njit(cache=True)
+def match_interp(ss, xs, ys, psis, cols, x, y, course_angle, s_prev, window_m, out):
+    """`match` then `interp_ref` into out, in one call (a matcher's usual step): returns
+    (s, e, idx, psi_ref, dphi) with psi_ref = wrap(out[REF_PSI]), dphi = wrap(course - out[REF_PSI])."""
+    s, e, idx = match(ss, xs, ys, psis, x, y, s_prev, window_m)
+    interp_ref(ss, cols, s, idx, out)
+    return s, e, idx, wrap_angle(out[REF_PSI]), wrap_angle(course_angle - out[REF_PSI])
+
+
+@njit(cache=True)
 def interp_column(ss, col, s):
     """Linear interpolation of one column at s (clamped to the path)."""
     n = ss.shape[0]
@@ -266,23 +275,25 @@ class PathMatcher:
         self.done = False
 
     def update(self, x: float, y: float, course_angle: float) -> MatchResult:
+        o = self._out
         if self.s_prev is None:
             s, e, idx = match_global(self._ss, self._xs, self._ys, self._psis, float(x), float(y),
                                      float(course_angle), self.global_tol_m)
-        else:
-            s, e, idx = match(self._ss, self._xs, self._ys, self._psis, float(x), float(y),
-                              self.s_prev, self.window_m)
+            interp_ref(self._ss, self._cols, s, idx, o)
+            psi_ref = wrap_angle(o[REF_PSI])
+            dphi = wrap_angle(float(course_angle) - o[REF_PSI])
+        else:  # the usual step: one call (the same operations)
+            s, e, idx, psi_ref, dphi = match_interp(self._ss, self._xs, self._ys, self._psis, self._cols, float(x),
+                                                    float(y), float(course_angle), self.s_prev, self.window_m, o)
         self.s_prev = s
         if s >= self.s_end - self.done_tol_m:
             self.done = True
-        o = self._out
-        interp_ref(self._ss, self._cols, s, idx, o)
-        psi_ref = wrap_angle(o[REF_PSI])
+        r = o.tolist()
         return MatchResult(
-            s=float(s), e=float(e), dphi=float(wrap_angle(float(course_angle) - o[REF_PSI])),
-            kappa=float(o[REF_KAPPA]), beta_ref=float(o[REF_BETA]), r_ref=float(o[REF_R]),
-            V_ref=float(o[REF_V]), psi_ref=float(psi_ref), idx=int(idx),
-            segment_id=int(o[REF_SEG]), in_drift=bool(o[REF_DRIFT] > 0.5),
-            progress_done=self.done, a_ref=float(o[REF_A]), dbeta_ref_ds=float(o[REF_DBETA]),
-            lap=int(o[REF_LAP]),
+            s=float(s), e=float(e), dphi=float(dphi),
+            kappa=r[REF_KAPPA], beta_ref=r[REF_BETA], r_ref=r[REF_R],
+            V_ref=r[REF_V], psi_ref=float(psi_ref), idx=int(idx),
+            segment_id=int(r[REF_SEG]), in_drift=r[REF_DRIFT] > 0.5,
+            progress_done=self.done, a_ref=r[REF_A], dbeta_ref_ds=r[REF_DBETA],
+            lap=int(r[REF_LAP]),
         )
