@@ -55,6 +55,118 @@ from .stanley import StanleyController
 from driftgate.mission.trajectory import SEG_ENTRY, SEG_EXIT, Trajectory
 from .wheel_speed import WheelSpeedGains, wheel_speed_torque
 
+from numba import njit
+
+# --- the drift step after the friction estimate, in one numba call ------------------------------
+# (the same operations, in the same order, as the Python it replaced: comparisons written out with
+# Python's min/max semantics, so every result is bit-identical; `DriftController._tail` packs the
+# constants once)
+T_R, T_B, T_TR, T_MU_MODEL, T_VLOW, T_MU_R, T_FMAX, T_DOMEGA, T_KAPPA_MIN = range(9)
+T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER = range(9, 15)
+T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE = range(15, 23)
+N_TAIL = 23
+# tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
+S_PREV_OK, S_PREV, S_DOT = range(3)
+
+
+@njit(cache=True)
+def _pmin(a, b):  # Python's min(a, b)
+    return b if b < a else a
+
+
+@njit(cache=True)
+def _pmax(a, b):  # Python's max(a, b)
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _intersect_nb(lo1, hi1, lo2, hi2):
+    """`_intersect` (Python's min/max semantics)."""
+    lo, hi = _pmax(lo1, lo2), _pmin(hi1, hi2)
+    if hi >= lo:
+        return lo, hi
+    p = hi2 if hi2 < lo1 else lo2
+    return p, p
+
+
+@njit(cache=True)
+def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kappa, rdot_des, phidot_des,
+               last_delta):
+    """The drift step from the estimated friction on: the NMI's rear force, the thrust-angle range
+    (drivetrain limits, Delta-omega constraint, kappa_min), the NMI, the slip mapping and the
+    wheel-speed loop. Writes ctx, sol and the state st; returns
+    (delta, tau, gamma, fxr, omega_des, status)."""
+    R = pp[T_R]
+    b = pp[T_B]
+    tr = pp[T_TR]
+    mu_model = pp[T_MU_MODEL]
+    v_low = pp[T_VLOW]
+    if pp[T_REAR_MF] != 0.0:
+        _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        ctx[nmi.N_MUFR] = (mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0) * f_pred
+    else:
+        ctx[nmi.N_MUFR] = mu_r * (fz[2] + fz[3])
+    ctx[nmi.N_V] = V
+    ctx[nmi.N_BETA] = beta
+    ctx[nmi.N_R] = r
+    ctx[nmi.N_FZFL] = fz[0]
+    ctx[nmi.N_FZFR] = fz[1]
+    glo, ghi = -0.5 * math.pi, 0.5 * math.pi
+    ccw = beta_ref < 0.0 or (beta_ref == 0.0 and kappa >= 0.0)
+    F = ctx[nmi.N_MUFR]
+    f_max = pp[T_FMAX]
+    if F > f_max > 0.0:
+        c = math.acos(f_max / F)
+        if ccw:
+            glo = c
+        else:
+            ghi = -c
+    use_mf = pp[T_USE_MF] != 0.0
+    if pp[T_DW] != 0.0:
+        if use_mf:
+            lo, hi = gamma_interval_mf(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        else:
+            lo, hi = gamma_interval_for_domega(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3])
+        glo, ghi = _intersect_nb(glo, ghi, lo, hi)
+    kappa_min = pp[T_KAPPA_MIN]
+    if kappa_min > 0.0:
+        w_min = V * math.cos(beta) * (1.0 + kappa_min) / R
+        if use_mf:
+            g_min, _ = rear_force_angle(w_min, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        else:
+            g_min = gamma_for_omega_tsm(w_min, V, beta, r, b, tr, R, fz[2], fz[3])
+        if ccw:
+            glo, ghi = _intersect_nb(glo, ghi, -0.5 * math.pi, g_min)
+        else:
+            glo, ghi = _intersect_nb(glo, ghi, g_min, 0.5 * math.pi)
+    ctx[nmi.N_GLO] = glo
+    ctx[nmi.N_GHI] = ghi
+    status = nmi.nmi_solve(ctx, tp, rdot_des, phidot_des, last_delta, sol)
+    delta = sol[nmi.O_DELTA]
+    gamma = sol[nmi.O_GAMMA] if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
+    fxr = sol[nmi.O_FXR] if status != nmi.STATUS_NO_SOLUTION else 0.0
+    if use_mf:
+        omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+    else:
+        omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, fz[2], fz[3])
+    dt = 0.01
+    if st[S_PREV_OK] == 0.0 or pp[T_OMEGA_DOT_FF] == 0.0:
+        omega_des_dot = 0.0
+    else:
+        raw = (omega_des - st[S_PREV]) / dt
+        raw = _pmax(_pmin(raw, pp[T_OMEGA_DOT_MAX]), -pp[T_OMEGA_DOT_MAX])
+        filt = pp[T_OMEGA_DOT_FILTER]
+        a = dt / (dt + filt) if filt > 0.0 else 1.0
+        omega_des_dot = st[S_DOT] + a * (raw - st[S_DOT])
+    st[S_DOT] = omega_des_dot
+    st[S_PREV] = omega_des
+    st[S_PREV_OK] = 1.0
+    tau = wheel_speed_torque(
+        omega_des, omega_des_dot, omega, fxr, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
+        pp[T_TQ_MIN], pp[T_TQ_MAX], pp[T_POWER_MAX], pp[T_IDLE],
+    )
+    return delta, tau, gamma, fxr, omega_des, status
+
 
 class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ied: IedGains = IedGains()
@@ -140,6 +252,8 @@ class DriftController:
         )
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
+        self._tail = self._pack_tail()
+        self._tail_state = np.zeros(3)
         c = vp.chassis
         self.ctx[nmi.N_A] = c.cg_to_front_axle_m
         self.ctx[nmi.N_B] = c.cg_to_rear_axle_m
@@ -158,12 +272,41 @@ class DriftController:
         self.seq = 0
         self._t_prev: float | None = None
         self._fb_bad_since: float | None = None  # INS time of the first step with invalid feedback
-        self._omega_des_prev: float | None = None
         self._last_delta = 0.0
-        self._omega_des_dot = 0.0
         self._beta_int = 0.0
         self.last_match = None
         self.x_pred = np.zeros(9)
+
+    def _pack_tail(self) -> np.ndarray:
+        """The constants of `drift_tail` (from the vehicle, the gains and the switches)."""
+        g, vp = self.g, self.vp
+        dt_ = vp.drivetrain
+        R = vp.wheels.wheel_radius_m
+        pp = np.zeros(N_TAIL)
+        pp[T_R] = R
+        pp[T_B] = vp.chassis.cg_to_rear_axle_m
+        pp[T_TR] = vp.chassis.track_rear_m
+        pp[T_MU_MODEL] = self.mu_model
+        pp[T_VLOW] = self.v_low
+        pp[T_MU_R] = self.mu_r
+        pp[T_FMAX] = dt_.drivetrain_efficiency * dt_.drift_gear_ratio * dt_.engine_torque_max_nm / R
+        pp[T_DOMEGA] = g.d_omega_max_radps
+        pp[T_KAPPA_MIN] = g.kappa_min
+        pp[T_REAR_MF] = 1.0 if g.rear_force == "mf" else 0.0
+        pp[T_USE_MF] = 1.0 if g.tsm == "mf" else 0.0
+        pp[T_DW] = 1.0 if self.dw_constraint else 0.0
+        pp[T_OMEGA_DOT_FF] = 1.0 if g.wheel.omega_dot_ff else 0.0
+        pp[T_OMEGA_DOT_MAX] = g.wheel.omega_dot_max
+        pp[T_OMEGA_DOT_FILTER] = g.wheel.omega_dot_filter_s
+        pp[T_IR] = vp.wheels.rear_axle_inertia_kgm2
+        pp[T_ETA] = dt_.drivetrain_efficiency
+        pp[T_GEAR] = dt_.drift_gear_ratio
+        pp[T_K_OMEGA] = g.wheel.k_omega
+        pp[T_TQ_MIN] = dt_.engine_torque_min_nm
+        pp[T_TQ_MAX] = dt_.engine_torque_max_nm
+        pp[T_POWER_MAX] = dt_.engine_power_max_w
+        pp[T_IDLE] = dt_.engine_idle_speed_radps
+        return pp
 
     # -- ControllerCore ------------------------------------------------------------
     def reset(self, ins: InsState, fb: VehicleFeedback) -> None:
@@ -175,8 +318,7 @@ class DriftController:
         self.seq = 0
         self._t_prev = None
         self._fb_bad_since = None
-        self._omega_des_prev = None
-        self._omega_des_dot = 0.0
+        self._tail_state[:] = 0.0  # drift_tail's omega_des filter: no previous value
         self._beta_int = 0.0
         self._last_delta = fb.steer_angle_rad
 
@@ -285,7 +427,6 @@ class DriftController:
                 self._beta_int = min(max(self._beta_int, -lim), lim)
             r_syn += g.k_beta_i * self._beta_int
             rdot_des += ig.k_r * g.k_beta_i * self._beta_int
-        ctx = self.ctx
         fzr = self.fz[2] + self.fz[3]
         R = vp.wheels.wheel_radius_m
         b = vp.chassis.cg_to_rear_axle_m
@@ -302,80 +443,19 @@ class DriftController:
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
             f_model,
         )
-        if g.rear_force == "mf":
-            # the saturated rear force magnitude the NMI inverts with: the controller's MF rear
-            # axle at the predicted state (its slip, its loads) times the estimated surface scale
-            # mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre
-            _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            ctx[nmi.N_MUFR] = (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
-        else:
-            ctx[nmi.N_MUFR] = mu_r * fzr
-        ctx[nmi.N_V] = V
-        ctx[nmi.N_BETA] = beta
-        ctx[nmi.N_R] = r
-        ctx[nmi.N_FZFL] = self.fz[0]
-        ctx[nmi.N_FZFR] = self.fz[1]
-        dt_ = vp.drivetrain
-        # thrust-angle range: drivetrain force limits and the Delta-omega constraint
-        glo, ghi = -0.5 * math.pi, 0.5 * math.pi
-        # drift direction from the reference, not from the measured sideslip (which has the
-        # wrong sign while a drift is being initiated from grip cornering)
-        ccw = m.beta_ref < 0.0 or (m.beta_ref == 0.0 and m.kappa >= 0.0)
-        F = ctx[nmi.N_MUFR]
-        f_max = dt_.drivetrain_efficiency * dt_.drift_gear_ratio * dt_.engine_torque_max_nm / R
-        if F > f_max > 0.0:
-            c = math.acos(f_max / F)
-            glo, ghi = (c, ghi) if ccw else (glo, -c)
-        use_mf = g.tsm == "mf"
-        if self.dw_constraint:
-            if use_mf:
-                lo, hi = gamma_interval_mf(
-                    omega, g.d_omega_max_radps, V, beta, r, b, tr, R, self.fz[2], self.fz[3],
-                    self.tp, self.mu_model, self.v_low,
-                )
-            else:
-                lo, hi = gamma_interval_for_domega(
-                    omega, g.d_omega_max_radps, V, beta, r, b, tr, R, self.fz[2], self.fz[3]
-                )
-            glo, ghi = _intersect(glo, ghi, lo, hi)
-        if g.kappa_min > 0.0:
-            # the NMI assumes a saturated rear axle: do not let the wheel slow towards free
-            # rolling, where the rear tyre regains lateral grip and the drift snaps back
-            w_min = V * math.cos(beta) * (1.0 + g.kappa_min) / R
-            if use_mf:
-                g_min, _ = rear_force_angle(w_min, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            else:
-                g_min = gamma_for_omega_tsm(w_min, V, beta, r, b, tr, R, self.fz[2], self.fz[3])
-            if ccw:
-                glo, ghi = _intersect(glo, ghi, -0.5 * math.pi, g_min)
-            else:
-                glo, ghi = _intersect(glo, ghi, g_min, 0.5 * math.pi)
-        ctx[nmi.N_GLO] = glo
-        ctx[nmi.N_GHI] = ghi
-        status = nmi.nmi_solve(ctx, self.tp, rdot_des, phidot_des, self._last_delta, self.sol)
+        # the saturated rear force magnitude the NMI inverts with (g.rear_force == "mf": the
+        # controller's MF rear axle at the predicted state (its slip, its loads) times the estimated
+        # surface scale mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre;
+        # "constant": mu_r_hat F_zr); the thrust-angle range: drivetrain force limits and the
+        # Delta-omega constraint, and kappa_min (the NMI assumes a saturated rear axle: the wheel
+        # must not slow towards free rolling, where the rear tyre regains lateral grip and the
+        # drift snaps back); the drift direction from the reference, not from the measured
+        # sideslip (which has the wrong sign while a drift is being initiated from grip cornering);
+        # then the NMI, the slip mapping and the wheel-speed loop: drift_tail, one numba call
+        delta, tau, gamma, fxr, omega_des, status = drift_tail(
+            self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
+            m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)
         sol = self.sol
-        delta = float(sol[nmi.O_DELTA])
-        gamma = float(sol[nmi.O_GAMMA]) if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
-        fxr = float(sol[nmi.O_FXR]) if status != nmi.STATUS_NO_SOLUTION else 0.0
-        if use_mf:
-            omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-        else:
-            omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, self.fz[2], self.fz[3])
-        dt = 0.01
-        if self._omega_des_prev is None or not g.wheel.omega_dot_ff:
-            omega_des_dot = 0.0
-        else:
-            raw = (omega_des - self._omega_des_prev) / dt
-            raw = max(min(raw, g.wheel.omega_dot_max), -g.wheel.omega_dot_max)
-            a = dt / (dt + g.wheel.omega_dot_filter_s) if g.wheel.omega_dot_filter_s > 0.0 else 1.0
-            omega_des_dot = self._omega_des_dot + a * (raw - self._omega_des_dot)
-        self._omega_des_dot = omega_des_dot
-        self._omega_des_prev = omega_des
-        tau = wheel_speed_torque(
-            omega_des, omega_des_dot, omega, fxr, R, vp.wheels.rear_axle_inertia_kgm2,
-            dt_.drivetrain_efficiency, dt_.drift_gear_ratio, g.wheel.k_omega,
-            dt_.engine_torque_min_nm, dt_.engine_torque_max_nm, dt_.engine_power_max_w, dt_.engine_idle_speed_radps,
-        )
         V_eq = m.V_ref
         brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if self.use_brake else 0.0
         d = self.debug
