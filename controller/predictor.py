@@ -126,7 +126,7 @@ from driftgate.vehicle.params import (
     VehicleParams,
     pack_chassis,
 )
-from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy, mf_fy, rolling_resistance
+from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy, mf_fy_free_rolling, rolling_resistance
 from driftgate.vehicle.two_track import (
     BRAKE_OMEGA_EPS,
     KAPPA_BOUND,
@@ -218,8 +218,9 @@ def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f, first):
         if i < 2:
             # free rolling front wheel (kappa = 0): the tyre only balances the wheel's rolling
             # resistance torque, F_x = -c_rr F_z (quasi-static limit of the plant's wheel ODE);
-            # its combined-slip Fy is mf_fx_fy's, without the Fx that is not used
-            fyw = mf_fy(tp, f[F_FZ0 + i], kap, alpha, 0.0, mu)
+            # its combined-slip Fy is mf_fx_fy's at kappa = 0 (bit for bit), without the Fx that
+            # is not used and the combined-slip terms that kappa = 0 makes constants
+            fyw = mf_fy_free_rolling(tp, f[F_FZ0 + i], alpha, 0.0, mu)
             fxw = -cp[C_ROLL_RES] * f[F_FZ0 + i] * math.tanh(vxw / (rw * BRAKE_OMEGA_EPS))
         else:
             fxw, fyw = mf_fx_fy(tp, f[F_FZ0 + i], kap, alpha, 0.0, mu)

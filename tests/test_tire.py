@@ -369,3 +369,15 @@ def test_fy_alone_is_the_combined_fy_bit_for_bit(fz, kappa, alpha, gamma, mu, wh
     fy = T.mf_fy(tp, fz, kappa, alpha, gamma, mu)
     want = T.mf_fx_fy(tp, fz, kappa, alpha, gamma, mu)[1]
     assert fy == want or (math.isnan(fy) and math.isnan(want))
+
+
+@settings(max_examples=500, deadline=None)
+@given(fz=st.floats(-100.0, 12000.0), alpha=st.one_of(st.floats(-1.6, 1.6), st.sampled_from([0.0, -0.0])),
+       gamma=st.sampled_from([0.0, -0.0, 0.02]), mu=st.floats(-0.1, 1.5), which=st.sampled_from(["combined", "pure"]))
+def test_free_rolling_fy_is_the_combined_fy_at_zero_slip_bit_for_bit(fz, alpha, gamma, mu, which):
+    """mf_fy_free_rolling (the predictor's free-rolling front wheels) is mf_fx_fy's Fy at
+    kappa = 0 exactly, the sign of a zero force included."""
+    tp = _TP_AMG if which == "combined" else _TP_PURE
+    fy = T.mf_fy_free_rolling(tp, fz, alpha, gamma, mu)
+    want = T.mf_fx_fy(tp, fz, 0.0, alpha, gamma, mu)[1]
+    assert (fy == want and math.copysign(1.0, fy) == math.copysign(1.0, want)) or (math.isnan(fy) and math.isnan(want))

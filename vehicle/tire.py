@@ -619,6 +619,40 @@ def mf_fy(tp, fz, kappa, alpha, gamma, mu):
 
 
 @njit(cache=True, fastmath=False)
+def mf_fy_free_rolling(tp, fz, alpha, gamma, mu):
+    """`mf_fx_fy(tp, fz, 0.0, alpha, gamma, mu)`'s Fy, bit for bit, for a free-rolling wheel
+    (kappa = 0), with the combined-slip terms that kappa = 0 makes exact constants taken as
+    such: Gyk(kappa = 0) = 1 (its argument and its normaliser are the same number), and
+    SVyk(kappa = 0) = Dvyk sin(RVY5 atan(RVY6 * 0)) is a zero whose sign is that of
+    Dvyk * RVY5 * RVY6 * 0 (atan and sin keep a signed zero; Dvyk's sqrt only scales a finite
+    number). Falls back to `mf_fy` if the file's kappa range excludes 0."""
+    if fz <= 0.0:
+        return 0.0
+    if mu < 0.0:
+        mu = 0.0
+    k = _clamp(0.0, tp[T_KPUMIN], tp[T_KPUMAX])
+    if k != 0.0:
+        return mf_fy(tp, fz, 0.0, alpha, gamma, mu)
+    dfz = (fz - tp[T_FZ0P]) * tp[T_INV_FZ0P]
+    a = _clamp(tp[T_ALPHA_SIGN] * alpha, tp[T_ALPMIN], tp[T_ALPMAX])
+    g = _clamp(tp[T_GAMMA_SIGN] * gamma, tp[T_CAMMIN], tp[T_CAMMAX])
+    fy = 0.0
+    if tp[T_USE_FY] != 0.0:
+        fy0, muy = _fy0(tp, fz, dfz, a, g, mu)
+        if tp[T_COMBINED] != 0.0:
+            if tp[T_RVY6] == 0.0 or tp[T_LVYKA] == 0.0:
+                svyk = 0.0
+            else:
+                svyk = muy * fz * (tp[T_RVY1] + tp[T_RVY2] * dfz + tp[T_RVY3] * g) * (
+                    tp[T_RVY5] * (tp[T_RVY6] * k)) * tp[T_LVYKA]
+            fy = fy0 + svyk
+        else:
+            fy = fy0
+        fy *= tp[T_FY_SIGN]
+    return fy
+
+
+@njit(cache=True, fastmath=False)
 def mf_fx_pure(tp, fz, kappa, gamma, mu):
     """Pure longitudinal slip force Fx0 [N] (alpha = 0, no combined weighting)."""
     if fz <= 0.0:
