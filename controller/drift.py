@@ -89,6 +89,44 @@ def _intersect_nb(lo1, hi1, lo2, hi2):
     return p, p
 
 
+H_KE, H_KEDOT, H_KBETA, H_KR, H_COS_MIN, H_V_MIN, H_KBI, H_BI_LIMIT, H_SCALE = range(9)
+N_HEAD = 9
+
+
+@njit(cache=True)
+def drift_head(cp, tp, fz, ss, dr_ds, hp, pp, hs, ax, ay, s, dbeta_ds, e, dphi, beta, r, V, kappa, beta_ref,
+               omega_present, speed_meas, beta_meas, r_meas):
+    """The drift step up to the friction estimate: the wheel loads (into fz), the imposed error
+    dynamics with the sideslip integral (its state in hs[0]) and, in the "scale" friction mode,
+    the model's rear force magnitude at the measured state. Returns
+    (phi_dot_des, r_dot_des, r_syn, f_model, F_zr)."""
+    wheel_loads(cp, ax, ay, fz)
+    beta_dot_ref = dbeta_ds * V
+    r_dot_ref = interp_column(ss, dr_ds, s) * V
+    phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
+        e, dphi, beta, r, V, kappa, beta_ref, beta_dot_ref, r_dot_ref,
+        hp[H_KE], hp[H_KEDOT], hp[H_KBETA], hp[H_KR], hp[H_COS_MIN], hp[H_V_MIN],
+    )
+    kbi = hp[H_KBI]
+    if kbi > 0.0:
+        # integral of the sideslip error (driftgate's extension): removes the steady offset that
+        # model mismatch leaves; frozen while the reference sideslip moves (entry, transitions,
+        # exit) and clamped
+        if abs(beta_dot_ref) < 0.05:
+            hs[0] += (beta - beta_ref) * 0.01
+            lim = hp[H_BI_LIMIT] / kbi
+            hs[0] = _pmin(_pmax(hs[0], -lim), lim)
+        r_syn += kbi * hs[0]
+        rdot_des += hp[H_KR] * kbi * hs[0]
+    f_model = 0.0
+    if hp[H_SCALE] != 0.0:
+        # the model's rear force magnitude at the measured state (present wheel speed from the
+        # pre-predictor): the estimate becomes the surface's friction scale
+        _, f_model = rear_force_angle(omega_present, speed_meas, beta_meas, r_meas, pp[T_B], pp[T_TR], pp[T_R],
+                                      fz[2], fz[3], tp, pp[T_MU_MODEL], pp[T_VLOW])
+    return phidot_des, rdot_des, r_syn, f_model, fz[2] + fz[3]
+
+
 @njit(cache=True)
 def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kappa, rdot_des, phidot_des,
                last_delta):
@@ -254,6 +292,10 @@ class DriftController:
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
         self._tail_state = np.zeros(3)
+        ig = self.g.ied
+        self._head = np.array([ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps, self.g.k_beta_i,
+                               self.g.beta_i_limit_radps, 1.0 if self.g.friction.mode == "scale" else 0.0])
+        self._head_state = np.zeros(1)  # the sideslip integral
         c = vp.chassis
         self.ctx[nmi.N_A] = c.cg_to_front_axle_m
         self.ctx[nmi.N_B] = c.cg_to_rear_axle_m
@@ -273,7 +315,6 @@ class DriftController:
         self._t_prev: float | None = None
         self._fb_bad_since: float | None = None  # INS time of the first step with invalid feedback
         self._last_delta = 0.0
-        self._beta_int = 0.0
         self.last_match = None
         self.x_pred = np.zeros(9)
 
@@ -319,7 +360,7 @@ class DriftController:
         self._t_prev = None
         self._fb_bad_since = None
         self._tail_state[:] = 0.0  # drift_tail's omega_des filter: no previous value
-        self._beta_int = 0.0
+        self._head_state[:] = 0.0  # drift_head's sideslip integral
         self._last_delta = fb.steer_angle_rad
 
     def step(self, ins: InsState, fb: VehicleFeedback) -> ControlCommand:
@@ -407,38 +448,10 @@ class DriftController:
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
         g = self.g
-        ig = g.ied
-        vp = self.vp
-        cp = self.cp
-        wheel_loads(cp, ins.ax_mps2, ins.ay_mps2, self.fz)
-        beta_dot_ref = m.dbeta_ref_ds * V
-        r_dot_ref = interp_column(self._ss, self._dr_ds, m.s) * V
-        phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
-            m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref, beta_dot_ref, r_dot_ref,
-            ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps,
-        )
-        if g.k_beta_i > 0.0:
-            # integral of the sideslip error (driftgate's extension): removes the steady
-            # offset that model mismatch leaves; frozen while the reference sideslip moves
-            # (entry, transitions, exit) and clamped
-            if abs(beta_dot_ref) < 0.05:
-                self._beta_int += (beta - m.beta_ref) * 0.01
-                lim = g.beta_i_limit_radps / g.k_beta_i
-                self._beta_int = min(max(self._beta_int, -lim), lim)
-            r_syn += g.k_beta_i * self._beta_int
-            rdot_des += ig.k_r * g.k_beta_i * self._beta_int
-        fzr = self.fz[2] + self.fz[3]
-        R = vp.wheels.wheel_radius_m
-        b = vp.chassis.cg_to_rear_axle_m
-        tr = vp.chassis.track_rear_m
-        f_model = 0.0
-        if g.friction.mode == "scale":
-            # the model's rear force magnitude at the measured state (present wheel speed
-            # from the pre-predictor): the estimate becomes the surface's friction scale
-            _, f_model = rear_force_angle(
-                self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, b, tr, R,
-                self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low,
-            )
+        phidot_des, rdot_des, r_syn, f_model, fzr = drift_head(
+            self.cp, self.tp, self.fz, self._ss, self._dr_ds, self._head, self._tail, self._head_state,
+            ins.ax_mps2, ins.ay_mps2, m.s, m.dbeta_ref_ds, m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref,
+            self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps)
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
             f_model,
