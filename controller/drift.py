@@ -58,6 +58,158 @@ from .stanley import StanleyController
 from driftgate.mission.trajectory import SEG_ENTRY, SEG_EXIT, Trajectory
 from .wheel_speed import WheelSpeedGains, wheel_speed_torque
 
+from numba import njit
+
+# --- the drift step after the friction estimate, in one numba call ------------------------------
+# (the same operations, in the same order, as the Python it replaced: comparisons written out with
+# Python's min/max semantics, so every result is bit-identical; `DriftController._tail` packs the
+# constants once)
+T_R, T_B, T_TR, T_MU_MODEL, T_VLOW, T_MU_R, T_FMAX, T_DOMEGA, T_KAPPA_MIN = range(9)
+T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER = range(9, 15)
+T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE, T_MARGIN = range(15, 24)
+N_TAIL = 24
+# tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
+S_PREV_OK, S_PREV, S_DOT = range(3)
+
+
+@njit(cache=True)
+def _pmin(a, b):  # Python's min(a, b)
+    return b if b < a else a
+
+
+@njit(cache=True)
+def _pmax(a, b):  # Python's max(a, b)
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _intersect_nb(lo1, hi1, lo2, hi2):
+    """`_intersect` (Python's min/max semantics)."""
+    lo, hi = _pmax(lo1, lo2), _pmin(hi1, hi2)
+    if hi >= lo:
+        return lo, hi
+    p = hi2 if hi2 < lo1 else lo2
+    return p, p
+
+
+H_KE, H_KEDOT, H_KBETA, H_KR, H_COS_MIN, H_V_MIN, H_KBI, H_BI_LIMIT, H_SCALE = range(9)
+N_HEAD = 9
+
+
+@njit(cache=True)
+def drift_head(cp, tp, fz, ss, dr_ds, hp, pp, hs, ax, ay, s, dbeta_ds, e, dphi, beta, r, V, kappa, beta_ref,
+               omega_present, speed_meas, beta_meas, r_meas, k_ref):
+    """The drift step up to the friction estimate: the wheel loads (into fz), the imposed error
+    dynamics with the sideslip integral (its state in hs[0]) on the reference scaled by k_ref (the
+    friction-adaptive reference) and, in the "scale" friction mode, the model's rear force
+    magnitude and the yaw moment of its longitudinal forces at the measured state (the friction
+    estimator's force balance). Returns (phi_dot_des, r_dot_des, r_syn, f_model, mz_model, F_zr)."""
+    wheel_loads(cp, ax, ay, fz)
+    beta_dot_ref = dbeta_ds * V
+    r_dot_ref = k_ref * interp_column(ss, dr_ds, s) * V
+    phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
+        e, dphi, beta, r, V, kappa, beta_ref, beta_dot_ref, r_dot_ref,
+        hp[H_KE], hp[H_KEDOT], hp[H_KBETA], hp[H_KR], hp[H_COS_MIN], hp[H_V_MIN],
+    )
+    kbi = hp[H_KBI]
+    if kbi > 0.0:
+        # integral of the sideslip error (driftgate's extension): removes the steady offset that
+        # model mismatch leaves; frozen while the reference sideslip moves (entry, transitions,
+        # exit) and clamped
+        if abs(beta_dot_ref) < 0.05:
+            hs[0] += (beta - beta_ref) * 0.01
+            lim = hp[H_BI_LIMIT] / kbi
+            hs[0] = _pmin(_pmax(hs[0], -lim), lim)
+        r_syn += kbi * hs[0]
+        rdot_des += hp[H_KR] * kbi * hs[0]
+    f_model = 0.0
+    mz_model = 0.0
+    if hp[H_SCALE] != 0.0:
+        # the model's rear force magnitude at the measured state (present wheel speed from the
+        # pre-predictor): the estimate becomes the surface's friction scale
+        f_model, mz_model = rear_force_and_moment(omega_present, speed_meas, beta_meas, r_meas, pp[T_B], pp[T_TR],
+                                                  pp[T_R], fz[2], fz[3], tp, pp[T_MU_MODEL], pp[T_VLOW])
+    return phidot_des, rdot_des, r_syn, f_model, mz_model, fz[2] + fz[3]
+
+
+@njit(cache=True)
+def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kappa, rdot_des, phidot_des,
+               last_delta):
+    """The drift step from the estimated friction on: the NMI's rear force, the thrust-angle range
+    (drivetrain limits, Delta-omega constraint, kappa_min), the NMI, the slip mapping and the
+    wheel-speed loop. Writes ctx, sol and the state st; returns
+    (delta, tau, gamma, fxr, omega_des, status)."""
+    R = pp[T_R]
+    b = pp[T_B]
+    tr = pp[T_TR]
+    mu_model = pp[T_MU_MODEL]
+    v_low = pp[T_VLOW]
+    if pp[T_REAR_MF] != 0.0:
+        _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        ctx[nmi.N_MUFR] = pp[T_MARGIN] * (mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0) * f_pred
+    else:
+        ctx[nmi.N_MUFR] = pp[T_MARGIN] * mu_r * (fz[2] + fz[3])
+    ctx[nmi.N_V] = V
+    ctx[nmi.N_BETA] = beta
+    ctx[nmi.N_R] = r
+    ctx[nmi.N_FZFL] = fz[0]
+    ctx[nmi.N_FZFR] = fz[1]
+    glo, ghi = -0.5 * math.pi, 0.5 * math.pi
+    ccw = beta_ref < 0.0 or (beta_ref == 0.0 and kappa >= 0.0)
+    F = ctx[nmi.N_MUFR]
+    f_max = pp[T_FMAX]
+    if F > f_max > 0.0:
+        c = math.acos(f_max / F)
+        if ccw:
+            glo = c
+        else:
+            ghi = -c
+    use_mf = pp[T_USE_MF] != 0.0
+    if pp[T_DW] != 0.0:
+        if use_mf:
+            lo, hi = gamma_interval_mf(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        else:
+            lo, hi = gamma_interval_for_domega(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3])
+        glo, ghi = _intersect_nb(glo, ghi, lo, hi)
+    kappa_min = pp[T_KAPPA_MIN]
+    if kappa_min > 0.0:
+        w_min = V * math.cos(beta) * (1.0 + kappa_min) / R
+        if use_mf:
+            g_min, _ = rear_force_angle(w_min, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        else:
+            g_min = gamma_for_omega_tsm(w_min, V, beta, r, b, tr, R, fz[2], fz[3])
+        if ccw:
+            glo, ghi = _intersect_nb(glo, ghi, -0.5 * math.pi, g_min)
+        else:
+            glo, ghi = _intersect_nb(glo, ghi, g_min, 0.5 * math.pi)
+    ctx[nmi.N_GLO] = glo
+    ctx[nmi.N_GHI] = ghi
+    status = nmi.nmi_solve(ctx, tp, rdot_des, phidot_des, last_delta, sol)
+    delta = sol[nmi.O_DELTA]
+    gamma = sol[nmi.O_GAMMA] if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
+    fxr = sol[nmi.O_FXR] if status != nmi.STATUS_NO_SOLUTION else 0.0
+    if use_mf:
+        omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+    else:
+        omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, fz[2], fz[3])
+    dt = 0.01
+    if st[S_PREV_OK] == 0.0 or pp[T_OMEGA_DOT_FF] == 0.0:
+        omega_des_dot = 0.0
+    else:
+        raw = (omega_des - st[S_PREV]) / dt
+        raw = _pmax(_pmin(raw, pp[T_OMEGA_DOT_MAX]), -pp[T_OMEGA_DOT_MAX])
+        filt = pp[T_OMEGA_DOT_FILTER]
+        a = dt / (dt + filt) if filt > 0.0 else 1.0
+        omega_des_dot = st[S_DOT] + a * (raw - st[S_DOT])
+    st[S_DOT] = omega_des_dot
+    st[S_PREV] = omega_des
+    st[S_PREV_OK] = 1.0
+    tau = wheel_speed_torque(
+        omega_des, omega_des_dot, omega, fxr, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
+        pp[T_TQ_MIN], pp[T_TQ_MAX], pp[T_POWER_MAX], pp[T_IDLE],
+    )
+    return delta, tau, gamma, fxr, omega_des, status
+
 
 class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ied: IedGains = IedGains()
@@ -173,6 +325,12 @@ class DriftController:
             self.mu_est.reset()
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
+        self._tail = self._pack_tail()
+        self._tail_state = np.zeros(3)
+        ig = self.g.ied
+        self._head = np.array([ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps, self.g.k_beta_i,
+                               self.g.beta_i_limit_radps, 1.0 if self.g.friction.mode == "scale" else 0.0])
+        self._head_state = np.zeros(1)  # the sideslip integral
         c = vp.chassis
         self.ctx[nmi.N_A] = c.cg_to_front_axle_m
         self.ctx[nmi.N_B] = c.cg_to_rear_axle_m
@@ -193,16 +351,45 @@ class DriftController:
         self.seq = 0
         self._t_prev: float | None = None
         self._fb_bad_since: float | None = None  # INS time of the first step with invalid feedback
-        self._omega_des_prev: float | None = None
         self._last_delta = 0.0
-        self._omega_des_dot = 0.0
-        self._beta_int = 0.0
         self._nmi_ok_t: float | None = None  # the last drift step whose NMI found a solution
         self._mu_ok_t: float | None = None  # the last drift step with the grip estimate above collapse
         self._in_grip = False  # RECOVERY: the sideslip was caught, the stop phase
         self.recovery_reason = ""  # why the last RECOVERY began
         self.last_match = None
         self.x_pred = np.zeros(9)
+
+    def _pack_tail(self) -> np.ndarray:
+        """The constants of `drift_tail` (from the vehicle, the gains and the switches)."""
+        g, vp = self.g, self.vp
+        dt_ = vp.drivetrain
+        R = vp.wheels.wheel_radius_m
+        pp = np.zeros(N_TAIL)
+        pp[T_R] = R
+        pp[T_B] = vp.chassis.cg_to_rear_axle_m
+        pp[T_TR] = vp.chassis.track_rear_m
+        pp[T_MU_MODEL] = self.mu_model
+        pp[T_VLOW] = self.v_low
+        pp[T_MU_R] = self.mu_r
+        pp[T_FMAX] = dt_.drivetrain_efficiency * dt_.drift_gear_ratio * dt_.engine_torque_max_nm / R
+        pp[T_DOMEGA] = g.d_omega_max_radps
+        pp[T_KAPPA_MIN] = g.kappa_min
+        pp[T_REAR_MF] = 1.0 if g.rear_force == "mf" else 0.0
+        pp[T_USE_MF] = 1.0 if g.tsm == "mf" else 0.0
+        pp[T_DW] = 1.0 if self.dw_constraint else 0.0
+        pp[T_OMEGA_DOT_FF] = 1.0 if g.wheel.omega_dot_ff else 0.0
+        pp[T_OMEGA_DOT_MAX] = g.wheel.omega_dot_max
+        pp[T_OMEGA_DOT_FILTER] = g.wheel.omega_dot_filter_s
+        pp[T_IR] = vp.wheels.rear_axle_inertia_kgm2
+        pp[T_ETA] = dt_.drivetrain_efficiency
+        pp[T_GEAR] = dt_.drift_gear_ratio
+        pp[T_K_OMEGA] = g.wheel.k_omega
+        pp[T_TQ_MIN] = dt_.engine_torque_min_nm
+        pp[T_TQ_MAX] = dt_.engine_torque_max_nm
+        pp[T_POWER_MAX] = dt_.engine_power_max_w
+        pp[T_IDLE] = dt_.engine_idle_speed_radps
+        pp[T_MARGIN] = g.rear_force_margin
+        return pp
 
     # -- ControllerCore ------------------------------------------------------------
     def reset(self, ins: InsState, fb: VehicleFeedback) -> None:
@@ -215,9 +402,8 @@ class DriftController:
         self.seq = 0
         self._t_prev = None
         self._fb_bad_since = None
-        self._omega_des_prev = None
-        self._omega_des_dot = 0.0
-        self._beta_int = 0.0
+        self._tail_state[:] = 0.0  # drift_tail's omega_des filter: no previous value
+        self._head_state[:] = 0.0  # drift_head's sideslip integral
         self._nmi_ok_t = self._mu_ok_t = None
         self._in_grip = False
         self.recovery_reason = ""
@@ -339,121 +525,29 @@ class DriftController:
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
         g = self.g
-        ig = g.ied
-        vp = self.vp
-        cp = self.cp
-        wheel_loads(cp, ins.ax_mps2, ins.ay_mps2, self.fz)
-        beta_dot_ref = m.dbeta_ref_ds * V
         k_ref = self.ref_adapt.k  # the friction-adaptive reference: V_ref and r_ref scaled by k
-        r_dot_ref = k_ref * interp_column(self._ss, self._dr_ds, m.s) * V
-        phidot_des, rdot_des, r_syn, _ = imposed_error_dynamics(
-            m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref, beta_dot_ref, r_dot_ref,
-            ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps,
-        )
-        if g.k_beta_i > 0.0:
-            # integral of the sideslip error (driftgate's extension): removes the steady
-            # offset that model mismatch leaves; frozen while the reference sideslip moves
-            # (entry, transitions, exit) and clamped
-            if abs(beta_dot_ref) < 0.05:
-                self._beta_int += (beta - m.beta_ref) * 0.01
-                lim = g.beta_i_limit_radps / g.k_beta_i
-                self._beta_int = min(max(self._beta_int, -lim), lim)
-            r_syn += g.k_beta_i * self._beta_int
-            rdot_des += ig.k_r * g.k_beta_i * self._beta_int
-        ctx = self.ctx
-        fzr = self.fz[2] + self.fz[3]
-        R = vp.wheels.wheel_radius_m
-        b = vp.chassis.cg_to_rear_axle_m
-        tr = vp.chassis.track_rear_m
-        f_model = 0.0
-        mz_model = 0.0
-        if g.friction.mode == "scale":
-            # the model's rear force magnitude at the measured state (present wheel speed
-            # from the pre-predictor): the estimate becomes the surface's friction scale; and the yaw
-            # moment of its longitudinal forces (the estimator's force balance)
-            f_model, mz_model = rear_force_and_moment(
-                self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, b, tr, R,
-                self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low,
-            )
+        phidot_des, rdot_des, r_syn, f_model, mz_model, fzr = drift_head(
+            self.cp, self.tp, self.fz, self._ss, self._dr_ds, self._head, self._tail, self._head_state,
+            ins.ax_mps2, ins.ay_mps2, m.s, m.dbeta_ref_ds, m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref,
+            self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, k_ref)
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
             f_model, fb.brake_torque_nm, mz_model,
         )
-        if g.rear_force == "mf":
-            # the saturated rear force magnitude the NMI inverts with: the controller's MF rear
-            # axle at the predicted state (its slip, its loads) times the estimated surface scale
-            # mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre
-            _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            ctx[nmi.N_MUFR] = g.rear_force_margin * (mu_r / self.mu_r if self.mu_r > 0.0 else 1.0) * f_pred
-        else:
-            ctx[nmi.N_MUFR] = g.rear_force_margin * mu_r * fzr
-        ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
-        ctx[nmi.N_V] = V
-        ctx[nmi.N_BETA] = beta
-        ctx[nmi.N_R] = r
-        ctx[nmi.N_FZFL] = self.fz[0]
-        ctx[nmi.N_FZFR] = self.fz[1]
-        dt_ = vp.drivetrain
-        # thrust-angle range: drivetrain force limits and the Delta-omega constraint
-        glo, ghi = -0.5 * math.pi, 0.5 * math.pi
-        # drift direction from the reference, not from the measured sideslip (which has the
-        # wrong sign while a drift is being initiated from grip cornering)
-        ccw = m.beta_ref < 0.0 or (m.beta_ref == 0.0 and m.kappa >= 0.0)
-        F = ctx[nmi.N_MUFR]
-        f_max = dt_.drivetrain_efficiency * dt_.drift_gear_ratio * dt_.engine_torque_max_nm / R
-        if F > f_max > 0.0:
-            c = math.acos(f_max / F)
-            glo, ghi = (c, ghi) if ccw else (glo, -c)
-        use_mf = g.tsm == "mf"
-        if self.dw_constraint:
-            if use_mf:
-                lo, hi = gamma_interval_mf(
-                    omega, g.d_omega_max_radps, V, beta, r, b, tr, R, self.fz[2], self.fz[3],
-                    self.tp, self.mu_model, self.v_low,
-                )
-            else:
-                lo, hi = gamma_interval_for_domega(
-                    omega, g.d_omega_max_radps, V, beta, r, b, tr, R, self.fz[2], self.fz[3]
-                )
-            glo, ghi = _intersect(glo, ghi, lo, hi)
-        if g.kappa_min > 0.0:
-            # the NMI assumes a saturated rear axle: do not let the wheel slow towards free
-            # rolling, where the rear tyre regains lateral grip and the drift snaps back
-            w_min = V * math.cos(beta) * (1.0 + g.kappa_min) / R
-            if use_mf:
-                g_min, _ = rear_force_angle(w_min, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-            else:
-                g_min = gamma_for_omega_tsm(w_min, V, beta, r, b, tr, R, self.fz[2], self.fz[3])
-            if ccw:
-                glo, ghi = _intersect(glo, ghi, -0.5 * math.pi, g_min)
-            else:
-                glo, ghi = _intersect(glo, ghi, g_min, 0.5 * math.pi)
-        ctx[nmi.N_GLO] = glo
-        ctx[nmi.N_GHI] = ghi
-        status = nmi.nmi_solve(ctx, self.tp, rdot_des, phidot_des, self._last_delta, self.sol)
+        # the saturated rear force magnitude the NMI inverts with (g.rear_force == "mf": the
+        # controller's MF rear axle at the predicted state (its slip, its loads) times the estimated
+        # surface scale mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre;
+        # "constant": mu_r_hat F_zr); the thrust-angle range: drivetrain force limits and the
+        # Delta-omega constraint, and kappa_min (the NMI assumes a saturated rear axle: the wheel
+        # must not slow towards free rolling, where the rear tyre regains lateral grip and the
+        # drift snaps back); the drift direction from the reference, not from the measured
+        # sideslip (which has the wrong sign while a drift is being initiated from grip cornering);
+        # then the NMI, the slip mapping and the wheel-speed loop: drift_tail, one numba call
+        self.ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
+        delta, tau, gamma, fxr, omega_des, status = drift_tail(
+            self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
+            m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)
         sol = self.sol
-        delta = float(sol[nmi.O_DELTA])
-        gamma = float(sol[nmi.O_GAMMA]) if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
-        fxr = float(sol[nmi.O_FXR]) if status != nmi.STATUS_NO_SOLUTION else 0.0
-        if use_mf:
-            omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, self.fz[2], self.fz[3], self.tp, self.mu_model, self.v_low)
-        else:
-            omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, self.fz[2], self.fz[3])
-        dt = 0.01
-        if self._omega_des_prev is None or not g.wheel.omega_dot_ff:
-            omega_des_dot = 0.0
-        else:
-            raw = (omega_des - self._omega_des_prev) / dt
-            raw = max(min(raw, g.wheel.omega_dot_max), -g.wheel.omega_dot_max)
-            a = dt / (dt + g.wheel.omega_dot_filter_s) if g.wheel.omega_dot_filter_s > 0.0 else 1.0
-            omega_des_dot = self._omega_des_dot + a * (raw - self._omega_des_dot)
-        self._omega_des_dot = omega_des_dot
-        self._omega_des_prev = omega_des
-        tau = wheel_speed_torque(
-            omega_des, omega_des_dot, omega, fxr, R, vp.wheels.rear_axle_inertia_kgm2,
-            dt_.drivetrain_efficiency, dt_.drift_gear_ratio, g.wheel.k_omega,
-            dt_.engine_torque_min_nm, dt_.engine_torque_max_nm, dt_.engine_power_max_w, dt_.engine_idle_speed_radps,
-        )
         V_eq = k_ref * m.V_ref
         brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if self.use_brake else 0.0
         d = self.debug
