@@ -38,7 +38,7 @@ from driftgate.vehicle.tire import T_VXLOW, load_tire
 
 from . import nmi
 from .brake_control import BrakeGains, brake_command
-from .error_dynamics import IedGains, imposed_error_dynamics
+from .error_dynamics import IedGains, imposed_error_dynamics, sideslip_integral
 from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
@@ -64,8 +64,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     d_omega_max_radps: float = 14.0  # Delta-omega constraint |omega_des - omega| (tuned on figure8, worst-case plant)
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
-    k_beta_i: float = 0.0  # [1/s^2] integral of the sideslip error
-    beta_i_limit_radps: float = 0.15  # clamp of the integral's yaw-rate contribution
+    # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
+    # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
+    k_beta_i: float = 0.5
+    beta_i_limit_radps: float = 0.03  # clamp of the integral's yaw-rate contribution (0.05-0.15 wound up on the dry surface: overshoot on wet patches)
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
@@ -321,12 +323,10 @@ class DriftController:
             # integral of the sideslip error (driftgate's extension): removes the steady
             # offset that model mismatch leaves; frozen while the reference sideslip moves
             # (entry, transitions, exit) and clamped
-            if abs(beta_dot_ref) < 0.05:
-                self._beta_int += (beta - m.beta_ref) * 0.01
-                lim = g.beta_i_limit_radps / g.k_beta_i
-                self._beta_int = min(max(self._beta_int, -lim), lim)
-            r_syn += g.k_beta_i * self._beta_int
-            rdot_des += ig.k_r * g.k_beta_i * self._beta_int
+            self._beta_int, dr = sideslip_integral(
+                self._beta_int, beta, m.beta_ref, beta_dot_ref, 0.01, g.k_beta_i, g.beta_i_limit_radps)
+            r_syn += dr
+            rdot_des += ig.k_r * dr
         ctx = self.ctx
         fzr = self.fz[2] + self.fz[3]
         R = vp.wheels.wheel_radius_m

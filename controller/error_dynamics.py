@@ -28,7 +28,7 @@ from numba import njit
 
 
 class IedGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    k_e: float = 0.35  # [1/s^2] lateral error stiffness (omega_n ~ 0.6 rad/s)
+    k_e: float = 0.45  # [1/s^2] lateral error stiffness (omega_n ~ 0.67 rad/s; 0.35 before the sideslip integral)
     k_edot: float = 1.0  # [1/s] lateral error damping (zeta ~ 0.85)
     k_beta: float = 1.4  # [1/s] sideslip error rate (1.6 before the surface-scale friction estimate)
     k_r: float = 3.5  # [1/s] yaw-rate error rate
@@ -49,3 +49,23 @@ def imposed_error_dynamics(
     r_syn = phi_dot_des - beta_dot_ref + k_beta * (beta - beta_ref)
     r_dot_des = r_dot_ref - k_r * (r - r_syn)
     return phi_dot_des, r_dot_des, r_syn, phi_dot_ref
+
+
+@njit(cache=True)
+def sideslip_integral(x, beta, beta_ref, beta_dot_ref, dt, k_beta_i, limit_radps, freeze_rate=0.05):
+    """driftgate's integral of the sideslip error (DriftGains.k_beta_i): x += (beta - beta_ref) dt
+    while the reference sideslip stands still (|beta_dot_ref| < freeze_rate: not in the entry, the
+    transitions or the exit), |k_beta_i x| <= limit_radps. Returns (x, dr): dr = k_beta_i x is added
+    to r_syn (and k_r dr to r_dot_des), as a k_beta_i / s term beside k_beta in the sideslip law.
+    Why: the P law leaves a steady sideslip offset wherever the car's rear axle differs from the
+    controller's model (the worst-case plant under-drifts ~0.1 rad on the dry surface)."""
+    if k_beta_i <= 0.0:
+        return 0.0, 0.0
+    if abs(beta_dot_ref) < freeze_rate:
+        x += (beta - beta_ref) * dt
+        lim = limit_radps / k_beta_i
+        if x > lim:
+            x = lim
+        elif x < -lim:
+            x = -lim
+    return x, k_beta_i * x

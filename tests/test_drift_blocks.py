@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from driftgate.controller import nmi
 from driftgate.controller.brake_control import BRAKE_SATURATION_NM, brake_command
-from driftgate.controller.error_dynamics import imposed_error_dynamics
+from driftgate.controller.error_dynamics import imposed_error_dynamics, sideslip_integral
 from driftgate.controller.slip_mapping import gamma_interval_for_domega, omega_des_tsm, tsm_terms
 from driftgate.controller.wheel_speed import wheel_speed_torque
 from driftgate.vehicle.equilibrium import drift_equilibrium
@@ -229,6 +229,29 @@ def test_domega_interval_contains_exactly_the_admissible_gammas(gamma, omega_off
     inside = lo - 1e-12 <= gamma <= hi + 1e-12
     if abs(abs(w - omega) - dw) > 1e-6 * max(1.0, dw):  # away from the interval's edge
         assert inside == (abs(w - omega) <= dw)
+
+
+def test_sideslip_integral_hand_values():
+    # one 10 ms step of a 0.1 rad under-drift (beta 0.5 vs beta_ref 0.6): x = -0.1 * 0.01, dr = 0.5 x
+    x, dr = sideslip_integral(0.0, 0.5, 0.6, 0.0, 0.01, 0.5, 0.08)
+    assert x == pytest.approx(-1e-3) and dr == pytest.approx(-5e-4)
+    # clamp: |k_i x| <= 0.08 rad/s -> |x| <= 0.16 rad s
+    x, dr = sideslip_integral(0.159, 1.6, 0.6, 0.0, 0.01, 0.5, 0.08)
+    assert x == pytest.approx(0.16) and dr == pytest.approx(0.08)
+    x, dr = sideslip_integral(-0.159, -0.4, 0.6, 0.0, 0.01, 0.5, 0.08)
+    assert x == pytest.approx(-0.16) and dr == pytest.approx(-0.08)
+    # frozen while the reference sideslip moves (|beta_dot_ref| >= 0.05 rad/s): x kept, still applied
+    x, dr = sideslip_integral(0.03, 0.0, 0.6, -0.3, 0.01, 0.5, 0.08)
+    assert x == 0.03 and dr == pytest.approx(0.015)
+    # off: no state, no contribution
+    assert sideslip_integral(0.03, 0.5, 0.6, 0.0, 0.01, 0.0, 0.08) == (0.0, 0.0)
+
+
+def test_default_gains_sideslip_integral_and_path_stiffness():
+    from driftgate.controller.drift import DriftGains
+
+    g = DriftGains()
+    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.03, 0.45)
 
 
 # -- wheel-speed loop and brake -------------------------------------------------------
