@@ -38,7 +38,7 @@ from driftgate.vehicle.tire import T_VXLOW, load_tire
 
 from . import nmi
 from .brake_control import BrakeGains, brake_command
-from .error_dynamics import IedGains, imposed_error_dynamics
+from .error_dynamics import IedGains, imposed_error_dynamics, sideslip_integral
 from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
@@ -111,17 +111,13 @@ def drift_head(cp, tp, fz, ss, dr_ds, hp, pp, hs, ax, ay, s, dbeta_ds, e, dphi, 
         e, dphi, beta, r, V, kappa, beta_ref, beta_dot_ref, r_dot_ref,
         hp[H_KE], hp[H_KEDOT], hp[H_KBETA], hp[H_KR], hp[H_COS_MIN], hp[H_V_MIN],
     )
-    kbi = hp[H_KBI]
-    if kbi > 0.0:
-        # integral of the sideslip error (driftgate's extension): removes the steady offset that
-        # model mismatch leaves; frozen while the reference sideslip moves (entry, transitions,
-        # exit) and clamped
-        if abs(beta_dot_ref) < 0.05:
-            hs[0] += (beta - beta_ref) * 0.01
-            lim = hp[H_BI_LIMIT] / kbi
-            hs[0] = _pmin(_pmax(hs[0], -lim), lim)
-        r_syn += kbi * hs[0]
-        rdot_des += hp[H_KR] * kbi * hs[0]
+    if hp[H_KBI] > 0.0:
+        # integral of the sideslip error (driftgate's extension, error_dynamics.sideslip_integral):
+        # removes the steady offset that model mismatch leaves; frozen while the reference sideslip
+        # moves (entry, transitions, exit) and clamped
+        hs[0], dr = sideslip_integral(hs[0], beta, beta_ref, beta_dot_ref, 0.01, hp[H_KBI], hp[H_BI_LIMIT])
+        r_syn += dr
+        rdot_des += hp[H_KR] * dr
     f_model = 0.0
     mz_model = 0.0
     if hp[H_SCALE] != 0.0:
@@ -219,8 +215,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
     reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
-    k_beta_i: float = 0.0  # [1/s^2] integral of the sideslip error
-    beta_i_limit_radps: float = 0.15  # clamp of the integral's yaw-rate contribution
+    # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
+    # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
+    k_beta_i: float = 0.5
+    beta_i_limit_radps: float = 0.03  # clamp of the integral's yaw-rate contribution (0.05-0.15 wound up on the dry surface: overshoot on wet patches)
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
