@@ -85,29 +85,9 @@ KAPPA_MAX = 1.5
 
 
 @njit(cache=True)
-def rear_force_angle(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
-    """(gamma, |F|): direction and magnitude of the rear axle's MF force at wheel speed omega."""
-    vx = V * math.cos(beta)
-    vy = V * math.sin(beta) - b * r
-    fx = 0.0
-    fy = 0.0
-    for side in range(2):
-        vxi = vx - r * (0.5 * t_rear if side == 0 else -0.5 * t_rear)
-        den = max(abs(vxi), v_low)
-        kap = min(max((R * omega - vxi) / den, -KAPPA_MAX), KAPPA_MAX)
-        alpha = math.atan(-vy / den)
-        f1, f2 = mf_fx_fy(tp, fz_rl if side == 0 else fz_rr, kap, alpha, 0.0, mu)
-        fx += f1
-        fy += f2
-    return math.atan2(fy, fx), math.hypot(fx, fy)
-
-
-@njit(cache=True)
-def rear_force_and_moment(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
-    """(|F|, M_x): the rear axle's MF force magnitude at wheel speed omega (as rear_force_angle) and
-    the yaw moment of its longitudinal forces about the CG, M_x = (t_r / 2) (F_x,rr - F_x,rl): on the
-    locked axle the outer wheel runs faster over the ground than the inner one at the same wheel
-    speed, so the two longitudinal forces differ and turn the car."""
+def _rear_axle_forces(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+    """(F_x, F_y, M_x) of the locked rear axle's two MF tyres at wheel speed omega (body axes), and
+    the yaw moment of their longitudinal forces about the CG, M_x = (t_r / 2) (F_x,rr - F_x,rl)."""
     vx = V * math.cos(beta)
     vy = V * math.sin(beta) - b * r
     fx = 0.0
@@ -122,6 +102,23 @@ def rear_force_and_moment(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu,
         fx += f1
         fy += f2
         mz += (-0.5 * t_rear if side == 0 else 0.5 * t_rear) * f1
+    return fx, fy, mz
+
+
+@njit(cache=True)
+def rear_force_angle(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+    """(gamma, |F|): direction and magnitude of the rear axle's MF force at wheel speed omega."""
+    fx, fy, _ = _rear_axle_forces(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+    return math.atan2(fy, fx), math.hypot(fx, fy)
+
+
+@njit(cache=True)
+def rear_force_and_moment(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+    """(|F|, M_x): the rear axle's MF force magnitude at wheel speed omega (as rear_force_angle) and
+    the yaw moment of its longitudinal forces about the CG: on the locked axle the outer wheel runs
+    faster over the ground than the inner one at the same wheel speed, so the two longitudinal
+    forces differ and turn the car."""
+    fx, fy, mz = _rear_axle_forces(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
     return math.hypot(fx, fy), mz
 
 
