@@ -84,7 +84,8 @@ def _pmax(a, b):  # Python's max(a, b)
 
 @njit(cache=True)
 def _intersect_nb(lo1, hi1, lo2, hi2):
-    """`_intersect` (Python's min/max semantics)."""
+    """Intersection of two intervals; if empty, the point of the second nearest the first (the
+    later constraint wins). Python's min/max semantics (bit-identical to the code it replaced)."""
     lo, hi = _pmax(lo1, lo2), _pmin(hi1, hi2)
     if hi >= lo:
         return lo, hi
@@ -570,12 +571,3 @@ class DriftController:
         nmi.tangent_space_boundary(self.ctx, self.tp, self.g.n_boundary, d.boundary, d.fold)
         return d.boundary, d.fold
 
-
-def _intersect(lo1: float, hi1: float, lo2: float, hi2: float) -> tuple[float, float]:
-    """Intersection of two intervals; if empty, the point of the second nearest the first
-    (the later constraint wins)."""
-    lo, hi = max(lo1, lo2), min(hi1, hi2)
-    if hi >= lo:
-        return lo, hi
-    p = hi2 if hi2 < lo1 else lo2
-    return p, p
