@@ -1,13 +1,15 @@
 """DBC codec of the vehicle CAN, compiled once from cantools' database; this module adds the
 end-to-end protection the DBC documents and strict checks.
 
-The signal layouts (start bit, length, sign, scaling, range) are read from cantools' parsed
-database, and each frame is packed / unpacked with integer shifts over those layouts, using
-cantools' own scaled<->raw conversion objects for the rounding: byte-identical to cantools'
-`Message.encode` / `decode` (a hypothesis test compares both over random signal values), at a
-fraction of the cost (~4 us against ~25 us per frame; the gateway sends four per command and the
-lockstep simulator runs 18 per control period). A message with a layout the fast path does not
-cover (big-endian, float or multiplexed signals) is encoded and decoded by cantools itself.
+The signal layouts (start bit, length, sign, scaling, range, conversion) are read from cantools'
+parsed database, and each frame is packed / unpacked with integer shifts over those layouts, with
+cantools' own scaled -> raw rounding written out per conversion (identity, linear, linear-integer):
+byte-identical to cantools' `Message.encode` / `decode` (a hypothesis test compares both over
+random signal values), at a fraction of the cost (~1.5 us against ~25 us per frame; the gateway
+sends four per command and the lockstep simulator runs 18 per control period). The layouts are
+plain data, kept on disk after the first parse (`_load_specs`), so a start-up imports neither
+cantools nor python-can. A message with a layout the fast path does not cover (big-endian, float
+or multiplexed signals) is encoded and decoded by cantools itself (imported then).
 
 E2E protection (AUTOSAR E2E profile 1-like, see the DBC's file comment): byte 0 is `Crc`, the low
 nibble of byte 1 `AliveCounter`. Crc = CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, not reflected,
@@ -24,12 +26,12 @@ signals.
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
-
-import cantools
 
 # dbc/vehicle.dbc: beside the package in the repository (driftgate/dbc links to it), package data
 # in an installed wheel
@@ -134,56 +136,107 @@ class CounterCheck:
 
 # ----------------------------------------------------------------------------- codec
 class _Signal:
-    """One signal's layout, compiled from cantools (little-endian integer signals)."""
+    """One signal's layout (little-endian integer signals), from its plain-data spec (`_signal_spec`:
+    what cantools parsed from the DBC)."""
 
-    __slots__ = ("name", "shift", "length", "mask", "signed", "to_raw", "scale", "offset", "lo", "hi",
+    __slots__ = ("name", "shift", "length", "mask", "signed", "kind", "scale", "offset", "lo", "hi",
                  "raw_lo", "raw_hi", "choices", "dec_lo", "dec_hi", "sign_bit", "span")
 
-    def __init__(self, sig) -> None:
+    def __init__(self, spec: dict[str, Any]) -> None:
         inf = math.inf
-        self.name = sig.name
-        self.shift = sig.start
-        self.length = sig.length
-        self.mask = (1 << sig.length) - 1
-        self.signed = bool(sig.is_signed)
-        conv = sig.conversion
-        self.to_raw = conv.numeric_scaled_to_raw  # cantools' own rounding
-        self.scale, self.offset = conv.scale, conv.offset
-        tol = abs(conv.scale) * 1e-6  # cantools' strict range check tolerance
-        self.lo = -inf if sig.minimum is None else sig.minimum - tol
-        self.hi = inf if sig.maximum is None else sig.maximum + tol
-        half = 0.5 * abs(conv.scale)  # decoding: the range plus half an LSB
-        self.dec_lo = -inf if sig.minimum is None else sig.minimum - half
-        self.dec_hi = inf if sig.maximum is None else sig.maximum + half
-        self.raw_lo = -(1 << (sig.length - 1)) if self.signed else 0
-        self.raw_hi = (1 << (sig.length - 1)) - 1 if self.signed else self.mask
-        self.sign_bit = (1 << (sig.length - 1)) if self.signed else 0
-        self.span = 1 << sig.length
-        self.choices = frozenset(conv.choices) if conv.choices else frozenset()
+        self.name = spec["name"]
+        self.shift = spec["start"]
+        self.length = spec["length"]
+        self.mask = (1 << self.length) - 1
+        self.signed = bool(spec["signed"])
+        self.kind = spec["kind"]  # cantools' scaled -> raw conversion: identity, linear or linear_int
+        self.scale, self.offset = spec["scale"], spec["offset"]
+        tol = abs(self.scale) * 1e-6  # cantools' strict range check tolerance
+        mn, mx = spec["minimum"], spec["maximum"]
+        self.lo = -inf if mn is None else mn - tol
+        self.hi = inf if mx is None else mx + tol
+        half = 0.5 * abs(self.scale)  # decoding: the range plus half an LSB
+        self.dec_lo = -inf if mn is None else mn - half
+        self.dec_hi = inf if mx is None else mx + half
+        self.raw_lo = -(1 << (self.length - 1)) if self.signed else 0
+        self.raw_hi = (1 << (self.length - 1)) - 1 if self.signed else self.mask
+        self.sign_bit = (1 << (self.length - 1)) if self.signed else 0
+        self.span = 1 << self.length
+        self.choices = frozenset(spec["choices"])
+
+    def to_raw(self, v: float) -> int:
+        """cantools' `numeric_scaled_to_raw` of this signal's conversion (the same expressions)."""
+        if self.kind == "identity":
+            return round(v)
+        if self.kind == "linear":
+            return round((v - self.offset) / self.scale)
+        raw = v - self.offset  # LinearIntegerConversion: exact when the scale divides
+        quotient, remainder = divmod(raw, self.scale)
+        return round(quotient if remainder == 0 else raw / self.scale)
+
+
+_CONVERSION_KINDS = {"IdentityConversion": "identity", "LinearConversion": "linear",
+                     "LinearIntegerConversion": "linear_int"}
+
+
+def _signal_spec(sig) -> dict[str, Any]:
+    """The plain data of a cantools signal the codec uses (cached with the layouts)."""
+    conv = sig.conversion
+    numeric = getattr(conv, "_conversion", conv)  # NamedSignalConversion rounds with its inner one
+    kind = None if conv.is_float else _CONVERSION_KINDS.get(type(numeric).__name__)
+    return {"name": sig.name, "start": sig.start, "length": sig.length, "signed": bool(sig.is_signed),
+            "little_endian": sig.byte_order == "little_endian", "kind": kind, "scale": conv.scale,
+            "offset": conv.offset, "minimum": sig.minimum, "maximum": sig.maximum,
+            "choices": sorted(int(k) for k in conv.choices) if conv.choices else []}
+
+
+def _message_spec(msg, dbc_path: str | Path) -> dict[str, Any]:
+    """The plain data of a cantools message (its E2E signals checked)."""
+    names = {s.name for s in msg.signals}
+    if not set(E2E_SIGNALS) <= names:
+        raise ValueError(f"{dbc_path}: {msg.name} lacks {E2E_SIGNALS}")
+    crc = msg.get_signal_by_name(CRC_SIGNAL)
+    if crc.length != 8 or crc.start % 8 or crc.byte_order != "little_endian" or crc.is_signed:
+        raise ValueError(f"{dbc_path}: {msg.name}.Crc must be one unsigned byte")
+    if msg.get_signal_by_name(COUNTER_SIGNAL).length != 4:
+        raise ValueError(f"{dbc_path}: {msg.name}.AliveCounter must be 4 bits")
+    return {"name": msg.name, "frame_id": msg.frame_id, "length": msg.length,
+            "extended": bool(msg.is_extended_frame), "multiplexed": bool(msg.is_multiplexed()),
+            "senders": list(msg.senders), "signals": [_signal_spec(s) for s in msg.signals]}
 
 
 class _Layout:
-    __slots__ = ("msg", "name", "frame_id", "length", "signals", "payload", "payload_sigs", "crc_byte", "id_byte",
-                 "fast", "counter_shift", "crc_start", "enc", "dec", "extended")
+    __slots__ = ("codec", "name", "frame_id", "length", "senders", "signal_names", "signals", "payload",
+                 "payload_names", "payload_sigs", "crc_byte", "id_byte", "fast", "counter_shift", "crc_start", "enc",
+                 "dec", "extended")
 
-    def __init__(self, msg) -> None:
-        self.msg = msg
-        self.name = msg.name
-        self.frame_id = msg.frame_id
-        self.length = msg.length
-        self.extended = bool(msg.is_extended_frame)
-        self.fast = not msg.is_multiplexed() and all(
-            s.byte_order == "little_endian" and not s.conversion.is_float for s in msg.signals)
-        self.signals = tuple(_Signal(s) for s in msg.signals) if self.fast else ()
-        self.payload = frozenset(s.name for s in msg.signals if s.name not in E2E_SIGNALS)
+    def __init__(self, spec: dict[str, Any], codec: "Codec") -> None:
+        self.codec = codec
+        self.name = spec["name"]
+        self.frame_id = spec["frame_id"]
+        self.length = spec["length"]
+        self.extended = spec["extended"]
+        self.senders = tuple(spec["senders"])
+        sigs = spec["signals"]
+        self.signal_names = tuple(s["name"] for s in sigs)
+        self.fast = not spec["multiplexed"] and all(s["little_endian"] and s["kind"] is not None for s in sigs)
+        self.signals = tuple(_Signal(s) for s in sigs) if self.fast else ()
+        self.payload_names = tuple(n for n in self.signal_names if n not in E2E_SIGNALS)
+        self.payload = frozenset(self.payload_names)
         self.payload_sigs = tuple(s for s in self.signals if s.name not in E2E_SIGNALS)
-        self.counter_shift = msg.get_signal_by_name(COUNTER_SIGNAL).start
-        self.crc_byte = msg.get_signal_by_name(CRC_SIGNAL).start // 8
-        self.id_byte = bytes([msg.frame_id & 0xFF])
-        self.crc_start = _J1850[0xFF ^ (msg.frame_id & 0xFF)]  # the CRC state after the id byte
+        by_name = {s["name"]: s for s in sigs}
+        self.counter_shift = by_name[COUNTER_SIGNAL]["start"]
+        self.crc_byte = by_name[CRC_SIGNAL]["start"] // 8
+        self.id_byte = bytes([self.frame_id & 0xFF])
+        self.crc_start = _J1850[0xFF ^ (self.frame_id & 0xFF)]  # the CRC state after the id byte
         self.enc = self.dec = None
         if self.fast:
             self.enc, self.dec = _compile_layout(self)
+
+    @property
+    def msg(self):
+        """cantools' Message (the general path of a layout the fast path does not cover; loads cantools)."""
+        return self.codec.db.get_message_by_name(self.name)
 
 
 def _crc_lines(lay: "_Layout", data: str) -> list[str]:
@@ -197,10 +250,8 @@ def _compile_layout(lay: "_Layout"):
     `decode_frame`'s loops, unrolled with the layout's constants): `enc(values, counter)` returns
     the frame's bytes, `dec(data)` the signal values, or None whenever any check fails, and the
     caller then runs the general path, which raises the exact FrameError (or falls to cantools).
-    Conversions other than cantools' IdentityConversion / LinearConversion call cantools' own
-    `numeric_scaled_to_raw`, as the general path does."""
-    from cantools.database.conversion import IdentityConversion, LinearConversion
-
+    The scaled -> raw rounding is cantools' `numeric_scaled_to_raw` of the signal's conversion,
+    written out (`_Signal.to_raw`)."""
     ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite, "PAYLOAD": lay.payload}
     enc = ["def enc(values, counter):",
            "    if values.keys() != PAYLOAD or type(counter) is not int or not 0 <= counter < 16:",
@@ -214,14 +265,15 @@ def _compile_layout(lay: "_Layout"):
         enc.append(f"        if not ({' and '.join(f'isfinite({n})' for n in names)}):")
         enc.append("            return None")
     for i, sig in enumerate(lay.payload_sigs):
-        conv = getattr(sig.to_raw, "__self__", None)
-        ns[f"S{i}"], ns[f"O{i}"], ns[f"R{i}"], ns[f"C{i}"] = sig.scale, sig.offset, sig.to_raw, sig.choices
-        if type(conv) is IdentityConversion and not conv.is_float:
+        ns[f"S{i}"], ns[f"O{i}"], ns[f"C{i}"] = sig.scale, sig.offset, sig.choices
+        if sig.kind == "identity":
             enc.append(f"        r{i} = round(v{i})")
-        elif type(conv) is LinearConversion and not conv.is_float:
+        elif sig.kind == "linear":
             enc.append(f"        r{i} = round((v{i} - O{i}) / S{i})")
-        else:  # incl. NamedSignalConversion's monkeypatched inner conversion: cantools' call
-            enc.append(f"        r{i} = R{i}(v{i})")
+        else:  # linear_int: exact when the scale divides
+            enc.append(f"        d{i} = v{i} - O{i}")
+            enc.append(f"        q{i}, m{i} = divmod(d{i}, S{i})")
+            enc.append(f"        r{i} = round(q{i} if m{i} == 0 else d{i} / S{i})")
         ns[f"L{i}"], ns[f"H{i}"] = sig.lo, sig.hi
         cond = f"(v{i} < L{i} or v{i} > H{i})"
         if sig.choices:
@@ -267,50 +319,110 @@ def _crc_layout(lay: "_Layout", data: bytes | bytearray) -> int:
     return crc ^ 0xFF
 
 
+CODEC_CACHE_FORMAT = 1
+
+
+def _cache_file(dbc_bytes: bytes) -> Path | None:
+    """Where the layouts parsed from a DBC are kept: `~/.cache/driftgate/codec/` (`DRIFTGATE_CACHE_DIR`
+    overrides the root, `DRIFTGATE_NO_CACHE=1` skips it), keyed by the DBC's bytes, this module's
+    source and the installed cantools (parsing is cantools'; the compiled layouts are data)."""
+    if os.environ.get("DRIFTGATE_NO_CACHE", "0") not in ("", "0"):
+        return None
+    import hashlib
+    from importlib.util import find_spec
+
+    h = hashlib.sha256(f"{CODEC_CACHE_FORMAT}".encode())
+    h.update(dbc_bytes)
+    h.update(Path(__file__).read_bytes())
+    spec = find_spec("cantools")
+    if spec is None or spec.origin is None:
+        return None
+    st = os.stat(spec.origin)
+    h.update(f"{spec.origin} {st.st_size} {st.st_mtime_ns}".encode())
+    base = os.environ.get("DRIFTGATE_CACHE_DIR")
+    root = Path(base) if base else Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "driftgate"
+    return root / "codec" / f"{h.hexdigest()[:32]}.json"
+
+
+def _load_specs(dbc_path: Path) -> list[dict[str, Any]]:
+    """The plain data of every message of the DBC: from the cache, or parsed by cantools (strict) and
+    stored. A start-up then needs neither cantools' import nor its parse (~80 ms)."""
+    raw = dbc_path.read_bytes()
+    path = _cache_file(raw)
+    if path is not None:
+        try:
+            cached = json.loads(path.read_text())
+            if cached.get("format") == CODEC_CACHE_FORMAT:
+                return cached["messages"]
+        except (OSError, ValueError, AttributeError):
+            pass
+    import cantools
+
+    db = cantools.database.load_file(str(dbc_path), strict=True)
+    specs = [_message_spec(msg, dbc_path) for msg in db.messages]
+    if path is not None:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps({"format": CODEC_CACHE_FORMAT, "dbc": str(dbc_path), "messages": specs}))
+            os.replace(tmp, path)
+        except OSError:
+            tmp.unlink(missing_ok=True)
+    return specs
+
+
 class Codec:
     """Encode/decode the frames of a DBC with E2E protection (see module docstring)."""
 
     def __init__(self, dbc_path: str | Path = DEFAULT_DBC, *, command_sender: str = "GATEWAY"):
-        self.db = cantools.database.load_file(str(dbc_path), strict=True)
+        self.dbc_path = Path(dbc_path)
+        self._db = None
         self.command_sender = command_sender
-        self._by_id = {msg.frame_id: msg for msg in self.db.messages}
-        self._by_name = {msg.name: msg for msg in self.db.messages}
-        self._layout = {msg.name: _Layout(msg) for msg in self.db.messages}
+        specs = _load_specs(self.dbc_path)
+        self._layout = {spec["name"]: _Layout(spec, self) for spec in specs}
         self._layout_by_id = {lay.frame_id: lay for lay in self._layout.values()}
-        self._crc_byte: dict[str, int] = {}
-        for msg in self.db.messages:
-            names = {s.name for s in msg.signals}
-            if not set(E2E_SIGNALS) <= names:
-                raise ValueError(f"{dbc_path}: {msg.name} lacks {E2E_SIGNALS}")
-            crc = msg.get_signal_by_name(CRC_SIGNAL)
-            if crc.length != 8 or crc.start % 8 or crc.byte_order != "little_endian" or crc.is_signed:
-                raise ValueError(f"{dbc_path}: {msg.name}.Crc must be one unsigned byte")
-            if msg.get_signal_by_name(COUNTER_SIGNAL).length != 4:
-                raise ValueError(f"{dbc_path}: {msg.name}.AliveCounter must be 4 bits")
-            self._crc_byte[msg.name] = crc.start // 8
+        self._crc_byte = {name: lay.crc_byte for name, lay in self._layout.items()}
+
+    @property
+    def db(self):
+        """cantools' database of the DBC (loaded on first use: the fast paths never need it)."""
+        if self._db is None:
+            import cantools
+
+            self._db = cantools.database.load_file(str(self.dbc_path), strict=True)
+        return self._db
+
+    @property
+    def names(self) -> list[str]:
+        """Every frame of the DBC, in its order."""
+        return list(self._layout)
 
     # -- lookups
-    def message(self, name_or_id: str | int):
-        try:
-            return self._by_name[name_or_id] if isinstance(name_or_id, str) else self._by_id[name_or_id]
-        except KeyError:
+    def _lay(self, name_or_id: str | int) -> _Layout:
+        lay = self._layout.get(name_or_id) if isinstance(name_or_id, str) else self._layout_by_id.get(name_or_id)
+        if lay is None:
             raise FrameError(UNKNOWN_ID, f"no frame {name_or_id!r} in the DBC") from None
+        return lay
+
+    def message(self, name_or_id: str | int):
+        """cantools' Message (loads cantools)."""
+        return self._lay(name_or_id).msg
 
     def frame_id(self, name: str) -> int:
-        return self.message(name).frame_id
+        return self._lay(name).frame_id
 
     def is_command(self, name: str) -> bool:
-        return self.command_sender in self.message(name).senders
+        return self.command_sender in self._lay(name).senders
 
     def command_names(self) -> list[str]:
-        return [msg.name for msg in self.db.messages if self.command_sender in msg.senders]
+        return [n for n, lay in self._layout.items() if self.command_sender in lay.senders]
 
     def feedback_names(self) -> list[str]:
-        return [msg.name for msg in self.db.messages if self.command_sender not in msg.senders]
+        return [n for n, lay in self._layout.items() if self.command_sender not in lay.senders]
 
     def payload_signals(self, name: str) -> list[str]:
         """Signals of a frame other than Crc/AliveCounter (what callers provide)."""
-        return [s.name for s in self.message(name).signals if s.name not in E2E_SIGNALS]
+        return list(self._lay(name).payload_names)
 
     def frame_crc(self, name: str, data: bytes | bytearray) -> int:
         """CRC of an encoded frame: over the frame id's low byte + every byte but the Crc byte."""
@@ -365,6 +477,8 @@ class Codec:
         data: dict[str, Any] = dict(values)
         data[COUNTER_SIGNAL] = counter
         data[CRC_SIGNAL] = 0
+        import cantools
+
         try:
             raw = bytearray(lay.msg.encode(data, scaling=True, padding=False, strict=True))
         except cantools.database.EncodeError as exc:
@@ -417,6 +531,8 @@ class Codec:
         return lay.name, values
 
     def _decode_cantools(self, lay: _Layout, data: bytes) -> dict[str, Any]:
+        import cantools
+
         msg = lay.msg
         try:
             values = msg.decode(data, decode_choices=False, scaling=True, allow_truncated=False)
@@ -440,7 +556,7 @@ class FrameReceiver:
 
     def __init__(self, codec: Codec, *, max_delta: int = 2, sync_frames: int = 1):
         self.codec = codec
-        self.counters = {n: CounterCheck(max_delta, sync_frames) for n in (m.name for m in codec.db.messages)}
+        self.counters = {n: CounterCheck(max_delta, sync_frames) for n in codec.names}
         self.errors: dict[str, int] = {}
 
     def receive(self, arbitration_id: int, data: bytes, *, is_extended: bool = False) -> tuple[str, dict[str, float]]:
@@ -476,7 +592,7 @@ class FrameSender:
 
     def __init__(self, codec: Codec):
         self.codec = codec
-        self.counters = {m.name: 0 for m in codec.db.messages}
+        self.counters = {n: 0 for n in codec.names}
 
     def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
         """(arbitration id, data); the counter advances only when encoding succeeded."""

@@ -200,8 +200,8 @@ def analyse(ins_raw, cmd_raw, can_raw, codec, frame_error, t_start_ns, t_end_ns,
 
     frame_of_cmd: dict[int, int] = {}  # cmd seq -> seen ns of the first DRIFT_MODE_CMD carrying it
     frame_sent: dict[int, int] = {}  # cmd seq -> that frame's send time (gateway's stamp, monotonic ns)
-    mode_id = codec.message(MODE_FRAME).frame_id
-    status_id = codec.message("VEHICLE_STATUS").frame_id
+    mode_id = codec.frame_id(MODE_FRAME)
+    status_id = codec.frame_id("VEHICLE_STATUS")
     fb_times: list[int] = []
     n_frames = 0
     for t, f in _decoded(can_raw, m.CanFrame, "can/vehicle", decode_errors):

@@ -488,3 +488,53 @@ def test_receiver_inline_path_equals_the_general_path(steps):
         assert fast_rx.errors == slow_rx.errors
         a, b = fast_rx.counters[name], slow_rx.counters[name]
         assert (a.last, a._sync_left, a.lost) == (b.last, b._sync_left, b.lost)
+
+
+# ----------------------------------------------------------------------------- the layouts' cache
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_written_out_rounding_is_cantools_numeric_scaled_to_raw(data):
+    """`_Signal.to_raw` (identity, linear, linear-integer, and a choice signal's inner conversion)
+    against cantools' own conversion object, for every fast signal of the DBC."""
+    pairs = [(sig, CODEC.db.get_message_by_name(lay.name).get_signal_by_name(sig.name))
+             for lay in CODEC._layout.values() for sig in lay.signals]
+    assert {s.kind for s, _ in pairs} == {"identity", "linear", "linear_int"}  # the DBC has all three
+    sig, ref = data.draw(st.sampled_from(pairs))
+    lo = -1e6 if ref.minimum is None else ref.minimum - 3 * abs(ref.scale)
+    hi = 1e6 if ref.maximum is None else ref.maximum + 3 * abs(ref.scale)
+    v = data.draw(st.one_of(st.floats(lo, hi, allow_nan=False), st.integers(int(lo), int(hi))))
+    assert sig.to_raw(v) == ref.conversion.numeric_scaled_to_raw(v)
+
+
+def test_layouts_are_cached_and_a_start_up_needs_no_cantools(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, DRIFTGATE_CACHE_DIR=str(tmp_path), DRIFTGATE_NO_CACHE="0")
+    probe = ("import sys; from driftgate.gateway.codec import Codec; c = Codec(); "
+             "print(int('cantools' in sys.modules), int('can' in sys.modules), len(c.names))")
+    first = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert first.stdout.split()[::2] == ["1", "9"]  # parsed by cantools, stored
+    assert len(list((tmp_path / "codec").glob("*.json"))) == 1
+    second = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert second.stdout.split() == ["0", "0", "9"]  # from the cache: neither cantools nor python-can
+
+
+def test_another_dbc_gets_its_own_layouts(tmp_path, monkeypatch):
+    monkeypatch.setenv("DRIFTGATE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("DRIFTGATE_NO_CACHE", "0")
+    text = C.DEFAULT_DBC.read_text()
+    assert " SG_ SteerAngleCmd : 16|16@1- (0.0001,0) [-3.2768|3.2767]" in text
+    other = tmp_path / "other.dbc"
+    other.write_text(text.replace(" SG_ SteerAngleCmd : 16|16@1- (0.0001,0) [-3.2768|3.2767]",
+                                  " SG_ SteerAngleCmd : 16|16@1- (0.0001,0) [-0.5|0.5]"))
+    a, b = C.Codec(), C.Codec(other)
+    assert len(list((tmp_path / "codec").glob("*.json"))) == 2
+    assert a._layout["DRIFT_STEER_CMD"].payload_sigs[0].hi > 3.2
+    assert b._layout["DRIFT_STEER_CMD"].payload_sigs[0].hi < 0.51
+    with pytest.raises(C.FrameError):
+        b.encode_frame("DRIFT_STEER_CMD", {"SteerAngleCmd": 0.55, "CmdSeq": 1}, 0)
+    corrupt = next((tmp_path / "codec").glob("*.json"))
+    corrupt.write_text("{not json")  # a damaged cache file: parsed again
+    assert C.Codec(other).names == a.names
