@@ -31,9 +31,10 @@ import numpy as np
 
 from driftgate.bus import messages as m
 from driftgate.estimator.frames import GeodeticOrigin
-from driftgate.gateway.codec import Codec, FrameError, FrameReceiver, FrameSender
+from driftgate.gateway.codec import Codec, FrameError, FrameReceiver
 from driftgate.vehicle import two_track as tt
 
+from .ecu_frames import FeedbackEncoder
 from .ncom_emulator import NcomEmulator, NcomEmulatorConfig
 from .plant import Plant
 from .sensors import Sensors
@@ -132,7 +133,8 @@ def feedback_signals(x: np.ndarray, fb: tuple[float, ...], gear_ratio: float,
     """Signal values of the five feedback frames from the plant state and the sensors' feedback
     sample (Sensors.feedback_sample), clipped to the DBC ranges. The driver's signals report only
     what the safety driver does (`EcuEmulation.driver`); the brake the car gets when nothing
-    commands it is the ESC's hold (EscState)."""
+    commands it is the ESC's hold (EscState). The car runs the same in one numba call
+    (simulator/ecu_frames.py); this is its reference (a test compares both)."""
     steer, tau, brake, w_rear, w_fl, w_fr = fb
     ws = 204.75
     w_rear = min(max(w_rear, -ws), ws)
@@ -169,7 +171,7 @@ class SimCar:
         degrade = int(round(sc.sim.ins_degrade_at_s * 1e9)) if sc.sim.ins_degrade_at_s > 0 else -1
         self.ncom = NcomEmulator(origin, NcomEmulatorConfig(degrade_at_ns=degrade))
         self.codec = codec or Codec()
-        self.sender = FrameSender(self.codec)
+        self.feedback_encoder = FeedbackEncoder(self.codec)
         self.ecu = EcuEmulation(self.codec, command_timeout_ns, driver_brake_nm, driver_event=sc.sim.driver_event,
                                 driver_event_at_ns=int(round(sc.sim.driver_event_at_s * 1e9)),
                                 driver_steer_torque_nm=sc.sim.driver_steer_torque_nm)
@@ -201,16 +203,11 @@ class SimCar:
         if self.feedback_dropout_ns and t_ns >= self.feedback_dropout_ns:
             return []
         x = self.plant.x
-        fb = self.sensors.feedback_sample(x)
-        sig = feedback_signals(x, fb, self.gear, self.ecu, self.ecu.driver(t_ns))
-        self.wheel_meas = sig["WHEEL_SPEEDS"]["WheelSpeedRL"]
-        frames = []
-        encode = self.sender.encode
-        for name in FEEDBACK_ORDER:
-            try:
-                frames.append(encode(name, sig[name]))
-            except FrameError:
-                self.encode_errors += 1
+        ecu, enc = self.ecu, self.feedback_encoder
+        frames = enc.encode(x, self.sensors.feedback_sample(x), self.gear, ecu.mode, ecu.cmd_seq,
+                            ecu.driver(t_ns), ecu.driver_steer_torque_nm)
+        self.wheel_meas = float(enc.vals[2, 2])  # WHEEL_SPEEDS.WheelSpeedRL
+        self.encode_errors = enc.errors
         return frames
 
     def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
