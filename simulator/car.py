@@ -228,11 +228,8 @@ class SimCar:
         self.plant.advance(steer, tau, brake, n_ticks)
 
     def finite(self) -> bool:
-        # a NaN or inf anywhere in the state reaches the velocities and the pose within one tick
-        # (every state feeds the body's equations): the sum of those tells, at a tenth of np.isfinite's cost
-        x = self.plant.x.tolist()
-        return math.isfinite(x[tt.S_VX] + x[tt.S_VY] + x[tt.S_R] + x[tt.S_X] + x[tt.S_Y] + x[tt.S_W_R]
-                             + x[tt.S_DELTA] + x[tt.S_TAU])
+        """The plant's state is finite (checked by the plant's integration, plant.advance_ticks)."""
+        return self.plant.finite
 
     def truth(self, t_ns: int) -> m.SimTruth:
         """Ground truth of the control period starting at t_ns (call after `apply`)."""

@@ -111,7 +111,9 @@ def advance_ticks(
 
     Each tick pushes the command into the actuator delay lines, reads the delayed
     command, looks up the friction under the wheels and integrates. Returns the
-    number of right-hand-side evaluations.
+    number of right-hand-side evaluations, or -1 when the state is no longer finite (a NaN or inf
+    anywhere in the state reaches the velocities and the pose within one tick: every state feeds
+    the body's equations, so their sum tells).
     """
     nfev = 0
     for _ in range(n_ticks):
@@ -136,6 +138,9 @@ def advance_ticks(
             x[tt.S_TB] = min(max(u[tt.U_BRAKE], 0.0), bp[act.B_MAX])
     # refresh the auxiliary outputs (loads, forces) at the final state
     tt.two_track_rhs(x, u, mu, cp, tp, sp, ep, bp, work[11], aux)
+    if not math.isfinite(x[tt.S_VX] + x[tt.S_VY] + x[tt.S_R] + x[tt.S_X] + x[tt.S_Y] + x[tt.S_W_R]
+                         + x[tt.S_DELTA] + x[tt.S_TAU]):
+        return -1
     return nfev
 
 
@@ -159,10 +164,12 @@ class Plant:
         self.cmd = np.zeros(3)
         self.t = 0.0
         self.nfev = 0
+        self.finite = True  # False once the state became non-finite (advance_ticks)
         self._mu_stepped = False
 
     def reset(self, x0: np.ndarray, cmd0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         self.x = np.array(x0, dtype=np.float64)
+        self.finite = True
         for k in range(3):
             act.delay_fill(self.bank[k], float(cmd0[k]))
         self.cmd[:] = cmd0
@@ -185,11 +192,15 @@ class Plant:
         self.cmd[1] = torque_cmd
         self.cmd[2] = brake_cmd
         a = self.arrays
-        self.nfev += advance_ticks(
+        nfev = advance_ticks(
             self.x, self.cmd, n_ticks, self.bank, a.delay_n, self.fmap.header, self.fmap.grid,
             a.cp, a.tp, a.sp, a.ep, a.bp, a.ideal, self.method, self.work, self.aux, self.h_state,
             self.u, self.mu,
         )
+        if nfev < 0:
+            self.finite = False
+        else:
+            self.nfev += nfev
         self.t += n_ticks * TICK_S
 
     @property

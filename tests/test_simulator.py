@@ -173,3 +173,35 @@ def test_cli_scenarios_and_sim_outputs(tmp_path):
     for f in ("log.parquet", "reference.parquet", "report.png"):
         assert (out / f).stat().st_size > 0
     assert math.isfinite(m["wall_time_s"])
+
+
+def test_a_non_finite_plant_state_ends_the_run_with_its_time():
+    from driftgate.simulator.car import SimCar
+    from driftgate.simulator.world import build_world
+
+    sc = apply_overrides(load_scenario("figure8"), ["sim.max_time_s=3"])
+    car = SimCar(build_world(sc))
+    car.advance(10)
+    assert car.finite()
+    nfev = car.plant.nfev
+    car.plant.x[tt.S_VY] = math.nan  # one state: the pose and velocities follow within a tick
+    car.advance(5)
+    assert not car.finite() and car.plant.nfev == nfev
+    car.plant.reset(np.asarray(tt.initial_state()))
+    assert car.finite()
+
+    class Poisoned(SimCar):
+        def advance(self, n_ticks):
+            if self.plant.t > 1.0:
+                self.plant.x[tt.S_R] = math.inf
+            super().advance(n_ticks)
+
+    import driftgate.simulator.runner as runner_mod
+
+    orig = runner_mod.SimCar
+    runner_mod.SimCar = Poisoned
+    try:
+        with pytest.raises(FloatingPointError, match="non-finite at t=1.0"):
+            run(sc)
+    finally:
+        runner_mod.SimCar = orig
