@@ -247,11 +247,14 @@ def run(
     observer: Callable[[str, msgspec.Struct], None] | None = None,
     debug_every: int = 0,
     chain_cls: Callable[..., Chain] | None = None,
+    trace: bool = True,
 ) -> SimResult:
     """Run one scenario through the whole chain. `observer(name, msg)` sees every wire message
     (see `Chain`); `debug_every` > 0 makes the controller produce control/debug as its service
     does (for a Rerun recording). `controller` replaces the mission's controller core; `chain_cls`
-    the Chain (with Chain's arguments: the fault injections of simulator/faults.py)."""
+    the Chain (with Chain's arguments: the fault injections of simulator/faults.py). `trace`: record
+    the controller's own view (SimResult.controller_log, controller.parquet); a sweep that keeps
+    only the metrics skips it."""
     wall0 = time.perf_counter()
     world = world or build_world(sc)
     traj = world.traj
@@ -271,7 +274,7 @@ def run(
     arm_at = t0 + int(round(sc.sim.arm_at_s * 1e9)) if not drift_start else t0
     chain = (chain_cls or Chain)(car, est, node, gw, op.OperatorScript(arm_at, name="sim"), truth_log, observer,
                   progress=None if progress is None else (lambda t: progress(t, t_max)))
-    chain.trace = ControllerTrace(max_rows(t_max, period_ns * 1e-9) + 10)
+    chain.trace = ControllerTrace(max_rows(t_max, period_ns * 1e-9) + 10) if trace else None
     drive(car, chain, period_ns=period_ns, feedback_offset_ns=sc.sim.feedback_offset_ms * 1_000_000, t0_ns=t0,
           hold_until_ns=0)
     log = truth_log.log()
@@ -290,7 +293,7 @@ def run(
         equilibrium=msgspec.to_builtins(world.equilibrium) if world.equilibrium is not None else None,
         plant_nfev=car.plant.nfev,
         chain=stats,
-        controller_log=chain.trace.log(),
+        controller_log=chain.trace.log() if chain.trace is not None else {},
     )
 
 

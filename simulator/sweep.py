@@ -210,7 +210,7 @@ def _run_one(point: Point, logs_dir: str | None) -> dict[str, Any]:
     try:
         from .runner import run, write_outputs
 
-        res = run(point.scenario)
+        res = run(point.scenario, trace=logs_dir is not None)
         row.update(res.metrics)
         if logs_dir is not None:
             write_outputs(res, Path(logs_dir) / f"{point.index:04d}")
