@@ -82,7 +82,9 @@ def _signal_values(vals, x, steer, tau, brake, w_rear, w_fl, w_fr, gear_ratio, m
 def encode_rows(meta, sigi, sigf, crc_table, vals, counters, out, ok):
     """Pack frame i from vals[i] (its signals in the layout rows' order) with alive counter
     counters[i] into out[i]; ok[i] = 1 when every check passed (Codec.encode_frame's straight line:
-    finite, within [lo, hi], the raw value within its bits), and only then the counter advances."""
+    finite, within [lo, hi], the raw value within its bits), and only then the counter advances.
+    Returns how many frames passed."""
+    n_ok = 0
     for i in range(meta.shape[0]):
         ok[i] = 0
         good = True
@@ -118,13 +120,15 @@ def encode_rows(meta, sigi, sigf, crc_table, vals, counters, out, ok):
         out[i, cb] = c ^ 0xFF
         counters[i] = (counters[i] + 1) % COUNTER_MODULUS
         ok[i] = 1
+        n_ok += 1
+    return n_ok
 
 
 @njit(cache=True)
 def feedback_cycle(meta, sigi, sigf, crc_table, vals, counters, out, ok, x, steer, tau, brake, w_rear, w_fl, w_fr,
                    gear_ratio, mode, cmd_seq, act, drv_torque):
     _signal_values(vals, x, steer, tau, brake, w_rear, w_fl, w_fr, gear_ratio, mode, cmd_seq, act, drv_torque)
-    encode_rows(meta, sigi, sigf, crc_table, vals, counters, out, ok)
+    return encode_rows(meta, sigi, sigf, crc_table, vals, counters, out, ok)
 
 
 class FeedbackEncoder:
@@ -153,6 +157,7 @@ class FeedbackEncoder:
         self.counters = np.zeros(n, dtype=np.int64)
         self.out = np.zeros((n, 8), dtype=np.uint8)
         self.ok = np.zeros(n, dtype=np.uint8)
+        self._lengths = tuple(int(k) for k in self.meta[:, _LEN])
         self.errors = 0
 
     def values(self, i: int) -> dict[str, float]:
@@ -163,14 +168,14 @@ class FeedbackEncoder:
                act: str, driver_steer_torque_nm: float) -> list[tuple[int, bytes]]:
         """The cycle's frames, in order (a frame that cannot be encoded is left out, counted in `errors`)."""
         steer, tau, brake, w_rear, w_fl, w_fr = fb
-        feedback_cycle(self.meta, self.sigi, self.sigf, self.crc_table, self.vals, self.counters, self.out, self.ok,
-                       x, steer, tau, brake, w_rear, w_fl, w_fr, gear_ratio, ecu_mode, cmd_seq, ACT_CODES[act],
-                       driver_steer_torque_nm)
-        out, ids = self.out, self.ids
-        if self.ok.all():
-            return [(ids[0], out[0, :self.meta[0, _LEN]].tobytes()), (ids[1], out[1, :self.meta[1, _LEN]].tobytes()),
-                    (ids[2], out[2, :self.meta[2, _LEN]].tobytes()), (ids[3], out[3, :self.meta[3, _LEN]].tobytes()),
-                    (ids[4], out[4, :self.meta[4, _LEN]].tobytes())]
+        n_ok = feedback_cycle(self.meta, self.sigi, self.sigf, self.crc_table, self.vals, self.counters, self.out,
+                              self.ok, x, steer, tau, brake, w_rear, w_fl, w_fr, gear_ratio, ecu_mode, cmd_seq,
+                              ACT_CODES[act], driver_steer_torque_nm)
+        ids = self.ids
+        if n_ok == len(ids):
+            data = self.out.tobytes()  # the rows, 8 bytes each
+            return [(ids[i], data[8 * i: 8 * i + n]) for i, n in enumerate(self._lengths)]
+        out = self.out
         frames = []
         for i in range(len(ids)):
             if self.ok[i]:
