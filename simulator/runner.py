@@ -32,7 +32,7 @@ from driftgate.bus.clock import PeriodicTimer
 from driftgate.controller.base import ControllerCore, make_controller
 from driftgate.controller.node import ControllerNode
 from driftgate.estimator.core import EstimatorConfig, EstimatorCore
-from driftgate.gateway.codec import Codec
+from driftgate.gateway.codec import default_codec
 from driftgate.controller.node import TIMER_PERIOD_NS as CONTROLLER_TIMER_NS
 from driftgate.gateway.node import TIMER_PERIOD_NS, GatewayNode, GatewayNodeConfig
 from driftgate.vehicle import two_track as tt
@@ -258,7 +258,7 @@ def run(
     wall0 = time.perf_counter()
     world = world or build_world(sc)
     traj = world.traj
-    codec = Codec()
+    codec = default_codec()  # stateless (the counters live in the senders and receivers): one per process
     car = SimCar(world, codec=codec)
     core = controller or make_controller(world.mission)
     node = ControllerNode(core, debug_every=debug_every)
