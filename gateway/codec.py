@@ -252,9 +252,11 @@ def _compile_layout(lay: "_Layout"):
     caller then runs the general path, which raises the exact FrameError (or falls to cantools).
     The scaled -> raw rounding is cantools' `numeric_scaled_to_raw` of the signal's conversion,
     written out (`_Signal.to_raw`)."""
-    ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite, "PAYLOAD": lay.payload}
+    ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite}
+    # exactly the payload's signals: as many as it has and each of them there (a missing one raises
+    # KeyError below; an unknown one then leaves one missing)
     enc = ["def enc(values, counter):",
-           "    if values.keys() != PAYLOAD or type(counter) is not int or not 0 <= counter < 16:",
+           f"    if len(values) != {len(lay.payload_sigs)} or type(counter) is not int or not 0 <= counter < 16:",
            "        return None",
            "    try:"]
     names = []
