@@ -27,6 +27,7 @@ from .codec import Codec, FrameError, FrameReceiver, FrameSender
 from .core import GatewayConfig, GatewayCore, ShapedCommand
 
 FEEDBACK_FRAMES = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
+_FEEDBACK_SET = frozenset(FEEDBACK_FRAMES)
 TIMER_PERIOD_NS = 10_000_000  # the gateway's timer: watchdog, safe stop, feedback timeouts
 STATUS_PERIOD_NS = 100_000_000  # gateway/status at 10 Hz
 
@@ -39,6 +40,9 @@ class GatewayNodeConfig:
     feedback_timeout_ns: int = 50_000_000
     operator_deadman: bool = True
     operator_stale_ns: int = 500_000_000
+
+
+_NO_VALUES: dict[str, float] = {}
 
 
 class FeedbackAssembler:
@@ -74,17 +78,18 @@ class FeedbackAssembler:
             return None
         v = self.values
         fresh = self.check(t_ns)
-        ws = v.get("WHEEL_SPEEDS", {})
+        none = _NO_VALUES  # a frame not received yet reads 0
+        ws = v.get("WHEEL_SPEEDS", none)
         self.seq += 1
         return m.VehicleFeedback(
             t_ns=t_ns,
-            steer_angle_rad=float(v.get("STEER_FB", {}).get("SteerAngle", 0.0)),
-            engine_torque_nm=float(v.get("ENGINE_FB", {}).get("EngineTorque", 0.0)),
-            brake_torque_nm=float(v.get("BRAKE_FB", {}).get("BrakeTorque", 0.0)),
+            steer_angle_rad=float(v.get("STEER_FB", none).get("SteerAngle", 0.0)),
+            engine_torque_nm=float(v.get("ENGINE_FB", none).get("EngineTorque", 0.0)),
+            brake_torque_nm=float(v.get("BRAKE_FB", none).get("BrakeTorque", 0.0)),
             wheel_speed_rear_radps=0.5 * float(ws.get("WheelSpeedRL", 0.0) + ws.get("WheelSpeedRR", 0.0)),
             wheel_speed_fl_radps=float(ws.get("WheelSpeedFL", 0.0)),
             wheel_speed_fr_radps=float(ws.get("WheelSpeedFR", 0.0)),
-            drift_mode=int(v.get("VEHICLE_STATUS", {}).get("DriftMode", 0)),
+            drift_mode=int(v.get("VEHICLE_STATUS", none).get("DriftMode", 0)),
             valid=fresh,
             seq=self.seq,
         )
@@ -142,6 +147,7 @@ class GatewayNode:
         self.sender = FrameSender(self.codec)
         self.receiver = FrameReceiver(self.codec)
         self.fbs = FeedbackAssembler(c.feedback_timeout_ns)
+        self._steer_torque_limit_nm = c.core.driver_steer_torque_nm
         self.frames_tx = 0  # encoded for sending (the shell counts what the bus refused)
         self.frames_rx = 0
         self.encode_errors = 0
@@ -200,12 +206,12 @@ class GatewayNode:
             name, values = self.receiver.receive(arbitration_id, data, is_extended=is_extended)
         except FrameError:
             return NO_OUTPUT
-        if name not in FEEDBACK_FRAMES:
+        if name not in _FEEDBACK_SET:
             return NO_OUTPUT  # a command frame (another gateway? our own echoed): not ours to use
         self.frames_rx += 1
         self.fbs.on_frame(name, values, t_ns)
         frames: list[Frame] = []
-        driver = driver_input(name, values, self.cfg.core.driver_steer_torque_nm)
+        driver = driver_input(name, values, self._steer_torque_limit_nm)
         if driver is not None:
             t = self._core_time(t_ns)
             shaped = self.core.driver_input(driver, t)
