@@ -58,11 +58,16 @@ def schedule(period_ns: int, feedback_offset_ns: int) -> list[tuple[int, int]]:
 def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offset_ns: int = 5_000_000,
           t0_ns: int = 0, hold_until_ns: int = 0) -> None:
     events = schedule(period_ns, feedback_offset_ns)
+    # each event with the plant's ticks to the next one (the last: to the first of the next period)
+    plan = [(off, kind, ((events[i + 1][0] if i + 1 < len(events) else period_ns + events[0][0]) - off) // TICK_NS)
+            for i, (off, kind) in enumerate(events)]
     k = 0
     last_instant: int | None = None
-    while not port.done():
+    if port.done():
+        return
+    while True:
         base = t0_ns + k * period_ns
-        for i, (off, kind) in enumerate(events):
+        for off, kind, n in plan:
             t = base + off
             if t != last_instant:
                 port.instant(t)
@@ -80,8 +85,6 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
                 port.truth(car.truth(t))
             if port.done():
                 return
-            nxt = events[i + 1][0] if i + 1 < len(events) else period_ns + events[0][0]
-            n = (nxt - off) // TICK_NS
             if n > 0 and t >= hold_until_ns:
                 port.advance(car, n, t)
                 if not car.finite():
