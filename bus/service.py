@@ -773,8 +773,8 @@ class LatencyWindow:
         self._buf[self._k % self._buf.size] = dt_ns
         self._k += 1
 
-    def text(self) -> str:
-        """"lat_ms p50/p99/max=a/b/c (n=N)" over the window, "" before the first sample."""
+    def text(self, label: str = "lat_ms") -> str:
+        """"lat_ms p50/p99/max=a/b/c (n=N)" over the window (`label` names it), "" before the first sample."""
         import numpy as np
 
         n = min(self._k, self._buf.size)
@@ -782,7 +782,7 @@ class LatencyWindow:
             return ""
         a = self._buf[:n] * 1e-6
         p50, p99 = np.percentile(a, (50, 99))
-        return f"lat_ms p50/p99/max={p50:.3f}/{p99:.3f}/{a.max():.3f} (n={n})"
+        return f"{label} p50/p99/max={p50:.3f}/{p99:.3f}/{a.max():.3f} (n={n})"
 
 
 def sleep_until_ns(t_ns: int, stop: threading.Event | None = None) -> None:

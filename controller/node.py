@@ -86,6 +86,12 @@ class ControllerNode:
             self._in_control = fb.drift_mode in (m.MODE_ACTIVE, m.MODE_SAFE_STOP)
 
     def on_ins(self, ins: m.InsState) -> tuple[m.ControlCommand, m.ControlDebug | None]:
+        """One step: the command, and the control/debug message when one is due (`step` then `debug`)."""
+        cmd = self.step(ins)
+        return cmd, self.debug(cmd)
+
+    def step(self, ins: m.InsState) -> m.ControlCommand:
+        """The command for this INS state (what the service publishes first: `debug` after it)."""
         fb = self.fb or m.VehicleFeedback(t_ns=ins.t_ns, valid=False)
         self.last_ins_ns, self.last_ins_seq = int(ins.t_ns), int(ins.seq)
         self.ins_lost_at_ns = None
@@ -104,11 +110,14 @@ class ControllerNode:
         cmd = msgspec.structs.replace(cmd, seq=self.seq, source_seq=ins.seq)
         self.mode = cmd.mode
         self.last_steer = cmd.steer_angle_rad
-        debug = None
+        return cmd
+
+    def debug(self, cmd: m.ControlCommand) -> m.ControlDebug | None:
+        """control/debug of the step that made `cmd`, every `debug_every`-th step (None otherwise)."""
         if self.debug_every and self.steps % self.debug_every == 0:
-            debug = debug_message(core, cmd.t_ns, tangent_space=self.debug_tangent_space, seq=self.seq,
-                                  source_seq=cmd.source_seq, mode=cmd.mode)
-        return cmd, debug
+            return debug_message(self.core, cmd.t_ns, tangent_space=self.debug_tangent_space, seq=self.seq,
+                                 source_seq=cmd.source_seq, mode=cmd.mode)
+        return None
 
 
 def debug_message(ctrl: Any, t_ns: int, *, tangent_space: bool = True, seq: int = 0, source_seq: int = 0,

@@ -102,22 +102,25 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
         cmd_pub = shell.publisher("control/command")
         dbg_pub = shell.publisher("control/debug", express=False)
         lat = LatencyWindow()  # ins/state receive -> command published (wall clock)
+        step_lat = LatencyWindow()  # of which the step (node.on_ins), the rest is the command's put
         loop = {"worst_ms": 0.0, "last_ins_t": None}
         gaps = InputGapLog(SERVICE, "ins/state", not shell.simulated)
 
         def note() -> str:
-            return f"steps={node.steps} mode={node.mode} worst_ms={loop['worst_ms']:.2f} {lat.text()}"
+            return (f"steps={node.steps} mode={node.mode} worst_ms={loop['worst_ms']:.2f} {lat.text()} "
+                    f"{step_lat.text('step_ms')}")
 
         def on_ins(ins: m.InsState, t: int) -> None:
             """One control step, in the Zenoh callback that delivered `ins` (the command is published
-            before the callback returns)."""
+            before the callback returns, the decimated control/debug after it)."""
             w0 = time.monotonic_ns()
             gaps.arrived(w0)
             try:
-                cmd, debug = node.on_ins(ins)
+                cmd = node.step(ins)
             except Exception as exc:  # a broken core is fatal: stop loudly, the gateway safe-stops
                 shell.fail(exc)
                 return
+            step_lat.add(time.monotonic_ns() - w0)
             cmd_pub.put(m.encode(cmd))
             w1 = time.monotonic_ns()
             lat.add(w1 - w0)
@@ -128,6 +131,11 @@ def run(cfg: ControllerServiceConfig, shell: Shell | None = None) -> int:
                 shell.deadline_misses += 1
                 log.warning("deadline miss: step %d (mode %s) %.1f ms from ins/state receive to publish",
                             node.steps, cmd.mode, lat_ms)
+            try:  # after the command: the trackside view is not on the latency path
+                debug = node.debug(cmd)
+            except Exception as exc:
+                shell.fail(exc)
+                return
             if debug is not None:
                 try:
                     dbg_pub.put(m.encode(debug))

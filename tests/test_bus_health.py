@@ -62,3 +62,8 @@ def test_latency_window_percentiles_and_wraparound():
         w.add(ms * 1_000_000)
     # window (2, 3, 4, 100) ms: median 3.5, p99 by linear interpolation 97.12, max 100
     assert w.text() == "lat_ms p50/p99/max=3.500/97.120/100.000 (n=4)"
+    assert w.text("step_ms") == "step_ms p50/p99/max=3.500/97.120/100.000 (n=4)"
+    from driftgate.monitor.rerun_bridge import _health_latency
+
+    # the controller's note carries both; the health table shows the stage's (the first)
+    assert _health_latency(f"steps=9 {w.text()} {w.text('step_ms')}") == "3.50 / 97.12"
