@@ -224,6 +224,25 @@ class ZenohBus(BusABC):
         for bus in _LOCAL_BUSES.get(self._local_key, ()):  # this session's buses, incl. ourselves
             bus._on_frame(frame)  # (our own is dropped there unless receive_own_messages)
 
+    def send_classic(self, arbitration_id: int, data: bytes, t_ns: int) -> None:
+        """`send` of a classic data frame without python-can's Message (the gateway's per-command
+        path, four frames each): the same CanFrame on the wire, `t_ns` its timestamp (when the bus
+        preserves timestamps)."""
+        self._check_if_open()
+        try:
+            frame = m.CanFrame(t_ns=int(t_ns) if self.preserve_timestamps else time.time_ns(),
+                               arbitration_id=int(arbitration_id), data=bytes(data), is_extended=False,
+                               dlc=len(data), is_remote=False, is_fd=False, sender=self.sender_id)
+        except (ValueError, TypeError) as exc:
+            raise CanOperationError(f"cannot send frame 0x{arbitration_id:X}: {exc}") from exc
+        try:
+            self._pub.put(m.encode(frame))
+        except Exception as exc:
+            raise CanOperationError(f"zenoh put failed: {exc}") from exc
+        self.tx_count += 1
+        for bus in _LOCAL_BUSES.get(self._local_key, ()):
+            bus._on_frame(frame)
+
     # ------------------------------------------------------------------ lifecycle
     def wait_for_peers(self, timeout: float = 5.0, poll_s: float = 0.01) -> bool:
         """Block until a subscriber in another session matches this bus's key (so a frame sent

@@ -618,6 +618,15 @@ def send_frames(bus, frames: Iterable[tuple[int, bytes]], t_ns: int | None = Non
     import can  # python-can: only where frames meet a bus (the lockstep simulator has none)
 
     sent = failed = 0
+    classic = getattr(bus, "send_classic", None)  # the services' Zenoh bus: no can.Message per frame
+    if classic is not None:
+        for fid, data in frames:
+            try:
+                classic(fid, data, 0 if t_ns is None else t_ns)
+                sent += 1
+            except can.CanError:
+                failed += 1
+        return sent, failed
     ts = 0.0 if t_ns is None else t_ns * 1e-9
     for fid, data in frames:
         try:

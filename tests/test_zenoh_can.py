@@ -279,3 +279,31 @@ def test_second_process_sender():
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait(timeout=5)
         bus.shutdown()
+
+
+def test_send_frames_classic_path_puts_the_same_frames_as_python_can_messages():
+    """codec.send_frames on the Zenoh bus (ZenohBus.send_classic, no can.Message) against bus.send
+    of python-can Messages: the same CanFrames arrive, timestamps preserved, counters alike."""
+    from driftgate.gateway.codec import send_frames
+
+    ep = _endpoint()
+    a = ZenohBus("vehicle", listen=ep, preserve_timestamps=True)
+    try:
+        b = ZenohBus("vehicle", connect=ep, preserve_timestamps=True)
+        try:
+            assert a.wait_for_peers(PEER_WAIT_S)
+            frames = [(0x101, bytes(range(8))), (0x102, b"\x01\x02")]
+            assert send_frames(a, frames, 5_000_000_123) == (2, 0)
+            for fid, data in frames:
+                a.send(can.Message(timestamp=5.000000123, arbitration_id=fid, data=data, is_extended_id=False))
+            got = [b.recv(PEER_WAIT_S) for _ in range(4)]
+            assert [(g.arbitration_id, bytes(g.data), g.dlc, g.is_extended_id) for g in got[:2]] == \
+                [(g.arbitration_id, bytes(g.data), g.dlc, g.is_extended_id) for g in got[2:]] == \
+                [(0x101, bytes(range(8)), 8, False), (0x102, b"\x01\x02", 2, False)]
+            assert [g.timestamp for g in got] == [pytest.approx(5.000000123, abs=1e-9)] * 4
+            assert a.tx_count == 4
+            assert send_frames(a, [(0x103, bytes(9))]) == (0, 1)  # a classic frame holds 8 bytes: refused
+        finally:
+            b.shutdown()
+    finally:
+        a.shutdown()
