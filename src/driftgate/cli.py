@@ -520,6 +520,11 @@ def build_parser() -> argparse.ArgumentParser:
 # systemd and for `driftgate up`. These commands leave through os._exit once main has returned
 # and everything was flushed (their own sessions are closed in their `finally` blocks).
 _ZENOH_COMMANDS = frozenset(SERVICE_MODULES) | {"up", "router", "bench", "operator", "record"}
+# The simulation commands leave the same way once their files are written and closed: the
+# interpreter's own teardown (numba's compiled code, llvmlite, pyarrow) took 0.2-0.3 s of a 2 s
+# `driftgate sim` (measured; every output is complete when the command returns).
+_FAST_EXIT_COMMANDS = _ZENOH_COMMANDS | {"sim", "sweep", "compare", "faults", "report", "replay", "scenarios",
+                                         "equilibrium"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -529,7 +534,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         args = build_parser().parse_args(argv)
     rc = int(args.func(args) or 0)
-    if argv is None and args.command in _ZENOH_COMMANDS:
+    if argv is None and args.command in _FAST_EXIT_COMMANDS:
+        import logging
+
+        logging.shutdown()  # what atexit would have flushed
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(rc)
