@@ -12,7 +12,7 @@ from pathlib import Path
 __version__ = "0.1.0"
 
 # Packages whose modules hold numba code (njit(cache=True)).
-_NUMBA_PACKAGES = ("vehicle", "controller", "simulator")
+_NUMBA_PACKAGES = ("vehicle", "controller", "simulator", "estimator")
 _CACHE_KEEP_S = 14 * 86400
 
 

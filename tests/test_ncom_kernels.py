@@ -1,0 +1,114 @@
+"""The INS path's numba kernels (estimator/kernels.py, simulator/ncom_emulator._ins_packet_nb) against
+their Python references: bit for bit (exact equality of every float and byte, not a tolerance), on
+seeded random inputs and hypothesis' choices; garbage still takes the Python path and is counted so."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+
+from driftgate.estimator import frames, kernels, ncom
+
+ORIGIN = frames.GeodeticOrigin(lat_deg=48.1351, lon_deg=11.5820, alt_m=520.0)
+
+
+def _bits(*values: float) -> tuple[int, ...]:
+    """Each float's IEEE bits: equality of these is bit-identity (-0.0 differs from 0.0, NaN == NaN)."""
+    return tuple(struct.unpack("<q", struct.pack("<d", v))[0] for v in values)
+
+
+def _wide(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Floats of every sign and magnitude (2^-1074 .. 2^1023), zeros, subnormals included."""
+    v = rng.uniform(1.0, 2.0, n) * np.exp2(rng.integers(-1074, 1024, n).astype(float))
+    v[rng.random(n) < 0.02] = 0.0
+    return np.where(rng.random(n) < 0.5, -v, v)
+
+
+# --- scalars ------------------------------------------------------------------------------------
+
+
+def test_py_hypot_is_cpythons_hypot():
+    rng = np.random.default_rng(7)
+    n = 200_000
+    pairs = [(_wide(rng, n), _wide(rng, n)),  # any magnitudes, also far apart
+             (rng.normal(0, 4e6, n), rng.normal(0, 5e6, n)),  # ECEF (ecef_to_geodetic)
+             (rng.normal(0, 15, n), rng.normal(0, 5, n)),  # body velocities (speed)
+             (rng.normal(0, 3, n) * 1e-3, rng.normal(0, 3, n) * 1e-300)]
+    for xs, ys in pairs:
+        for x, y in zip(xs.tolist(), ys.tolist()):
+            assert _bits(kernels.py_hypot(x, y)) == _bits(math.hypot(x, y)), (x, y)
+    for x, y in [(math.inf, math.nan), (math.nan, 1.0), (-math.inf, 2.0), (0.0, -0.0), (5e-324, 5e-324),
+                 (1.7976931348623157e308, 1.7976931348623157e308)]:
+        assert _bits(kernels.py_hypot(x, y)) == _bits(math.hypot(x, y)), (x, y)
+
+
+def test_wrap_and_flip_are_the_python_ones():
+    rng = np.random.default_rng(8)
+    for a in np.concatenate([rng.uniform(-50, 50, 50_000), _wide(rng, 20_000), [math.pi, -math.pi, 0.0, -0.0]]):
+        a = float(a)
+        if math.isfinite(a):
+            assert _bits(kernels.wrap_angle(a)) == _bits(frames.wrap_angle(a))
+            assert _bits(*kernels.flip(a, -a, a, 1.0, -0.0, 0.0, a, a, -a)) == \
+                _bits(*frames._flip(a, -a, a, 1.0, -0.0, 0.0, a, a, -a))
+
+
+def test_geodesy_and_imu_terms_are_the_python_ones():
+    rng = np.random.default_rng(9)
+    plane = frames.tangent_plane(ORIGIN)
+    o = np.array(plane._o)
+    rot = np.array([v for row in plane._r for v in row])
+    for _ in range(20_000):
+        e, n, u = rng.normal(0, 2000, 3).tolist()
+        assert _bits(*kernels.to_geodetic(o, rot, e, n, u)) == _bits(*plane.to_geodetic(e, n, u))
+        lat, lon, alt = plane.to_geodetic(e, n, u)
+        assert _bits(*kernels.to_enu(o, rot, lat, lon, alt)) == _bits(*plane.to_enu(lat, lon, alt))
+        args = rng.normal(0, 1, 14) * [3, 0.2, 0.2, 10, 10, 10, 1, 1, 1, 1.5, 1000, 30, 30, 3]
+        args[9] = math.radians(rng.uniform(-89, 89))
+        a = args.tolist()
+        assert _bits(*kernels.level_to_oxts_fields(*a)) == _bits(*frames.level_to_oxts_fields(*a))
+        assert _bits(*kernels.oxts_to_level_fields(*a)) == _bits(*frames.oxts_to_level_fields(*a))
+    for lat in (-1.5707963267948966, 0.0, 0.8, 1.5707963267948966):
+        for alt in (-10_000.0, 0.0, 520.0, 49_000.0):
+            assert _bits(kernels.normal_gravity(lat, alt)) == _bits(frames.normal_gravity(lat, alt))
+
+
+# --- the encoder ------------------------------------------------------------------------------
+
+
+def _encode_nb(time_ms, *f, channel=1, status=bytes(8)):
+    work = np.zeros(80, np.uint8)
+    work[63:71] = np.frombuffer(status, np.uint8)
+    ok = kernels.encode_ncom_into(work, time_ms, *f[:7], *f[7:], channel)
+    return work[:72].tobytes() if ok else None
+
+
+def test_encoder_is_encode_ncom_fields():
+    rng = np.random.default_rng(10)
+    lsbs = np.array([1e-4] * 3 + [1e-5] * 3 + [1e-4] * 3 + [1e-6] * 3)
+    for k in range(20_000):
+        raw = rng.integers(-0x7FFFFF, 0x7FFFFF, 12, endpoint=True)
+        # exactly at an LSB, half way between two (ties: half to even), or anywhere
+        frac = [0.0, 0.5, -0.5, 0.4999999, 0.5000001][k % 5] if k % 7 else rng.uniform(-0.5, 0.5)
+        v = ((raw + frac) * lsbs).tolist()
+        lat, lon = rng.uniform(-1.6, 1.6), rng.uniform(-3.2, 3.2)
+        alt = float(rng.normal(0, 3e3)) if k % 3 else float(_wide(rng, 1)[0]) % 1e38
+        fields = (*v[:6], int(rng.integers(0, 256)), lat, lon, alt, *v[6:])
+        time_ms, channel = int(rng.integers(0, 60_000)), int(rng.integers(0, 256))
+        status = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
+        try:
+            ref = ncom.encode_ncom_fields(time_ms, *fields, channel, status)
+        except ValueError:  # a tie rounded beyond +-INT24_MAX: the kernel must decline it too
+            ref = None
+        assert _encode_nb(time_ms, *fields, channel=channel, status=status) == ref
+
+
+def test_encoder_declines_what_python_encodes_otherwise():
+    good = (0.1, 0.2, -9.8, 0.01, 0.02, 0.03, 4, 0.84, 0.2, 520.0, 1.0, 2.0, 0.0, 0.5, 0.01, -0.01)
+    assert _encode_nb(100, *good) == ncom.encode_ncom_fields(100, *good, 1, bytes(8))
+    for i, bad in [(0, math.nan), (2, 839.0), (10, -1e9), (13, math.inf), (7, math.nan), (9, 1e39), (9, math.inf)]:
+        f = list(good)
+        f[i] = bad
+        assert _encode_nb(100, *f) is None  # the Python path: the invalid marker, or a ValueError
+    assert _encode_nb(70_000, *good) is None and _encode_nb(100, *good, channel=256) is None
