@@ -191,7 +191,7 @@ class SimCar:
         """The INS sample at t_ns as the 72 NCOM bytes the RT3000 would send; b"" (nothing sent)
         once the scenario's INS dropout began (`sim.ins_dropout_at_s`)."""
         p = self.plant
-        pkt = self.ncom.packet_enu(t_ns, *self.sensors.ins_sample(p.x, p.aux))
+        pkt = self.ncom.ins_packet(t_ns, self.sensors, p.x, p.aux)  # = packet_enu(t_ns, *sensors.ins_sample(...))
         return b"" if self.ins_dropout_ns and t_ns >= self.ins_dropout_ns else pkt
 
     # --- the ECU --------------------------------------------------------------------------------

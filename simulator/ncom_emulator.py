@@ -21,11 +21,13 @@ its accelerations are the kinematic ones in the level frame (ISO intermediate sy
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from driftgate.estimator import frames
+from driftgate.estimator import frames, kernels
 from driftgate.estimator.ncom import NAV_LOCKED, POSITION_MODES, encode_ncom_fields, status_channel0
 from driftgate.vehicle import two_track as tt
 
@@ -45,6 +47,14 @@ class NcomEmulatorConfig:
 
 
 _NO_STATUS = bytes(8)
+_SPS = POSITION_MODES["sps"]
+
+# the kernel's parameters (float64): the sensors' noise and lever arm (Sensors.ins_params), then the
+# tangent plane's origin ECEF and rotation (rows E, N, U) and the emulator's configuration
+Q_POS, Q_VEL, Q_YAW, Q_RATE, Q_ACC, Q_LEVER_X, Q_LEVER_Y, Q_LEVER_ON = range(8)
+Q_ORIGIN, Q_ROT, Q_GPS_MIN, Q_NAV, Q_SATS, Q_POS_MODE, Q_VEL_MODE, N_Q = 8, 11, 20, 21, 22, 23, 24, 25
+# which status channel a packet carries
+STATUS_CHANNEL1, STATUS_CHANNEL0, STATUS_CHANNEL0_DEGRADED = 0, 1, 2
 
 
 class NcomEmulator:
@@ -53,6 +63,22 @@ class NcomEmulator:
         self.cfg = config or NcomEmulatorConfig()
         self._count = 0
         self._plane = frames.tangent_plane(origin)
+        self._work = np.zeros(80, np.uint8)  # the kernel's packet (0..71) and scratch
+        self._q = np.zeros(N_Q)
+        self._q_of = None  # the sensor parameters self._q holds (Sensors.ins_params)
+        c = self.cfg
+        # the kernel takes the configuration as numbers: only integers it can write as the Python
+        # path does (anything else: the Python path, which raises where it must)
+        self._kernel_ok = all(type(v) is int for v in (c.gps_start_minutes, c.nav_status, c.num_sats, c.position_mode,
+                                                       c.velocity_mode, c.channel0_every, c.degrade_at_ns)) and \
+            all(0 <= v <= 0xFF for v in (c.nav_status, c.num_sats, c.position_mode, c.velocity_mode)) and \
+            abs(c.gps_start_minutes) < 2**40
+        q = self._q
+        q[Q_ORIGIN:Q_ORIGIN + 3] = self._plane._o
+        q[Q_ROT:Q_ROT + 9] = [v for row in self._plane._r for v in row]
+        q[Q_GPS_MIN], q[Q_NAV], q[Q_SATS] = c.gps_start_minutes, c.nav_status, c.num_sats
+        q[Q_POS_MODE], q[Q_VEL_MODE] = c.position_mode, c.velocity_mode
+        self._every = max(c.channel0_every, 1)
 
     def packet(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, vx_mps: float,
                vy_mps: float, yaw_rate_radps: float, ax_mps2: float = 0.0,
@@ -87,9 +113,93 @@ class NcomEmulator:
         return encode_ncom_fields(time_ms, fx, fy, fz, wx, wy, wz, c.nav_status,
                                   lat, lon, alt, vn_mps, ve_mps, 0.0, heading, pitch, roll, channel, status)
 
+    def ins_packet(self, t_ns: int, sensors, x: np.ndarray, aux: np.ndarray) -> bytes:
+        """`packet_enu(t_ns, *sensors.ins_sample(x, aux))`: the noisy INS sample of the plant's state
+        and auxiliary vectors as one NCOM packet, the same bytes and the same random draws, in one
+        numba kernel (`_ins_packet_nb`); a sample the kernel does not encode as the Python path
+        would (a NaN, a value outside its field) takes that path with the same draws."""
+        g = sensors.ins_noise()
+        prm = sensors.ins_params()
+        if prm is not self._q_of:
+            self._q[:N_Q_SENSORS] = prm
+            self._q_of = prm
+        c = self.cfg
+        count = self._count
+        if count % self._every:
+            kind = STATUS_CHANNEL1
+        else:
+            kind = STATUS_CHANNEL0_DEGRADED if 0 <= c.degrade_at_ns <= t_ns else STATUS_CHANNEL0
+        if self._kernel_ok and type(t_ns) is int and -2**62 < t_ns < 2**62 \
+                and _ins_packet_nb(self._work, g, x, aux, self._q, t_ns, kind):
+            sensors.ins_sampled()
+            self._count = count + 1
+            return self._work[:72].tobytes()
+        return self.packet_enu(t_ns, *sensors.ins_sample_from(g, x, aux))
+
     def from_plant(self, t_ns: int, x: np.ndarray, aux: np.ndarray) -> bytes:
         """Packet from the two-track plant's state and auxiliary vectors (vehicle/two_track.py)."""
         return self.packet(t_ns, float(x[tt.S_X]), float(x[tt.S_Y]), float(x[tt.S_PSI]),
                            float(x[tt.S_VX]), float(x[tt.S_VY]), float(x[tt.S_R]),
                            float(aux[tt.A_AX]), float(aux[tt.A_AY]))
 
+
+
+N_Q_SENSORS = Q_ORIGIN  # Sensors.ins_params' length
+
+
+@njit(cache=True)
+def _ins_packet_nb(work, g, x, aux, q, t_ns, kind):
+    """`Sensors.ins_sample_from` (noise on the plant's truth, at the INS's mount: frames.cg_to_ins)
+    + `NcomEmulator.packet_enu` (GPS time, `TangentPlane.to_geodetic`, `frames.level_to_oxts_fields`
+    with roll = pitch = 0, `status_channel0`) + `encode_ncom_fields`, fused: the packet in work[0:72].
+
+    g: the 8 standard-normal draws (velocity east, north, yaw, x, y, yaw rate, ax, ay), drawn by
+    the caller from the sensors' Generator; q: the parameters (Q_*); kind: STATUS_CHANNEL*.
+    Returns False when the packet is not complete (a field the Python path encodes otherwise or
+    raises on: see kernels.encode_ncom_into); the caller then takes that path."""
+    # Sensors.ins_sample
+    psi = x[tt.S_PSI]
+    px, py, vx, vy, r = x[tt.S_X], x[tt.S_Y], x[tt.S_VX], x[tt.S_VY], x[tt.S_R]
+    ax, ay = aux[tt.A_AX], aux[tt.A_AY]
+    if not math.isfinite(psi):  # math.cos raises on an infinity there
+        return False
+    if q[Q_LEVER_ON] != 0.0:  # frames.cg_to_ins: the INS measures at its mount
+        lx, ly = q[Q_LEVER_X], q[Q_LEVER_Y]
+        c, s = math.cos(psi), math.sin(psi)
+        r2 = r * r
+        px, py = px + (lx * c - ly * s), py + (lx * s + ly * c)
+        vx, vy = vx - r * ly, vy + r * lx
+        ax, ay = ax - r2 * lx, ay - r2 * ly
+    cs, sn = math.cos(psi), math.sin(psi)
+    x_m, y_m = px + q[Q_POS] * g[3], py + q[Q_POS] * g[4]
+    psi_m = kernels.wrap_angle(psi + q[Q_YAW] * g[2])
+    ve = vx * cs - vy * sn + q[Q_VEL] * g[0]
+    vn = vx * sn + vy * cs + q[Q_VEL] * g[1]
+    rate = r + q[Q_RATE] * g[5]
+    ax_m, ay_m = ax + q[Q_ACC] * g[6], ay + q[Q_ACC] * g[7]
+    # NcomEmulator.packet_enu
+    gps_ms = np.int64(q[Q_GPS_MIN]) * 60_000 + t_ns // 1_000_000
+    minutes, time_ms = gps_ms // 60_000, gps_ms % 60_000  # divmod: floor, as Python's
+    lat, lon, alt = kernels.to_geodetic(q[Q_ORIGIN:Q_ORIGIN + 3], q[Q_ROT:Q_ROT + 9], x_m, y_m, 0.0)
+    if not math.isfinite(psi_m):  # math.sin raises on an infinity in level_to_oxts_fields
+        return False
+    heading, pitch, roll, fx, fy, fz, wx, wy, wz = kernels.level_to_oxts_fields(
+        psi_m, 0.0, 0.0, ax_m, ay_m, 0.0, 0.0, 0.0, rate, lat, alt, vn, ve, 0.0)
+    # status channel 0: u32 GPS minutes, satellites, position / velocity / attitude mode; channel 1:
+    # the innovations, all flagged "not valid" (zeros)
+    if kind == STATUS_CHANNEL1:
+        channel = 1
+        for i in range(63, 71):
+            work[i] = 0
+    else:
+        channel = 0
+        m = minutes & 0xFFFFFFFF
+        for i in range(4):
+            work[63 + i] = (m >> (8 * i)) & 0xFF
+        if kind == STATUS_CHANNEL0_DEGRADED:
+            work[67], work[68], work[69] = 4, _SPS, _SPS
+        else:
+            work[67], work[68], work[69] = np.int64(q[Q_SATS]), np.int64(q[Q_POS_MODE]), np.int64(q[Q_VEL_MODE])
+        work[70] = 0
+    return kernels.encode_ncom_into(work, time_ms, fx, fy, fz, wx, wy, wz, np.int64(q[Q_NAV]), lat, lon, alt,
+                                    vn, ve, 0.0, heading, pitch, roll, channel)

@@ -49,6 +49,8 @@ class Sensors:
         n = max(int(round(cfg.wheel_speed_delay_s / control_dt)), 0)
         self._omega_hist: deque[float] = deque(maxlen=n + 1)
         self._seq = 0
+        self._params_of: SensorConfig | None = None  # the configuration `_params` holds (ins_params)
+        self._params = np.zeros(8)
 
     def reset(self, omega0: float) -> None:
         self._omega_hist.clear()
@@ -60,9 +62,35 @@ class Sensors:
         """One noisy INS sample as the RT3000 measures it, before its NCOM quantisation (the
         encoder rounds to the LSBs): x, y [m], yaw [rad, wrapped], velocity east, north [m/s], yaw
         rate [rad/s], ax, ay [m/s^2] (body). The same draws as `ins`."""
+        return self.ins_sample_from(self.ins_noise(), x, aux)
+
+    def ins_noise(self) -> np.ndarray:
+        """The 8 standard-normal draws of one INS sample (velocity east, north, yaw, x, y, yaw rate,
+        ax, ay)."""
+        return self.rng.standard_normal(8)
+
+    def ins_params(self) -> np.ndarray:
+        """The INS noise and mount as the emulator's kernel takes them (float64: position, velocity,
+        yaw, rate, acceleration noise, lever arm x, y, 1.0 when either is non-zero; see
+        ncom_emulator.Q_*); the same array while `cfg` stays the same object."""
+        c = self.cfg
+        if self._params_of is not c:
+            lever_on = 1.0 if (c.ins_lever_arm_x_m or c.ins_lever_arm_y_m) else 0.0
+            self._params = np.array([c.pos_noise_m, c.vel_noise_mps, c.yaw_noise_rad, c.rate_noise_radps,
+                                     c.acc_noise_mps2, c.ins_lever_arm_x_m, c.ins_lever_arm_y_m, lever_on], float)
+            self._params_of = c
+        return self._params
+
+    def ins_sampled(self) -> None:
+        """Count one INS sample taken outside `ins_sample_from` (the emulator's kernel)."""
+        self._seq += 1
+
+    def ins_sample_from(self, g: np.ndarray, x: np.ndarray,
+                        aux: np.ndarray) -> tuple[float, float, float, float, float, float, float, float]:
+        """`ins_sample` with the draws `g` (`ins_noise`) given."""
         c = self.cfg
         # Python floats throughout (numpy scalars give the same IEEE results, at several times the cost)
-        g = self.rng.standard_normal(8).tolist()
+        g = g.tolist()
         xs = x.tolist()
         psi = xs[tt.S_PSI]
         px, py, vx, vy, r = xs[tt.S_X], xs[tt.S_Y], xs[tt.S_VX], xs[tt.S_VY], xs[tt.S_R]

@@ -8,10 +8,16 @@ import math
 import struct
 
 import numpy as np
+import pytest
 
 from driftgate.estimator import frames, kernels, ncom
+from driftgate.simulator.ncom_emulator import NcomEmulator, NcomEmulatorConfig
+from driftgate.simulator.scenario import SensorConfig
+from driftgate.simulator.sensors import Sensors
+from driftgate.vehicle import two_track as tt
 
 ORIGIN = frames.GeodeticOrigin(lat_deg=48.1351, lon_deg=11.5820, alt_m=520.0)
+MS = 1_000_000
 
 
 def _bits(*values: float) -> tuple[int, ...]:
@@ -112,3 +118,50 @@ def test_encoder_declines_what_python_encodes_otherwise():
         f[i] = bad
         assert _encode_nb(100, *f) is None  # the Python path: the invalid marker, or a ValueError
     assert _encode_nb(70_000, *good) is None and _encode_nb(100, *good, channel=256) is None
+
+
+# --- the car's kernel: Sensors.ins_sample + NcomEmulator.packet_enu ---------------------------
+
+
+def _sensor_pair(cfg: SensorConfig, seed: int):
+    return (Sensors(cfg, np.random.default_rng(seed)), Sensors(cfg, np.random.default_rng(seed)))
+
+
+@pytest.mark.parametrize("lever", [(0.0, 0.0), (0.35, -0.12)])
+@pytest.mark.parametrize("emu_cfg", [NcomEmulatorConfig(), NcomEmulatorConfig(channel0_every=3, degrade_at_ns=2 * 10**9,
+                                                                              gps_start_minutes=17)])
+def test_ins_packet_is_packet_enu_of_ins_sample(lever, emu_cfg):
+    rng = np.random.default_rng(11)
+    cfg = SensorConfig(ins_lever_arm_x_m=lever[0], ins_lever_arm_y_m=lever[1])
+    s_py, s_nb = _sensor_pair(cfg, 3)
+    e_py, e_nb = NcomEmulator(ORIGIN, emu_cfg), NcomEmulator(ORIGIN, emu_cfg)
+    x, aux = np.zeros(tt.N_STATE), np.zeros(tt.N_AUX)
+    for k in range(5000):
+        x[:6] = rng.normal(0, 1, 6) * [400, 400, 20, 30, 10, 2]
+        aux[tt.A_AX], aux[tt.A_AY] = rng.normal(0, 10, 2)
+        t = -3 * 10**9 + k * 7_000_001
+        assert e_nb.ins_packet(t, s_nb, x, aux) == e_py.packet_enu(t, *s_py.ins_sample(x, aux))
+    assert s_nb._seq == s_py._seq == 5000 and e_nb._count == e_py._count == 5000
+    assert s_nb.rng.random() == s_py.rng.random()  # the same random stream
+
+
+def test_ins_packet_falls_back_where_python_encodes_otherwise_or_raises():
+    s_py, s_nb = _sensor_pair(SensorConfig(), 4)
+    e_py, e_nb = NcomEmulator(ORIGIN), NcomEmulator(ORIGIN)
+    x, aux = np.zeros(tt.N_STATE), np.zeros(tt.N_AUX)
+    x[tt.S_VX] = 10.0
+    # NaN: OxTS's invalid markers (and a NaN position), as the Python path encodes them
+    for i in (tt.S_X, tt.S_VY, tt.S_R, tt.S_PSI):
+        x2 = x.copy()
+        x2[i] = math.nan
+        assert e_nb.ins_packet(10 * MS, s_nb, x2, aux) == e_py.packet_enu(10 * MS, *s_py.ins_sample(x2, aux))
+    # out of its int24 (900 m/s), an infinite yaw: the Python path's errors
+    for i, v in ((tt.S_VX, 900.0), (tt.S_PSI, math.inf)):
+        x2 = x.copy()
+        x2[i] = v
+        with pytest.raises(ValueError) as ref:
+            e_py.packet_enu(10 * MS, *s_py.ins_sample(x2, aux))
+        with pytest.raises(ValueError) as got:
+            e_nb.ins_packet(10 * MS, s_nb, x2, aux)
+        assert str(got.value) == str(ref.value)
+    assert s_nb.rng.random() == s_py.rng.random()
