@@ -47,11 +47,13 @@ import math
 from dataclasses import dataclass
 
 import msgspec
+import numpy as np
 
 from driftgate.bus.messages import InsState, VehicleFeedback
 
-from . import frames
+from . import frames, kernels
 from .ncom import (
+    I_STATUS,
     NAV_EXPIRED,
     NAV_INITIALISING,
     NAV_LOCKED,
@@ -131,9 +133,23 @@ class EstimatorCore:
         self.cfg = config or EstimatorConfig()
         self.decoder = NcomDecoder()
         self.stats = EstimatorStats()
-        # the last packet taken (batches A and B valid, both from it: a batch A alone gives nothing)
-        self._p: NcomPacket | None = None
+        # the last packet taken (batches A and B valid, both from it: a batch A alone gives nothing):
+        # its receive time and, for the next position-jump check, its lat, lon, vel_n, vel_e
+        self._have_p = False
         self._p_t_ns = 0
+        self._p_ref = np.zeros(kernels.N_OUT)  # ... at kernels.O_REF: the `out` of that packet
+        # the per-packet kernel's buffers (kernels.ncom_state): parameters, scratch, outputs
+        plane = self._plane
+        prm = np.zeros(kernels.N_PRM)
+        prm[kernels.P_ORIGIN:kernels.P_ORIGIN + 3] = plane._o
+        prm[kernels.P_ROT:kernels.P_ROT + 9] = [v for row in plane._r for v in row]
+        c = self.cfg
+        prm[kernels.P_LEVER_X], prm[kernels.P_LEVER_Y] = c.lever_arm_x_m, c.lever_arm_y_m
+        prm[kernels.P_LEVER_ON] = 1.0 if (c.lever_arm_x_m or c.lever_arm_y_m) else 0.0
+        prm[kernels.P_MIN_SPEED] = c.min_speed_for_beta_mps
+        self._prm = prm
+        self._work = np.zeros(80, np.uint8)
+        self._out = np.zeros(kernels.N_OUT)
         self._last: InsState | None = None
         self._seq = 0
         self._gps_minutes: int | None = None
@@ -150,6 +166,64 @@ class EstimatorCore:
     # --- inputs ---------------------------------------------------------------------------
 
     def on_ncom(self, packet_bytes: bytes | bytearray | memoryview, t_rx_ns: int) -> InsState | None:
+        """One UDP payload received at t_rx_ns: the state it gives, or None (counted why).
+
+        The usual packet (72 bytes, all checksums valid, every field finite, batch B plausible)
+        takes one numba kernel (kernels.ncom_state: the decode, the checks and `_publish`'s math);
+        anything else, and any other type than bytes, `_on_ncom_py`, the reference (the same
+        decisions, counters and floats: tests/test_ncom_kernels.py)."""
+        if type(packet_bytes) is not bytes or type(t_rx_ns) is not int:
+            return self._on_ncom_py(packet_bytes, t_rx_ns)
+        dt_ns = t_rx_ns - self._p_t_ns
+        if not self._have_p or dt_ns > POSITION_JUMP_WINDOW_NS:
+            dt_ns = -1  # no position-jump check (see _position_jump)
+        elif dt_ns < 0:
+            dt_ns = 0
+        out = self._out
+        ok, time_ms, nav, channel, jump = kernels.ncom_state(packet_bytes, self._work, self._prm, self._p_ref, dt_ns,
+                                                             out)
+        if not ok:
+            return self._on_ncom_py(packet_bytes, t_rx_ns)
+        # from here what _on_ncom_py does with a complete, finite, plausible packet
+        ds = self.decoder.stats
+        ds.received += 1
+        ds.complete += 1
+        if NAV_TRIGGER_INIT <= nav <= NAV_TRIGGER_LOCKED:
+            self.stats.trigger_ignored += 1
+            return None
+        if nav > NAV_EXPIRED and nav != NAV_STATUS_ONLY:
+            self.stats.layout_ignored += 1
+            return None
+        timed = nav >= NAV_INITIALISING
+        minute_from_channel0 = False
+        if channel == 0:
+            status = packet_bytes[I_STATUS:I_STATUS + 8]
+            if timed:
+                self._gps_minutes = gps_minutes_from_channel0(status)
+                minute_from_channel0 = True
+            self._quality, self._quality_t_ns = channel0_quality(status), t_rx_ns
+        if nav == NAV_STATUS_ONLY:
+            return None
+        if jump:
+            self.stats.position_jumps += 1
+            return None
+        if timed:
+            self._update_time(time_ms, minute_from_channel0, t_rx_ns)
+        x, y, psi, vx, vy, rate_z, ax, ay, speed, beta = out.tolist()[:kernels.O_REF]
+        # accepted: this packet's out (its lat, lon, vel_n, vel_e) is the next reference (_accept)
+        self._have_p, self._p_t_ns = True, t_rx_ns
+        self._p_ref, self._out = out, self._p_ref
+        return self._publish(t_rx_ns, nav, x, y, psi, vx, vy, rate_z, ax, ay, speed, beta)
+
+    def _accept(self, t_rx_ns: int, lat: float, lon: float, vel_n: float, vel_e: float) -> None:
+        """The packet received at t_rx_ns is taken (the reference of staleness and of the next
+        position-jump check)."""
+        self._have_p, self._p_t_ns = True, t_rx_ns
+        ref, k = self._p_ref, kernels.O_REF
+        ref[k], ref[k + 1], ref[k + 2], ref[k + 3] = lat, lon, vel_n, vel_e
+
+    def _on_ncom_py(self, packet_bytes: bytes | bytearray | memoryview, t_rx_ns: int) -> InsState | None:
+        """`on_ncom` in Python: any packet, any buffer type (the reference of the kernel's path)."""
         p = self.decoder.decode(packet_bytes)
         if p is None:
             return None
@@ -200,21 +274,21 @@ class EstimatorCore:
             return None
         if timed:
             self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
-        self._p, self._p_t_ns = p, t_rx_ns
-        return self._publish(t_rx_ns)
+        self._accept(t_rx_ns, p.lat_rad, p.lon_rad, p.vel_n_mps, p.vel_e_mps)
+        return self._publish(t_rx_ns, p.nav_status, *self._level_state(p))
 
     def _position_jump(self, p: NcomPacket, t_rx_ns: int) -> bool:
         """A position farther from the last accepted one than the car can have moved (POSITION_JUMP_M
         plus twice the speed times the time between them), within POSITION_JUMP_WINDOW_NS of it:
         not this car's INS (a garbage batch B that passed checksum 2: one in 65536). After that
         window any position is taken again (the state went stale meanwhile: the controller aborted)."""
-        b = self._p
-        if b is None or t_rx_ns - self._p_t_ns > POSITION_JUMP_WINDOW_NS:
+        if not self._have_p or t_rx_ns - self._p_t_ns > POSITION_JUMP_WINDOW_NS:
             return False
+        b_lat, b_lon, b_vn, b_ve = self._p_ref.tolist()[kernels.O_REF:kernels.O_REF + 4]
         # local metres from the two latitudes / longitudes (small differences: a flat earth suffices)
-        dn = (p.lat_rad - b.lat_rad) * _EARTH_R_M
-        de = (p.lon_rad - b.lon_rad) * _EARTH_R_M * math.cos(b.lat_rad)
-        v = math.sqrt(b.vel_n_mps * b.vel_n_mps + b.vel_e_mps * b.vel_e_mps)
+        dn = (p.lat_rad - b_lat) * _EARTH_R_M
+        de = (p.lon_rad - b_lon) * _EARTH_R_M * math.cos(b_lat)
+        v = math.sqrt(b_vn * b_vn + b_ve * b_ve)
         dt = max(t_rx_ns - self._p_t_ns, 0) * 1e-9
         return math.hypot(dn, de) > POSITION_JUMP_M + 2.0 * v * dt
 
@@ -295,9 +369,11 @@ class EstimatorCore:
     def _stale(self, t_ns: int) -> bool:
         return t_ns - self._p_t_ns > self.cfg.stale_after_ns
 
-    def _publish(self, t_ns: int) -> InsState:
-        a = b = self._p
-        assert a is not None and b is not None
+    def _level_state(self, p: NcomPacket) -> tuple[float, float, float, float, float, float, float, float, float,
+                                                    float]:
+        """The state of one packet (batches A and B from it): x, y, psi, vx, vy, yaw rate, ax, ay, V,
+        beta, in the track frame and ISO axes at the CG (the Python reference of kernels.ncom_state)."""
+        a = b = p
         # specific force and inertial rates -> level-frame kinematics, with this packet's attitude
         psi, _pitch, _roll, ax, ay, _az, _wx, _wy, rate_z = frames.oxts_to_level_fields(
             b.heading_rad, b.pitch_rad, b.roll_rad, a.acc_x_mps2, a.acc_y_mps2, a.acc_z_mps2,
@@ -310,7 +386,11 @@ class EstimatorCore:
             x, y, vx, vy, ax, ay = frames.ins_to_cg(x, y, psi, vx, vy, rate_z, ax, ay,
                                                     cfg.lever_arm_x_m, cfg.lever_arm_y_m)
         speed, beta = frames.speed_and_sideslip(vx, vy, cfg.min_speed_for_beta_mps)
-        nav = a.nav_status
+        return x, y, psi, vx, vy, rate_z, ax, ay, speed, beta
+
+    def _publish(self, t_ns: int, nav: int, x: float, y: float, psi: float, vx: float, vy: float, rate_z: float,
+                 ax: float, ay: float, speed: float, beta: float) -> InsState:
+        cfg = self.cfg
         q = self._quality if self._quality is not None and t_ns - self._quality_t_ns <= cfg.quality_stale_after_ns \
             else None
         quality_ok = q is not None and q[1] in self._accepted_modes and q[0] >= cfg.min_satellites

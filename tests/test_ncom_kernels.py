@@ -7,10 +7,14 @@ from __future__ import annotations
 import math
 import struct
 
+import msgspec
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from driftgate.estimator import frames, kernels, ncom
+from driftgate.estimator.core import EstimatorConfig, EstimatorCore
 from driftgate.simulator.ncom_emulator import NcomEmulator, NcomEmulatorConfig
 from driftgate.simulator.scenario import SensorConfig
 from driftgate.simulator.sensors import Sensors
@@ -165,3 +169,106 @@ def test_ins_packet_falls_back_where_python_encodes_otherwise_or_raises():
             e_nb.ins_packet(10 * MS, s_nb, x2, aux)
         assert str(got.value) == str(ref.value)
     assert s_nb.rng.random() == s_py.rng.random()
+
+
+# --- the estimator's kernel: on_ncom's usual packet against _on_ncom_py ------------------------
+
+
+def _same_state(a, b) -> bool:
+    """Both None, or the same InsState bit for bit."""
+    if a is None or b is None:
+        return a is None and b is None
+    fa, fb = msgspec.structs.asdict(a), msgspec.structs.asdict(b)
+    return fa.keys() == fb.keys() and all(
+        _bits(fa[k]) == _bits(fb[k]) if isinstance(fa[k], float) else fa[k] == fb[k] for k in fa)
+
+
+def _stats(core: EstimatorCore) -> tuple[dict, dict]:
+    return vars(core.stats), core.decoder.stats.as_dict()
+
+
+def _stream(seed: int, n: int, emu_cfg: NcomEmulatorConfig | None = None):
+    """Packets of a car driving circles, with the garbage a wire gives: flipped bytes, cut and
+    lengthened datagrams, position jumps, NaN fields, odd nav statuses, repeated and late packets."""
+    rng = np.random.default_rng(seed)
+    emu = NcomEmulator(ORIGIN, emu_cfg or NcomEmulatorConfig())
+    out = []
+    t_rx = 0
+    for k in range(n):
+        t = k * 10 * MS
+        psi = 0.4 * k * 0.01
+        x, y = 40 * math.cos(psi), 40 * math.sin(psi)
+        if k % 97 == 50:
+            x += 30.0  # a position jump
+        vx, vy = 16.0, rng.normal(0, 3)
+        if k % 89 == 3:
+            vy = math.nan
+        pkt = bytearray(emu.packet(t, x, y, psi + 1.5, vx, vy, 0.4, *rng.normal(0, 3, 2),
+                                   roll_rad=rng.normal(0, 0.03), pitch_rad=rng.normal(0, 0.02)))
+        r = rng.random()
+        if r < 0.04:
+            pkt[int(rng.integers(0, 72))] ^= 1 << int(rng.integers(0, 8))
+        elif r < 0.05:
+            pkt = pkt[: int(rng.integers(0, 72))]
+        elif r < 0.06:
+            pkt += b"\x00"
+        elif r < 0.09:  # another nav status, or a position off the earth, the checksums made good again
+            if r < 0.08:
+                pkt[21] = int(rng.choice([0, 1, 2, 3, 5, 6, 7, 10, 11, 20, 21, 22, 99]))
+            else:
+                pkt[23:31] = struct.pack("<d", float(rng.choice([2.0, -1.6, 1e308])))
+            pkt[22] = sum(pkt[1:22]) & 0xFF
+            pkt[61] = sum(pkt[1:61]) & 0xFF
+            pkt[71] = sum(pkt[1:71]) & 0xFF
+        t_rx += int(rng.choice([10 * MS, 10 * MS, 10 * MS, 0, 3 * MS, 25 * MS, 1200 * MS], p=[.5, .3, .1, .02, .03, .03, .02]))
+        out.append((bytes(pkt), t_rx))
+    return out
+
+
+@pytest.mark.parametrize("seed,lever", [(1, (0.0, 0.0)), (2, (0.4, -0.2)), (3, (0.0, 0.0))])
+def test_on_ncom_is_the_python_path_on_a_stream_with_garbage(seed, lever):
+    cfg = EstimatorConfig(lever_arm_x_m=lever[0], lever_arm_y_m=lever[1])
+    nb, py = EstimatorCore(ORIGIN, cfg), EstimatorCore(ORIGIN, cfg)
+    emu_cfg = NcomEmulatorConfig(channel0_every=4) if seed == 3 else None
+    stream = _stream(seed, 3000, emu_cfg)
+    fast = 0
+    for pkt, t in stream:
+        a, b = nb.on_ncom(pkt, t), py._on_ncom_py(pkt, t)
+        assert _same_state(a, b), (pkt.hex(), t)
+        assert _same_state(nb.tick(t + 5 * MS), py.tick(t + 5 * MS))
+        fast += a is not None
+    assert _stats(nb) == _stats(py)
+    assert nb.gps_time_s == py.gps_time_s
+    s = nb.stats
+    # the stream had every kind of garbage and the usual packets
+    assert s.position_jumps and s.nonfinite_batches and s.implausible_batches and s.trigger_ignored
+    assert s.layout_ignored and s.partial_a_only and s.partial_no_status and s.time_jumps and fast > 2000
+    assert nb.decoder.stats.errors["checksum1"] and nb.decoder.stats.errors["length"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 71), st.integers(0, 255)), max_size=4), st.booleans())
+def test_on_ncom_is_the_python_path_for_any_byte_edits(edits, fix_checksums):
+    emu = NcomEmulator(ORIGIN, NcomEmulatorConfig(channel0_every=1))
+    good = [emu.packet(k * 10 * MS, 3.0 + k, -2.0, 0.3, 12.0, 1.0, 0.3) for k in range(3)]
+    pkt = bytearray(emu.packet(30 * MS, 6.0, -2.0, 0.3, 12.0, 1.0, 0.3))
+    for i, v in edits:
+        pkt[i] = v
+    if fix_checksums:
+        pkt[22] = sum(pkt[1:22]) & 0xFF
+        pkt[61] = sum(pkt[1:61]) & 0xFF
+        pkt[71] = sum(pkt[1:71]) & 0xFF
+    nb, py = EstimatorCore(ORIGIN), EstimatorCore(ORIGIN)
+    for k, g in enumerate(good):
+        assert _same_state(nb.on_ncom(g, k * 10 * MS), py._on_ncom_py(g, k * 10 * MS))
+    assert _same_state(nb.on_ncom(bytes(pkt), 30 * MS), py._on_ncom_py(bytes(pkt), 30 * MS))
+    assert _stats(nb) == _stats(py)
+
+
+def test_other_buffer_types_take_the_python_path():
+    emu = NcomEmulator(ORIGIN)
+    pkt = emu.packet(0, 1.0, 2.0, 0.3, 12.0, 1.0, 0.3)
+    for buf in (bytearray(pkt), memoryview(pkt), "not bytes", None):
+        nb, py = EstimatorCore(ORIGIN), EstimatorCore(ORIGIN)
+        assert _same_state(nb.on_ncom(buf, 0), py._on_ncom_py(buf, 0))
+        assert _stats(nb) == _stats(py)
