@@ -416,3 +416,9 @@ def ncom_state(buf, work, prm, ref, dt_ns, out):
     out[5], out[6], out[7], out[8], out[9] = rate_z, ax, ay, speed, beta
     out[10], out[11], out[12], out[13] = lat, lon, vn, ve
     return True, time_ms, nav, channel, False
+
+
+def warm_up() -> None:
+    """Compile (first start) or load from numba's cache `ncom_state`, so the first packet does not
+    wait for it (the estimator service calls this before it says ready)."""
+    ncom_state(bytes(72), np.zeros(80, np.uint8), np.zeros(N_PRM), np.zeros(N_OUT), -1, np.zeros(N_OUT))

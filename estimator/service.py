@@ -105,8 +105,13 @@ def run(cfg: EstimatorServiceConfig, shell: Shell | None = None) -> int:
     from driftgate.estimator.core import EstimatorCore
     from driftgate.estimator.frames import GeodeticOrigin
 
+    from driftgate.estimator.kernels import warm_up
+
     core = EstimatorCore(GeodeticOrigin(cfg.origin_lat_deg, cfg.origin_lon_deg, cfg.origin_alt_m),
                          estimator_config(cfg))
+    t0 = time.perf_counter()
+    warm_up()  # the per-packet kernel compiled / loaded now, not on the first packet
+    log.info("numba warm-up %.2f s", time.perf_counter() - t0)
     own = shell is None
     shell = shell or Shell(SERVICE, cfg)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
