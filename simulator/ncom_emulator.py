@@ -79,6 +79,9 @@ class NcomEmulator:
         q[Q_GPS_MIN], q[Q_NAV], q[Q_SATS] = c.gps_start_minutes, c.nav_status, c.num_sats
         q[Q_POS_MODE], q[Q_VEL_MODE] = c.position_mode, c.velocity_mode
         self._every = max(c.channel0_every, 1)
+        # compiled (first run) or loaded from numba's cache now, not at the first packet (a real-time
+        # simulation's INS would stall there)
+        _ins_packet_nb(self._work, np.zeros(8), np.zeros(tt.N_STATE), np.zeros(tt.N_AUX), self._q, 0, STATUS_CHANNEL1)
 
     def packet(self, t_ns: int, x_m: float, y_m: float, psi_rad: float, vx_mps: float,
                vy_mps: float, yaw_rate_radps: float, ax_mps2: float = 0.0,
