@@ -6,7 +6,9 @@ last trusted batch A (time, specific force, inertial rates, nav status) and batc
 axes (estimator/frames.py) and returns an `InsState` for a packet whose batches A and B are
 both trusted and usable. `tick(t_ns)` is the service's timer: when no packet arrived for
 `stale_after_ns` it re-publishes the last state with `valid=False` and its age.
-Nothing here raises on bad input: garbage is counted (`stats`) and dropped.
+Nothing here raises on bad input: garbage is counted (`stats`) and dropped. The usual packet's
+decode, checks and math run in one numba kernel (estimator/kernels.py, `ncom_state`); everything
+else in the Python reference path (`_on_ncom_py`), with the same results to the bit.
 
 Accelerations and yaw rate: NCOM's batch A is the IMU's specific force (gravity included) and
 inertial rate; `frames.oxts_to_level` turns them, with the same packet's heading, pitch, roll,

@@ -146,7 +146,6 @@ class NcomEmulator:
                            float(aux[tt.A_AX]), float(aux[tt.A_AY]))
 
 
-
 N_Q_SENSORS = Q_ORIGIN  # Sensors.ins_params' length
 
 
