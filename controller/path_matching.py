@@ -43,7 +43,22 @@ def wrap_angle(a: float) -> float:
 
 
 @njit(cache=True)
-def _project(ss, xs, ys, psis, i, x, y, ext_lo, ext_hi):
+def path_normals(psis, out):
+    """The path's unit normals at the samples into out (2, n): (-sin psi, cos psi), computed once
+    per path (what `_project` evaluated for both ends of every segment it tried)."""
+    for i in range(psis.shape[0]):
+        out[0, i] = -math.sin(psis[i])
+        out[1, i] = math.cos(psis[i])
+
+
+def normals(psis: np.ndarray) -> np.ndarray:
+    out = np.empty((2, psis.shape[0]))
+    path_normals(np.ascontiguousarray(psis, dtype=np.float64), out)
+    return out
+
+
+@njit(cache=True)
+def _project(ss, xs, ys, nrm, i, x, y, ext_lo, ext_hi):
     """Project (x, y) onto segment i along the linearly interpolated exact path normals.
 
     The foot point p(t) = p_i + t (p_{i+1} - p_i) is the one whose interpolated normal
@@ -56,10 +71,10 @@ def _project(ss, xs, ys, psis, i, x, y, ext_lo, ext_hi):
     y0 = ys[i]
     dx = xs[i + 1] - x0
     dy = ys[i + 1] - y0
-    n0x = -math.sin(psis[i])
-    n0y = math.cos(psis[i])
-    dnx = -math.sin(psis[i + 1]) - n0x
-    dny = math.cos(psis[i + 1]) - n0y
+    n0x = nrm[0, i]
+    n0y = nrm[1, i]
+    dnx = nrm[0, i + 1] - n0x
+    dny = nrm[1, i + 1] - n0y
     wx = x - x0
     wy = y - y0
     # f(t) = (w - t d) x (n0 + t dn) = c + b t + a t^2
@@ -104,14 +119,14 @@ def _nearest_vertex(ss, xs, ys, lo, hi, x, y):
 
 
 @njit(cache=True)
-def _search(ss, xs, ys, psis, lo, hi, x, y):
+def _search(ss, xs, ys, nrm, lo, hi, x, y):
     n = ss.shape[0]
     best_d2 = np.inf
     best_s = ss[lo]
     best_e = 0.0
     best_i = -1
     for i in range(lo, hi + 1):
-        ok, s, e, d2 = _project(ss, xs, ys, psis, i, x, y, i == 0, i == n - 2)
+        ok, s, e, d2 = _project(ss, xs, ys, nrm, i, x, y, i == 0, i == n - 2)
         if ok and d2 < best_d2:
             best_d2 = d2
             best_s = s
@@ -122,12 +137,16 @@ def _search(ss, xs, ys, psis, lo, hi, x, y):
     return best_s, best_e, best_i
 
 
-@njit(cache=True)
 def match(ss, xs, ys, psis, x, y, s_prev, window_m):
     """Windowed projection of (x, y) onto the sampled path (ss, xs, ys, psis) around s_prev.
 
     Returns (s, e, idx): interpolated arc length, signed lateral error (left > 0) and the index of
-    the segment [idx, idx + 1] the point projects onto."""
+    the segment [idx, idx + 1] the point projects onto. (`PathMatcher` keeps the normals.)"""
+    return _match(ss, xs, ys, normals(psis), float(x), float(y), float(s_prev), float(window_m))
+
+
+@njit(cache=True)
+def _match(ss, xs, ys, nrm, x, y, s_prev, window_m):
     n = ss.shape[0]
     lo = np.searchsorted(ss, s_prev - window_m, side="right") - 1
     hi = np.searchsorted(ss, s_prev + window_m, side="left")
@@ -137,11 +156,17 @@ def match(ss, xs, ys, psis, x, y, s_prev, window_m):
         hi = n - 2
     if lo > hi:
         lo = hi
-    return _search(ss, xs, ys, psis, lo, hi, x, y)
+    return _search(ss, xs, ys, nrm, lo, hi, x, y)
+
+
+def match_global(ss, xs, ys, psis, x, y, heading, tol_m):
+    """`_match_global` (below) with the path's normals computed here."""
+    psis = np.ascontiguousarray(psis, dtype=np.float64)
+    return _match_global(ss, xs, ys, psis, normals(psis), float(x), float(y), float(heading), float(tol_m))
 
 
 @njit(cache=True)
-def match_global(ss, xs, ys, psis, x, y, heading, tol_m):
+def _match_global(ss, xs, ys, psis, nrm, x, y, heading, tol_m):
     """Whole-path projection for the first call. Segments whose tangent differs from `heading`
     by more than 90 deg are ignored (pass NaN to disable). Among candidates within tol_m of the
     closest distance, the one with the smallest s wins (laps over the same circle, coincident
@@ -152,7 +177,7 @@ def match_global(ss, xs, ys, psis, x, y, heading, tol_m):
         for i in range(n - 1):
             if use_heading and math.cos(heading - 0.5 * (psis[i] + psis[i + 1])) < 0.0:
                 continue
-            ok, s, e, d2 = _project(ss, xs, ys, psis, i, x, y, i == 0, i == n - 2)
+            ok, s, e, d2 = _project(ss, xs, ys, nrm, i, x, y, i == 0, i == n - 2)
             if ok and d2 < dmin:
                 dmin = d2
         if dmin == np.inf:
@@ -161,13 +186,13 @@ def match_global(ss, xs, ys, psis, x, y, heading, tol_m):
         for i in range(n - 1):
             if use_heading and math.cos(heading - 0.5 * (psis[i] + psis[i + 1])) < 0.0:
                 continue
-            ok, s, e, d2 = _project(ss, xs, ys, psis, i, x, y, i == 0, i == n - 2)
+            ok, s, e, d2 = _project(ss, xs, ys, nrm, i, x, y, i == 0, i == n - 2)
             if ok and math.sqrt(d2) <= dlim:
                 # first branch within tolerance: refine to its local minimum
                 hi = i
                 while hi < n - 2 and hi < i + 64:
                     hi += 1
-                return _search(ss, xs, ys, psis, i, hi, x, y)
+                return _search(ss, xs, ys, nrm, i, hi, x, y)
     return _nearest_vertex(ss, xs, ys, 0, n - 1, x, y)
 
 
@@ -195,10 +220,10 @@ def interp_ref(ss, cols, s, idx, out):
 
 
 @njit(cache=True)
-def match_interp(ss, xs, ys, psis, cols, x, y, course_angle, s_prev, window_m, out):
+def match_interp(ss, xs, ys, nrm, cols, x, y, course_angle, s_prev, window_m, out):
     """`match` then `interp_ref` into out, in one call (a matcher's usual step): returns
     (s, e, idx, psi_ref, dphi) with psi_ref = wrap(out[REF_PSI]), dphi = wrap(course - out[REF_PSI])."""
-    s, e, idx = match(ss, xs, ys, psis, x, y, s_prev, window_m)
+    s, e, idx = _match(ss, xs, ys, nrm, x, y, s_prev, window_m)
     interp_ref(ss, cols, s, idx, out)
     return s, e, idx, wrap_angle(out[REF_PSI]), wrap_angle(course_angle - out[REF_PSI])
 
@@ -263,6 +288,7 @@ class PathMatcher:
         self._xs = np.ascontiguousarray(traj.x, dtype=np.float64)
         self._ys = np.ascontiguousarray(traj.y, dtype=np.float64)
         self._psis = np.ascontiguousarray(traj.psi_path, dtype=np.float64)
+        self._nrm = normals(self._psis)
         self._cols = traj.ref_columns()
         self._out = np.zeros(N_REF)
         self.s_end = float(self._ss[-1])
@@ -277,13 +303,13 @@ class PathMatcher:
     def update(self, x: float, y: float, course_angle: float) -> MatchResult:
         o = self._out
         if self.s_prev is None:
-            s, e, idx = match_global(self._ss, self._xs, self._ys, self._psis, float(x), float(y),
-                                     float(course_angle), self.global_tol_m)
+            s, e, idx = _match_global(self._ss, self._xs, self._ys, self._psis, self._nrm, float(x), float(y),
+                                      float(course_angle), self.global_tol_m)
             interp_ref(self._ss, self._cols, s, idx, o)
             psi_ref = wrap_angle(o[REF_PSI])
             dphi = wrap_angle(float(course_angle) - o[REF_PSI])
         else:  # the usual step: one call (the same operations)
-            s, e, idx, psi_ref, dphi = match_interp(self._ss, self._xs, self._ys, self._psis, self._cols, float(x),
+            s, e, idx, psi_ref, dphi = match_interp(self._ss, self._xs, self._ys, self._nrm, self._cols, float(x),
                                                     float(y), float(course_angle), self.s_prev, self.window_m, o)
         self.s_prev = s
         if s >= self.s_end - self.done_tol_m:
