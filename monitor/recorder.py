@@ -116,6 +116,7 @@ class Recorder:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.counts: dict[str, int] = {}
+        self.received = 0  # samples delivered (queued or dropped)
         self.refused: dict[str, int] = {}  # payloads that do not decode as their key's type
         self.dropped = 0
         self.missed: dict[str, int] = {}  # sequence numbers never received, per key
@@ -127,6 +128,7 @@ class Recorder:
 
     # --- any thread
     def on_sample(self, key: str, payload: bytes, t_rx_ns: int | None = None) -> None:
+        self.received += 1
         if len(self._queue) >= self._max:
             self.dropped += 1
             return
@@ -228,6 +230,28 @@ class Recorder:
         return summary
 
 
+DRAIN_QUIET_S = 0.3  # after the stop request: keep receiving until the bus was this long silent
+DRAIN_MAX_S = 3.0  # (at most this long: a live bus never falls silent)
+
+
+def drain(received, quiet_s: float = DRAIN_QUIET_S, max_s: float = DRAIN_MAX_S) -> int:
+    """Wait for the samples still in flight (in the router, in the sockets) when a stop is asked
+    for: until `received()` has not changed for `quiet_s`, or `max_s`. `driftgate up` stops the
+    services first, so the last truth rows and frames of a drive reach the recording (they were
+    lost when the session closed at once). Returns the samples that came in meanwhile."""
+    t0 = time.monotonic()
+    n0 = last = received()
+    quiet_from = t0
+    while True:
+        time.sleep(0.02)
+        now = time.monotonic()
+        n = received()
+        if n != last:
+            last, quiet_from = n, now
+        if now - quiet_from >= quiet_s or now - t0 >= max_s:
+            return n - n0
+
+
 def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets: str = "",
         allow_non_loopback: bool = False, duration_s: float = 0.0, say=None) -> int:
     """What `driftgate record` runs: until SIGTERM / Ctrl-C (or `duration_s`); exit status."""
@@ -267,6 +291,7 @@ def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets
         while not stop.wait(0.2):
             if t_end is not None and time.monotonic() >= t_end:
                 break
+        drain(lambda: rec.received)
     finally:
         session.close()
         summary = rec.close()

@@ -36,6 +36,8 @@ import msgspec
 from driftgate.bus import keys
 from driftgate.bus import messages as m
 
+PERIODIC_HZ = 100.0  # the keys of every control period (where a cut recording ends: Recording.end_ns)
+
 TIMER_NS = 10_000_000  # every service's timer period on the control path
 
 
@@ -84,8 +86,19 @@ class Recording:
         power loss: no summary) ends its files at slightly different moments, so a core fed from
         two of them replays up to the earlier end."""
         ends = [max((x.t_ns for xs in self.msgs.values() for x in xs), default=0)]
-        if uses_ncom and self.ncom and not self.complete:
-            ends.append(self.ncom[-1][0])
+        if not self.complete:
+            # every stream of the control period still running: a frame whose command the
+            # recorder did not get before it died cannot be replayed (the router delivers the keys
+            # of one instant in no fixed order)
+            for name, xs in self.msgs.items():
+                try:
+                    periodic = keys.spec(name).rate_hz >= PERIODIC_HZ
+                except KeyError:
+                    periodic = False
+                if periodic and xs:
+                    ends.append(max(x.t_ns for x in xs))
+            if uses_ncom and self.ncom:
+                ends.append(self.ncom[-1][0])
         return min(ends)
 
 

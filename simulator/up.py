@@ -483,6 +483,7 @@ def main(args, probe=None) -> int:
             shell.stop.set()
             with shell.lock:
                 shell.close()
+        children.stop(skip=("router",))  # the recorder: it drains what is in flight through the router
         children.stop()  # the router, last
         for s, h in old.items():
             signal.signal(s, h)

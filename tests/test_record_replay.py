@@ -293,3 +293,39 @@ def test_report_scores_the_committed_recording_from_the_ins_alone(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert (d / "report" / "metrics.json").exists() and (d / "report" / "report.png").exists()
+
+
+def test_recorder_drains_what_is_in_flight_before_it_closes():
+    """On the stop request the recorder keeps receiving until the bus has been silent for a while
+    (the tail of a drive is still in the router when `up` stops it), bounded on a live bus."""
+    import itertools
+    import time as _time
+
+    from driftgate.monitor.recorder import drain
+
+    arrivals = iter([1, 2, 3] + [3] * 1000)  # three late samples, then silence
+    t0 = _time.monotonic()
+    assert drain(lambda: next(arrivals), quiet_s=0.1, max_s=5.0) == 2
+    assert _time.monotonic() - t0 < 1.0
+    live = itertools.count()  # a bus that never falls silent: bounded by max_s
+    t0 = _time.monotonic()
+    assert drain(lambda: next(live), quiet_s=0.1, max_s=0.3) > 5
+    assert 0.3 <= _time.monotonic() - t0 < 1.0
+
+
+def test_a_cut_recording_replays_to_where_every_periodic_stream_still_runs(tmp_path):
+    """A recorder killed between a command's frames and the command itself: the replay ends at the
+    last instant every 100 Hz stream reached (a complete recording: at its last message)."""
+    from driftgate.bus import messages as m
+    from driftgate.monitor.recorder import SUMMARY_FILE
+    from driftgate.simulator.replay import Recording
+
+    ms = 1_000_000
+    msgs = {"control/command": [m.ControlCommand(t_ns=t * 10 * ms, seq=t) for t in range(1, 11)],
+            "can/vehicle": [m.CanFrame(t_ns=t * 10 * ms, arbitration_id=0x100, data=b"", dlc=0) for t in range(1, 12)],
+            "gateway/status": [m.GatewayStatus(t_ns=150 * ms)]}  # 10 Hz: not a stream of every period
+    rec = Recording("amg", msgs, [(115 * ms, b"")], tmp_path)
+    assert not rec.complete
+    assert rec.end_ns(uses_ncom=False) == 100 * ms  # the command of 110 ms never reached the recorder
+    (tmp_path / SUMMARY_FILE).write_text("{}")
+    assert rec.complete and rec.end_ns(uses_ncom=True) == 150 * ms
