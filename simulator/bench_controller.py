@@ -18,6 +18,7 @@ import numpy as np
 from .bench import run_pure_python
 
 DRIFT_MODES = (2, 3, 4)
+REPEATS = 5  # replays of the same inputs (the per-step minimum over them)
 
 
 def _record(max_steps: int):
@@ -41,10 +42,10 @@ def _record(max_steps: int):
     return sc, world, inputs[: max_steps if max_steps > 0 else None]
 
 
-def replay_timings(max_steps: int = 0, boundary: bool = False) -> dict:
+def _replay(world, inputs, boundary: bool) -> np.ndarray:
+    """One replay of the recorded inputs through a fresh controller: each drift step's time [us]."""
     from driftgate.controller.base import make_controller
 
-    sc, world, inputs = _record(max_steps)
     ctrl = make_controller(world.mission)
     ctrl.reset(*inputs[0])
     times = []
@@ -56,7 +57,10 @@ def replay_timings(max_steps: int = 0, boundary: bool = False) -> dict:
         dt = time.perf_counter_ns() - t0
         if cmd.mode in DRIFT_MODES:
             times.append(dt)
-    a = np.asarray(times, dtype=float) / 1e3
+    return np.asarray(times, dtype=float) / 1e3
+
+
+def _stats(a: np.ndarray) -> dict:
     return {
         "steps": int(a.size),
         "p50_us": float(np.percentile(a, 50)) if a.size else float("nan"),
@@ -65,10 +69,23 @@ def replay_timings(max_steps: int = 0, boundary: bool = False) -> dict:
     }
 
 
+def replay_timings(max_steps: int = 0, boundary: bool = False, repeats: int = 1) -> dict:
+    """Percentiles of one replay; with `repeats` > 1 also of every step's minimum over the replays
+    (`per_step_min`: the same inputs give the same work, so the minimum is the step's own cost,
+    without what the machine added in a given replay) and each replay's own (`replays`)."""
+    sc, world, inputs = _record(max_steps)
+    runs = [_replay(world, inputs, boundary) for _ in range(max(int(repeats), 1))]
+    out = _stats(runs[0])
+    if len(runs) > 1:
+        out["replays"] = [_stats(a) for a in runs]
+        out["per_step_min"] = _stats(np.min(np.vstack(runs), axis=0))
+    return out
+
+
 def bench_controller(baseline_steps: int = 300) -> dict:
     # warm-up: compile (or load the numba cache) outside the timed replay
     replay_timings(max_steps=1200, boundary=True)
-    jit = replay_timings()
+    jit = replay_timings(repeats=REPEATS)
     jit_b = replay_timings(boundary=True)
     # the baseline records the approach too (Stanley) and times only the drift steps
     base = run_pure_python("driftgate.simulator.bench_controller", f"replay_timings(max_steps={int(baseline_steps) + 1000})",
@@ -85,4 +102,10 @@ def bench_controller(baseline_steps: int = 300) -> dict:
     for name, r in (("numba", jit), ("numba + tangent-space boundary", jit_b), ("numba disabled (pure Python)", base)):
         print(f"  {name:34s} {r['steps']:6d} {r['p50_us']:10.1f} {r['p99_us']:10.1f} {r['max_us']:10.1f}")
     print(f"  speed-up of numba over pure Python: p50 x{out['speedup_p50']:.1f}, p99 x{out['speedup_p99']:.1f}")
+    runs = jit["replays"]
+    print(f"  numba, {len(runs)} replays of the same inputs: p50 " + " / ".join(f"{r['p50_us']:.1f}" for r in runs)
+          + ", p99 " + " / ".join(f"{r['p99_us']:.1f}" for r in runs) + " us")
+    mn = jit["per_step_min"]
+    print(f"  numba, every step's minimum over the {len(runs)} replays (its own cost, the machine's interruptions "
+          f"removed): p50 {mn['p50_us']:.1f}, p99 {mn['p99_us']:.1f}, max {mn['max_us']:.1f} us")
     return out

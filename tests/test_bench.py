@@ -30,3 +30,13 @@ def test_bench_plant_reports_rtf_and_ratios(capsys):
 def test_bench_plant_rejects_nonpositive_spans():
     with pytest.raises(ValueError, match="positive"):
         bench_plant(seconds=0.0)
+
+
+def test_bench_controller_replays_and_the_per_step_minimum():
+    from driftgate.simulator.bench_controller import replay_timings
+
+    r = replay_timings(max_steps=1400, repeats=3)
+    assert len(r["replays"]) == 3 and r["steps"] > 50
+    assert {x["steps"] for x in r["replays"]} == {r["per_step_min"]["steps"]} == {r["steps"]}
+    for q in ("p50_us", "p99_us", "max_us"):  # a step's minimum is at most what any replay took
+        assert 0 < r["per_step_min"][q] <= min(x[q] for x in r["replays"])
