@@ -40,6 +40,7 @@ from . import nmi
 from .brake_control import BrakeGains, brake_command
 from .error_dynamics import IedGains, imposed_error_dynamics, sideslip_integral
 from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
+from .friction_probe import DONE as PROBE_DONE, IDLE as PROBE_IDLE, FrictionProbe, FrictionProbeGains, longitudinal_force, probe_mu
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
@@ -216,6 +217,7 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
     reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
+    probe: FrictionProbeGains = FrictionProbeGains()  # the launch's friction probe (an unknown surface)
     # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
     # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
     k_beta_i: float = 0.5
@@ -322,6 +324,12 @@ class DriftController:
             w = rg.start_estimate
             self.mu_est.initial_scale = 1.0 + w * (mu_start / mu_model - 1.0)
             self.mu_est.reset()
+        self._mu_est_scale0 = self.mu_est.initial_scale
+        # the friction probe in the launch: on an unknown surface only (a known one is the prior)
+        pg = self.g.probe
+        if not (rg.enabled and mu_start is not None and mu_model > 0.0):
+            pg = msgspec.structs.replace(pg, enabled=False)
+        self.probe = FrictionProbe(pg)
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
@@ -395,8 +403,10 @@ class DriftController:
         self.matcher.reset()
         self.stanley.reset(fb.steer_angle_rad)
         self.predictor.reset()
+        self.mu_est.initial_scale = self._mu_est_scale0
         self.mu_est.reset()
         self.ref_adapt.reset()
+        self.probe.reset()
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev = None
@@ -459,7 +469,7 @@ class DriftController:
         elif self.mode == Mode.STOP and self.recovery_reason:  # stopped by a recovery, off the path: hold
             delta, tau, brake = 0.0, 0.0, self.g.recovery.hold_brake_nm
         else:
-            delta, tau, brake = self._stanley_step(t, ins, m)
+            delta, tau, brake = self._stanley_step(t, ins, m, fb)
         # the reference's speed scale for the next period from this period's estimate
         self.ref_adapt.update(self.mu_est.surface_scale * self.mu_model, self.mu_est.active)
         self.predictor.push_command(delta, tau)
@@ -517,9 +527,50 @@ class DriftController:
             self.stanley.reset(self._last_delta)
 
     # -- transitional controller ------------------------------------------------------
-    def _stanley_step(self, t: float, ins: InsState, m):
+    def _stanley_step(self, t: float, ins: InsState, m, fb: VehicleFeedback | None = None):
         ra = self.ref_adapt
-        return self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
+        delta, tau, brake = self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
+        if self.mode == Mode.LAUNCH and self.probe.phase != PROBE_DONE:
+            tau, brake = self._probe_step(ins, fb, tau, brake)
+        return delta, tau, brake
+
+    def _probe_step(self, ins: InsState, fb: VehicleFeedback | None, tau: float, brake: float):
+        """The launch's friction probe (friction_probe.py): the engine torque of its force ramp while
+        it runs (the Stanley steering kept), its friction samples, and at its end the surface
+        handed to the reference and the friction estimate."""
+        p = self.probe
+        pg = p.g
+        V = ins.speed_mps
+        if p.phase == PROBE_IDLE and V < pg.v_start_mps:
+            return tau, brake
+        vp = self.vp
+        c = vp.chassis
+        R = vp.wheels.wheel_radius_m
+        fz = self.fz
+        wheel_loads(self.cp, ins.ax_mps2, ins.ay_mps2, fz)
+        f_brake = max(fb.brake_torque_nm, 0.0) / R if fb is not None else 0.0  # the front brake (measured)
+        f_meas = longitudinal_force(c.mass_kg, ins.ax_mps2, 0.5 * c.air_density_kgpm3 * c.drag_area_m2, V,
+                                    pg.rolling_resistance, fz[0] + fz[1]) + f_brake
+        omega_m = self.predictor.omega_present
+        kappa = p.kappa_of(omega_m, V, R)
+        sample = float("nan")
+        if kappa >= pg.kappa_meas_min:
+            sample = float(probe_mu(f_meas, omega_m, V, ins.beta_rad, ins.yaw_rate_radps, c.cg_to_rear_axle_m,
+                                    c.track_rear_m, R, fz[2], fz[3], self.tp, self.v_low, pg.mu_lo, pg.mu_hi))
+        f_cmd = p.step(V, kappa, f_meas, sample, pg.brake_nm / R)
+        if f_cmd != f_cmd:  # the probe ended
+            mu = p.mu
+            if mu == mu:  # enough samples: the surface as measured
+                self.ref_adapt.set_surface(mu)
+                me = self.mu_est
+                if self.mu_model > 0.0:
+                    me.initial_scale = mu / self.mu_model
+                    me.mu = me.mu_meas = me.initial_scale * me.mu_nominal
+                    me.scale = me.initial_scale
+            return tau, brake
+        dt_ = vp.drivetrain
+        tq = R * f_cmd / (dt_.drivetrain_efficiency * dt_.drift_gear_ratio)
+        return float(min(max(tq, dt_.engine_torque_min_nm), pg.torque_max_nm, dt_.engine_torque_max_nm)), pg.brake_nm
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):

@@ -113,10 +113,21 @@ class ReferenceAdapter:
         self.reset()
 
     def reset(self) -> None:
+        self.mu_center = self.mu_prior  # the deadbands' centre: the prior, or a probe's measurement
         self.mu_f = self.mu_start
         self.mu_plan = self.mu_start if self.g.enabled else self.mu_prior
         self.k = self.scale(self.mu_plan)
         self.measured_s = 0.0  # time the estimator has measured since the reset
+        self.probed = False  # the launch's friction probe measured the surface (set_surface)
+
+    def set_surface(self, mu: float) -> None:
+        """The launch's friction probe (friction_probe.py) measured the surface: plan on it from
+        now, with the deadbands centred on it (it replaces the prior as the surface's best guess)."""
+        if not self.g.enabled:
+            return
+        self.mu_center = self.mu_f = self.mu_plan = float(mu)
+        self.k = self.scale(self.mu_plan)
+        self.probed = True
 
     def v_eq(self, mu: float) -> float:
         """The drift equilibrium speed at surface friction mu (the table; sqrt law without one)."""
@@ -140,9 +151,9 @@ class ReferenceAdapter:
             self.measured_s += dt
         if self.measured_s <= 0.0:
             return self.k  # nothing learnt yet: the plan stays where it started
-        target = self.mu_prior + _deadzone(self.mu_f - self.mu_prior, g.prior_band)
+        target = self.mu_center + _deadzone(self.mu_f - self.mu_center, g.prior_band)
         d = target - self.mu_plan
-        learning = self.mu_start != self.mu_prior and self.measured_s <= g.learn_s
+        learning = self.mu_start != self.mu_prior and self.measured_s <= g.learn_s and not self.probed
         lo = -g.rate_down_per_s * dt
         hi = (g.rate_up_learn_per_s if learning else g.rate_up_per_s) * dt
         self.mu_plan += hi if d > hi else (lo if d < lo else d)
@@ -152,9 +163,9 @@ class ReferenceAdapter:
     @property
     def mu_models(self) -> float:
         """The friction of the front tyre and predictor models: mu_plan (or the prior)."""
-        if not (self.g.enabled and self.g.models) or self.measured_s <= 0.0:
+        if not (self.g.enabled and self.g.models) or (self.measured_s <= 0.0 and not self.probed):
             return self.mu_prior
-        return self.mu_prior + _deadzone(self.mu_plan - self.mu_prior, self.g.models_band)
+        return self.mu_center + _deadzone(self.mu_plan - self.mu_center, self.g.models_band)
 
     @property
     def mu_predictor(self) -> float:

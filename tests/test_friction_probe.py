@@ -1,0 +1,99 @@
+"""The launch's friction probe (controller/friction_probe.py): the inversion of the controller's MF
+rear axle, the probe's state machine, and the probe in the closed loop on an unknown surface."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from driftgate.controller.base import make_controller
+from driftgate.controller.friction_probe import DONE, HOLD, IDLE, RAMP, FrictionProbe, FrictionProbeGains, probe_mu
+from driftgate.controller.reference_adapt import ReferenceAdapter
+from driftgate.controller.slip_mapping import rear_force_angle
+from driftgate.mission import build as B
+from driftgate.simulator.scenario import apply_overrides, load_scenario
+from driftgate.vehicle.load_transfer import wheel_loads_py
+from driftgate.vehicle.params import load_params, pack_chassis
+from driftgate.vehicle.tire import T_VXLOW, load_tire
+
+
+@pytest.mark.parametrize("mu", [0.6, 0.75, 0.9, 1.05])
+@pytest.mark.parametrize("kappa", [0.1, 0.15, 0.3])
+def test_probe_mu_inverts_the_rear_axles_force(mu, kappa):
+    vp = load_params()
+    tp = load_tire(vp=vp)
+    fz = wheel_loads_py(pack_chassis(vp), 4.0, 0.0)
+    R, b, tr = vp.wheels.wheel_radius_m, vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m
+    V = 7.0
+    w = V * (1.0 + kappa) / R
+    _, f = rear_force_angle(w, V, 0.0, 0.0, b, tr, R, fz[2], fz[3], tp, mu, float(tp[T_VXLOW]))
+    got = probe_mu(f, w, V, 0.0, 0.0, b, tr, R, fz[2], fz[3], tp, float(tp[T_VXLOW]), 0.3, 1.5)
+    assert got == pytest.approx(mu, abs=1e-4)
+    # beyond the bracket: clamped
+    assert probe_mu(1e6, w, V, 0.0, 0.0, b, tr, R, fz[2], fz[3], tp, float(tp[T_VXLOW]), 0.3, 1.5) == 1.5
+    assert probe_mu(0.0, w, V, 0.0, 0.0, b, tr, R, fz[2], fz[3], tp, float(tp[T_VXLOW]), 0.3, 1.5) == 0.3
+
+
+def test_the_probe_ramps_holds_and_takes_the_median():
+    g = FrictionProbeGains(ramp_npers=1000.0, ramp_slow_npers=100.0, kappa_slow=0.06, kappa_stop=0.12, n_stop=2,
+                           kappa_filter_s=0.0, kappa_meas_min=0.11, hold_s=0.035, hold_fraction=0.9, min_samples=3)
+    p = FrictionProbe(g)
+    assert p.phase == IDLE
+    f = p.step(6.0, 0.0, 5000.0, math.nan, f_brake_cmd=4000.0)  # starts at the measured force + the brake
+    assert p.phase == RAMP and f == pytest.approx(9000.0 + 10.0)
+    f2 = p.step(6.0, 0.07, 6000.0, math.nan)  # past kappa_slow: the slow ramp
+    assert f2 == pytest.approx(f + 1.0)
+    p.step(6.0, 0.13, 9000.0, 0.9)  # one period past kappa_stop: not yet
+    assert p.phase == RAMP and p.samples == []
+    f3 = p.step(6.0, 0.13, 10000.0, 1.0)  # two in a row: the hold, at 0.9 of the measured force
+    assert p.phase == HOLD and f3 == pytest.approx(9000.0) and p.samples == [1.0]
+    p.step(6.0, 0.14, 10000.0, 5.0)
+    p.step(6.0, 0.14, 10000.0, 0.98)
+    p.step(6.0, 0.14, 10000.0, 1.02)
+    assert p.phase == HOLD
+    assert math.isnan(p.step(6.0, 0.14, 10000.0, 0.99))  # hold_s over: ended
+    assert p.phase == DONE and p.mu == pytest.approx(1.0)  # the median of 1.0, 5.0, 0.98, 1.02, 0.99
+    p.reset()
+    assert p.phase == IDLE and math.isnan(p.mu)
+    few = FrictionProbe(FrictionProbeGains(ramp_max_s=0.02, min_samples=3))
+    few.step(6.0, 0.0, 5000.0, math.nan)
+    few.step(6.0, 0.0, 5000.0, math.nan)
+    assert math.isnan(few.step(6.0, 0.0, 5000.0, math.nan)) and few.phase == DONE and math.isnan(few.mu)
+
+
+def test_a_probe_recentres_the_plan_and_the_models():
+    ra = ReferenceAdapter(1.0, mu_start=0.75)
+    ra.set_surface(0.8)
+    assert ra.mu_plan == ra.mu_f == ra.mu_center == 0.8 and ra.k == pytest.approx(ra.scale(0.8))
+    assert ra.mu_models == pytest.approx(0.8)  # the models take the probe before the drift measures
+    for _ in range(100):  # the estimate inside the band around the probe: the plan stays
+        ra.update(0.84, True)
+    assert ra.mu_plan == pytest.approx(0.8)
+
+
+def test_the_probe_runs_on_an_unknown_surface_only():
+    base = load_scenario("figure8")
+    known = make_controller(B.build_mission(base.mission()))
+    assert known.probe.phase == DONE  # a known surface: no probe
+    unk = make_controller(B.build_mission(apply_overrides(base, ["controller.surface=unknown"]).mission()))
+    assert unk.probe.phase == IDLE
+
+
+@pytest.mark.parametrize("mu, e_max", [(0.72, 1.35), (1.0, 1.15)])
+def test_the_probe_measures_the_surface_before_the_entry(mu, e_max):
+    """Unknown surface, uniform friction: the probe reads the surface within 0.05 before the drift
+    (the plan holds it into the entry) and the figure-eight is driven as with the surface known
+    (figures reached here with a small margin: 1.21 m at 0.72 (probe 0.735 at 0.70), 1.02 m at 1.0;
+    without the probe 1.44 m at 0.75 and 2.75 m at 1.0)."""
+    from driftgate.simulator.runner import run
+
+    sc = apply_overrides(load_scenario("figure8"), ["controller.surface=unknown", f"plant.mu={mu}"])
+    res = run(sc)
+    m, cl = res.metrics, res.controller_log
+    assert not m["spun_out"] and m["completed"] and not m["recovered"]
+    assert m["max_lateral_error_m"] <= e_max
+    t = cl["t"]
+    launch = (t > 5.0) & (t < 9.0)
+    assert np.all(np.abs(cl["mu_plan"][launch] - mu) < 0.05)
