@@ -330,6 +330,8 @@ class DriftController:
         if not (rg.enabled and mu_start is not None and mu_model > 0.0):
             pg = msgspec.structs.replace(pg, enabled=False)
         self.probe = FrictionProbe(pg)
+        idx = np.flatnonzero(np.asarray(traj.in_drift))
+        self._s_entry = float(traj.s[idx[0]]) if idx.size else math.inf  # where the drift begins
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
@@ -519,7 +521,10 @@ class DriftController:
             self.mode = Mode.DRIFT
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT) and m.segment_id == SEG_EXIT:
             self.mode = Mode.EXIT
-        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT) and not m.in_drift:
+        # out of the drift phase past its start (not a wobble of the matched s back across the entry's
+        # first point: with noisy poses it went back 5 cm one period after the entry began, and the
+        # drift was given up for the return)
+        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT) and not m.in_drift and m.s > self._s_entry:
             self.mode = Mode.RETURN
         if self.mode == Mode.RETURN and m.progress_done and ins.speed_mps < 0.3:
             self.mode = Mode.STOP

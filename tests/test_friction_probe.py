@@ -97,3 +97,25 @@ def test_the_probe_measures_the_surface_before_the_entry(mu, e_max):
     t = cl["t"]
     launch = (t > 5.0) & (t < 9.0)
     assert np.all(np.abs(cl["mu_plan"][launch] - mu) < 0.05)
+
+
+def test_a_wobble_of_the_matched_s_back_across_the_entry_keeps_the_drift():
+    """DRIFT_ENTRY, then the matched point 5 cm before the drift's first point (noisy poses): the
+    drift is kept (it once went to RETURN and drove the whole path in grip); past the drift it returns."""
+    from driftgate.bus.messages import InsState
+    from driftgate.controller.modes import Mode
+    from driftgate.controller.path_matching import MatchResult
+
+    ctrl = make_controller(B.build_mission(load_scenario("figure8").mission()))
+    ins = InsState(t_ns=10_000_000_000, speed_mps=12.0)
+
+    def match(s, in_drift, seg):
+        return MatchResult(s=s, e=0.0, dphi=0.0, kappa=0.0, beta_ref=0.0, r_ref=0.0, V_ref=12.0, psi_ref=0.0, idx=0,
+                           segment_id=seg, in_drift=in_drift, progress_done=False)
+
+    ctrl.mode = Mode.DRIFT_ENTRY
+    ctrl._nmi_ok_t = ctrl._mu_ok_t = 10.0
+    ctrl._update_mode(ins, match(ctrl._s_entry - 0.05, False, 0), False, 10.0, 12.0)
+    assert ctrl.mode == Mode.DRIFT_ENTRY
+    ctrl._update_mode(ins, match(ctrl._s_entry + 400.0, False, 7), False, 10.01, 12.0)
+    assert ctrl.mode == Mode.RETURN
