@@ -52,6 +52,7 @@ from .slip_mapping import (
     gamma_interval_mf,
     omega_des_mf,
     omega_des_tsm,
+    _rear_axle_forces,
     rear_force_and_moment,
     rear_force_angle,
 )
@@ -68,7 +69,8 @@ from numba import njit
 T_R, T_B, T_TR, T_MU_MODEL, T_VLOW, T_MU_R, T_FMAX, T_DOMEGA, T_KAPPA_MIN = range(9)
 T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER = range(9, 15)
 T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE, T_MARGIN = range(15, 24)
-N_TAIL = 24
+T_ENTRY_FF = 24  # set per step: the entry's force feed-forward (DriftGains.entry_ff; 0 off)
+N_TAIL = 25
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
 
@@ -202,8 +204,16 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     st[S_DOT] = omega_des_dot
     st[S_PREV] = omega_des
     st[S_PREV_OK] = 1.0
+    f_ff = fxr
+    if pp[T_ENTRY_FF] != 0.0:
+        # the drift being initiated from grip: the rear tyre still grips, and the wheel speed the NMI
+        # asks for needs the tyre's whole longitudinal reaction at it (the model's, on the estimated
+        # surface), not the saturated axle's F_xr,des: the torque that breaks the rear loose
+        fx_w, _, _ = _rear_axle_forces(omega_des, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        sc = mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0
+        f_ff = _pmax(fxr, pp[T_ENTRY_FF] * sc * fx_w)
     tau = wheel_speed_torque(
-        omega_des, omega_des_dot, omega, fxr, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
+        omega_des, omega_des_dot, omega, f_ff, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
         pp[T_TQ_MIN], pp[T_TQ_MAX], pp[T_POWER_MAX], pp[T_IDLE],
     )
     return delta, tau, gamma, fxr, omega_des, status
@@ -218,6 +228,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
     reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
     probe: FrictionProbeGains = FrictionProbeGains()  # the launch's friction probe (an unknown surface)
+    # the entry's force feed-forward: in DRIFT_ENTRY while |beta| < entry_ff_beta_rad the wheel-speed
+    # loop's force is at least entry_ff times the model's longitudinal force at omega_des (0: off)
+    entry_ff: float = 0.6
+    entry_ff_beta_rad: float = 0.15
     # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
     # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
     k_beta_i: float = 0.5
@@ -599,6 +613,12 @@ class DriftController:
         # sideslip (which has the wrong sign while a drift is being initiated from grip cornering);
         # then the NMI, the slip mapping and the wheel-speed loop: drift_tail, one numba call
         self.ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
+        # (the predicted rear axle not yet sliding: sideslip below entry_ff_beta_rad, longitudinal slip
+        # below kappa_min; once it slides the NMI's force is the axle's again)
+        vx = V * math.cos(beta)
+        gripping = self.mode == Mode.DRIFT_ENTRY and abs(beta) < g.entry_ff_beta_rad and (
+            omega * self.vp.wheels.wheel_radius_m < vx * (1.0 + g.kappa_min))
+        self._tail[T_ENTRY_FF] = g.entry_ff if gripping else 0.0
         delta, tau, gamma, fxr, omega_des, status = drift_tail(
             self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
             m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)

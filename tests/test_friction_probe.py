@@ -81,12 +81,13 @@ def test_the_probe_runs_on_an_unknown_surface_only():
     assert unk.probe.phase == IDLE
 
 
-@pytest.mark.parametrize("mu, e_max", [(0.72, 1.35), (1.0, 1.15)])
+@pytest.mark.parametrize("mu, e_max", [(0.72, 1.0), (1.0, 0.95)])
 def test_the_probe_measures_the_surface_before_the_entry(mu, e_max):
     """Unknown surface, uniform friction: the probe reads the surface within 0.05 before the drift
     (the plan holds it into the entry) and the figure-eight is driven as with the surface known
-    (figures reached here with a small margin: 1.21 m at 0.72 (probe 0.735 at 0.70), 1.02 m at 1.0;
-    without the probe 1.44 m at 0.75 and 2.75 m at 1.0)."""
+    (figures reached here with a small margin, with the entry's feed-forward: 0.91 m at 0.72, 0.88 m
+    at 1.0; the probe alone 1.21 m at 0.70 (probe 0.735), 1.02 m at 1.0; neither: 1.44 m at 0.75,
+    2.75 m at 1.0)."""
     from driftgate.simulator.runner import run
 
     sc = apply_overrides(load_scenario("figure8"), ["controller.surface=unknown", f"plant.mu={mu}"])
@@ -119,3 +120,24 @@ def test_a_wobble_of_the_matched_s_back_across_the_entry_keeps_the_drift():
     assert ctrl.mode == Mode.DRIFT_ENTRY
     ctrl._update_mode(ins, match(ctrl._s_entry + 400.0, False, 7), False, 10.01, 12.0)
     assert ctrl.mode == Mode.RETURN
+
+
+def test_the_entry_feed_forward_asks_for_the_gripping_tyres_force():
+    """drift_tail with the entry's feed-forward: from grip (beta 0, free rolling) the wheel-speed
+    loop's force is the model's longitudinal force at omega_des (times entry_ff), more torque than
+    the saturated axle's F_xr,des alone; off (0) it is the NMI's force as before."""
+    from driftgate.controller import drift as D
+    from driftgate.vehicle.load_transfer import wheel_loads
+
+    ctrl = make_controller(B.build_mission(load_scenario("figure8").mission()))
+    V, R = 12.6, ctrl.vp.wheels.wheel_radius_m
+    wheel_loads(ctrl.cp, 0.0, 0.0, ctrl.fz)
+    taus = []
+    for ff in (0.0, 0.6):
+        pp = ctrl._tail.copy()
+        pp[D.T_ENTRY_FF] = ff
+        st = np.zeros(3)
+        out = D.drift_tail(ctrl.ctx, ctrl.tp, ctrl.fz, ctrl.sol, pp, st, ctrl.mu_r, V, 0.0, 0.2, V / R, -0.05, 1 / 22.0,
+                           1.0, 0.6, 0.0)
+        taus.append(out[0 + 1])
+    assert taus[1] > taus[0] + 100.0  # 416 Nm against 231 Nm
