@@ -339,9 +339,11 @@ class DriftController:
             self.mu_est.initial_scale = 1.0 + w * (mu_start / mu_model - 1.0)
             self.mu_est.reset()
         self._mu_est_scale0 = self.mu_est.initial_scale
-        # the friction probe in the launch: on an unknown surface only (a known one is the prior)
+        # the friction probe in the launch: on an unknown surface, and on a known one as a check of the
+        # prior (FrictionProbeGains.known)
         pg = self.g.probe
-        if not (rg.enabled and mu_start is not None and mu_model > 0.0):
+        self._surface_known = mu_start is None
+        if not (rg.enabled and mu_model > 0.0 and (mu_start is not None or pg.known)):
             pg = msgspec.structs.replace(pg, enabled=False)
         self.probe = FrictionProbe(pg)
         idx = np.flatnonzero(np.asarray(traj.in_drift))
@@ -576,9 +578,12 @@ class DriftController:
         if kappa >= pg.kappa_meas_min:
             sample = float(probe_mu(f_meas, omega_m, V, ins.beta_rad, ins.yaw_rate_radps, c.cg_to_rear_axle_m,
                                     c.track_rear_m, R, fz[2], fz[3], self.tp, self.v_low, pg.mu_lo, pg.mu_hi))
-        f_cmd = p.step(V, kappa, f_meas, sample, pg.brake_nm / R)
+        brake_nm = pg.brake_nm if self.use_brake else 0.0
+        f_cmd = p.step(V, kappa, f_meas, sample, brake_nm / R)
         if f_cmd != f_cmd:  # the probe ended
             mu = p.mu
+            if self._surface_known and mu == mu and abs(mu - self.mu_model) <= pg.known_band:
+                mu = math.nan  # a known surface, the probe agrees with the prior: the prior is kept
             if mu == mu:  # enough samples: the surface as measured
                 self.ref_adapt.set_surface(mu)
                 me = self.mu_est
@@ -589,7 +594,7 @@ class DriftController:
             return tau, brake
         dt_ = vp.drivetrain
         tq = R * f_cmd / (dt_.drivetrain_efficiency * dt_.drift_gear_ratio)
-        return float(min(max(tq, dt_.engine_torque_min_nm), pg.torque_max_nm, dt_.engine_torque_max_nm)), pg.brake_nm
+        return float(min(max(tq, dt_.engine_torque_min_nm), pg.torque_max_nm, dt_.engine_torque_max_nm)), brake_nm
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):

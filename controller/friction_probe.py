@@ -39,6 +39,10 @@ from .slip_mapping import rear_force_angle
 
 class FrictionProbeGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     enabled: bool = True  # used on an unknown surface (controller.surface = "unknown")
+    # on a known surface too, as a check of the prior: a probe within known_band of the prior keeps it,
+    # beyond it the probe's surface is planned on
+    known: bool = True
+    known_band: float = 0.04
     v_start_mps: float = 5.0  # the probe begins once the launch reaches this speed
     # the front brake while probing: the car gains less speed while the rear axle's force rises
     brake_nm: float = 1500.0

@@ -73,12 +73,33 @@ def test_a_probe_recentres_the_plan_and_the_models():
     assert ra.mu_plan == pytest.approx(0.8)
 
 
-def test_the_probe_runs_on_an_unknown_surface_only():
+def test_the_probe_runs_on_either_surface_and_a_known_one_keeps_a_confirmed_prior():
     base = load_scenario("figure8")
-    known = make_controller(B.build_mission(base.mission()))
-    assert known.probe.phase == DONE  # a known surface: no probe
     unk = make_controller(B.build_mission(apply_overrides(base, ["controller.surface=unknown"]).mission()))
     assert unk.probe.phase == IDLE
+    known = make_controller(B.build_mission(base.mission()))
+    assert known.probe.phase == IDLE  # a known surface: the probe checks the prior
+    off = make_controller(B.build_mission(apply_overrides(base, ["controller.adapt_reference=false"]).mission()))
+    assert off.probe.phase == DONE  # no adaptive reference: nothing to hand a probe to
+
+
+@pytest.mark.parametrize("mu, keeps_prior", [(1.0, True), (0.75, False)])
+def test_a_known_surface_plans_on_the_probe_only_where_it_contradicts_the_prior(mu, keeps_prior):
+    """The default (known, prior 1.0): on the dry surface the probe agrees (within known_band 0.04)
+    and the prior is kept; on 0.75 it plans the launch and the entry on the probe's reading (before
+    the probe, told 1.0 on a 0.75 surface, the figure-eight spun out)."""
+    from driftgate.simulator.runner import run
+
+    res = run(apply_overrides(load_scenario("figure8"), [f"plant.mu={mu}"]))
+    m, cl = res.metrics, res.controller_log
+    assert not m["spun_out"] and m["completed"] and not m["recovered"]
+    t = cl["t"]
+    launch = (t > 5.0) & (t < 9.0)
+    if keeps_prior:
+        assert np.all(cl["mu_plan"][launch] == 1.0)
+    else:
+        assert np.all(np.abs(cl["mu_plan"][launch] - mu) < 0.05)
+        assert m["max_lateral_error_m"] <= 1.05
 
 
 @pytest.mark.parametrize("mu, e_max", [(0.72, 1.0), (1.0, 0.95)])
