@@ -40,6 +40,7 @@ from . import nmi
 from .brake_control import BrakeGains, brake_command
 from .error_dynamics import IedGains, imposed_error_dynamics, sideslip_integral
 from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
+from .friction_probe import DONE as PROBE_DONE, IDLE as PROBE_IDLE, FrictionProbe, FrictionProbeGains, longitudinal_force, probe_mu
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
@@ -51,6 +52,7 @@ from .slip_mapping import (
     gamma_interval_mf,
     omega_des_mf,
     omega_des_tsm,
+    _rear_axle_forces,
     rear_force_and_moment,
     rear_force_angle,
 )
@@ -67,7 +69,8 @@ from numba import njit
 T_R, T_B, T_TR, T_MU_MODEL, T_VLOW, T_MU_R, T_FMAX, T_DOMEGA, T_KAPPA_MIN = range(9)
 T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER = range(9, 15)
 T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE, T_MARGIN = range(15, 24)
-N_TAIL = 24
+T_ENTRY_FF = 24  # set per step: the entry's force feed-forward (DriftGains.entry_ff; 0 off)
+N_TAIL = 25
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
 
@@ -201,8 +204,16 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     st[S_DOT] = omega_des_dot
     st[S_PREV] = omega_des
     st[S_PREV_OK] = 1.0
+    f_ff = fxr
+    if pp[T_ENTRY_FF] != 0.0:
+        # the drift being initiated from grip: the rear tyre still grips, and the wheel speed the NMI
+        # asks for needs the tyre's whole longitudinal reaction at it (the model's, on the estimated
+        # surface), not the saturated axle's F_xr,des: the torque that breaks the rear loose
+        fx_w, _, _ = _rear_axle_forces(omega_des, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        sc = mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0
+        f_ff = _pmax(fxr, pp[T_ENTRY_FF] * sc * fx_w)
     tau = wheel_speed_torque(
-        omega_des, omega_des_dot, omega, fxr, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
+        omega_des, omega_des_dot, omega, f_ff, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
         pp[T_TQ_MIN], pp[T_TQ_MAX], pp[T_POWER_MAX], pp[T_IDLE],
     )
     return delta, tau, gamma, fxr, omega_des, status
@@ -216,6 +227,11 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     kappa_min: float = 0.12  # keep the rear axle sliding: omega_des >= V cos(beta) (1 + kappa_min) / R
     friction: FrictionEstimatorGains = FrictionEstimatorGains()
     reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
+    probe: FrictionProbeGains = FrictionProbeGains()  # the launch's friction probe (an unknown surface)
+    # the entry's force feed-forward: in DRIFT_ENTRY while |beta| < entry_ff_beta_rad the wheel-speed
+    # loop's force is at least entry_ff times the model's longitudinal force at omega_des (0: off)
+    entry_ff: float = 0.6
+    entry_ff_beta_rad: float = 0.15
     # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
     # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
     k_beta_i: float = 0.5
@@ -322,6 +338,16 @@ class DriftController:
             w = rg.start_estimate
             self.mu_est.initial_scale = 1.0 + w * (mu_start / mu_model - 1.0)
             self.mu_est.reset()
+        self._mu_est_scale0 = self.mu_est.initial_scale
+        # the friction probe in the launch: on an unknown surface, and on a known one as a check of the
+        # prior (FrictionProbeGains.known)
+        pg = self.g.probe
+        self._surface_known = mu_start is None
+        if not (rg.enabled and mu_model > 0.0 and (mu_start is not None or pg.known)):
+            pg = msgspec.structs.replace(pg, enabled=False)
+        self.probe = FrictionProbe(pg)
+        idx = np.flatnonzero(np.asarray(traj.in_drift))
+        self._s_entry = float(traj.s[idx[0]]) if idx.size else math.inf  # where the drift begins
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
@@ -395,8 +421,10 @@ class DriftController:
         self.matcher.reset()
         self.stanley.reset(fb.steer_angle_rad)
         self.predictor.reset()
+        self.mu_est.initial_scale = self._mu_est_scale0
         self.mu_est.reset()
         self.ref_adapt.reset()
+        self.probe.reset()
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev = None
@@ -459,7 +487,7 @@ class DriftController:
         elif self.mode == Mode.STOP and self.recovery_reason:  # stopped by a recovery, off the path: hold
             delta, tau, brake = 0.0, 0.0, self.g.recovery.hold_brake_nm
         else:
-            delta, tau, brake = self._stanley_step(t, ins, m)
+            delta, tau, brake = self._stanley_step(t, ins, m, fb)
         # the reference's speed scale for the next period from this period's estimate
         self.ref_adapt.update(self.mu_est.surface_scale * self.mu_model, self.mu_est.active)
         self.predictor.push_command(delta, tau)
@@ -509,7 +537,10 @@ class DriftController:
             self.mode = Mode.DRIFT
         if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT) and m.segment_id == SEG_EXIT:
             self.mode = Mode.EXIT
-        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT) and not m.in_drift:
+        # out of the drift phase past its start (not a wobble of the matched s back across the entry's
+        # first point: with noisy poses it went back 5 cm one period after the entry began, and the
+        # drift was given up for the return)
+        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT) and not m.in_drift and m.s > self._s_entry:
             self.mode = Mode.RETURN
         if self.mode == Mode.RETURN and m.progress_done and ins.speed_mps < 0.3:
             self.mode = Mode.STOP
@@ -517,9 +548,53 @@ class DriftController:
             self.stanley.reset(self._last_delta)
 
     # -- transitional controller ------------------------------------------------------
-    def _stanley_step(self, t: float, ins: InsState, m):
+    def _stanley_step(self, t: float, ins: InsState, m, fb: VehicleFeedback | None = None):
         ra = self.ref_adapt
-        return self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
+        delta, tau, brake = self.stanley.step_grip(ins, ScaledReference(m, ra.k_grip), self.grip_mu * ra.grip_scale)
+        if self.mode == Mode.LAUNCH and self.probe.phase != PROBE_DONE:
+            tau, brake = self._probe_step(ins, fb, tau, brake)
+        return delta, tau, brake
+
+    def _probe_step(self, ins: InsState, fb: VehicleFeedback | None, tau: float, brake: float):
+        """The launch's friction probe (friction_probe.py): the engine torque of its force ramp while
+        it runs (the Stanley steering kept), its friction samples, and at its end the surface
+        handed to the reference and the friction estimate."""
+        p = self.probe
+        pg = p.g
+        V = ins.speed_mps
+        if p.phase == PROBE_IDLE and V < pg.v_start_mps:
+            return tau, brake
+        vp = self.vp
+        c = vp.chassis
+        R = vp.wheels.wheel_radius_m
+        fz = self.fz
+        wheel_loads(self.cp, ins.ax_mps2, ins.ay_mps2, fz)
+        f_brake = max(fb.brake_torque_nm, 0.0) / R if fb is not None else 0.0  # the front brake (measured)
+        f_meas = longitudinal_force(c.mass_kg, ins.ax_mps2, 0.5 * c.air_density_kgpm3 * c.drag_area_m2, V,
+                                    pg.rolling_resistance, fz[0] + fz[1]) + f_brake
+        omega_m = self.predictor.omega_present
+        kappa = p.kappa_of(omega_m, V, R)
+        sample = float("nan")
+        if kappa >= pg.kappa_meas_min:
+            sample = float(probe_mu(f_meas, omega_m, V, ins.beta_rad, ins.yaw_rate_radps, c.cg_to_rear_axle_m,
+                                    c.track_rear_m, R, fz[2], fz[3], self.tp, self.v_low, pg.mu_lo, pg.mu_hi))
+        brake_nm = pg.brake_nm if self.use_brake else 0.0
+        f_cmd = p.step(V, kappa, f_meas, sample, brake_nm / R)
+        if f_cmd != f_cmd:  # the probe ended
+            mu = p.mu
+            if self._surface_known and mu == mu and abs(mu - self.mu_model) <= pg.known_band:
+                mu = math.nan  # a known surface, the probe agrees with the prior: the prior is kept
+            if mu == mu:  # enough samples: the surface as measured
+                self.ref_adapt.set_surface(mu)
+                me = self.mu_est
+                if self.mu_model > 0.0:
+                    me.initial_scale = mu / self.mu_model
+                    me.mu = me.mu_meas = me.initial_scale * me.mu_nominal
+                    me.scale = me.initial_scale
+            return tau, brake
+        dt_ = vp.drivetrain
+        tq = R * f_cmd / (dt_.drivetrain_efficiency * dt_.drift_gear_ratio)
+        return float(min(max(tq, dt_.engine_torque_min_nm), pg.torque_max_nm, dt_.engine_torque_max_nm)), brake_nm
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
@@ -543,6 +618,12 @@ class DriftController:
         # sideslip (which has the wrong sign while a drift is being initiated from grip cornering);
         # then the NMI, the slip mapping and the wheel-speed loop: drift_tail, one numba call
         self.ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
+        # (the predicted rear axle not yet sliding: sideslip below entry_ff_beta_rad, longitudinal slip
+        # below kappa_min; once it slides the NMI's force is the axle's again)
+        vx = V * math.cos(beta)
+        gripping = self.mode == Mode.DRIFT_ENTRY and abs(beta) < g.entry_ff_beta_rad and (
+            omega * self.vp.wheels.wheel_radius_m < vx * (1.0 + g.kappa_min))
+        self._tail[T_ENTRY_FF] = g.entry_ff if gripping else 0.0
         delta, tau, gamma, fxr, omega_des, status = drift_tail(
             self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
             m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)
