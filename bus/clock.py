@@ -120,11 +120,13 @@ class PeriodicTimer:
         return (k + 1) * self.period_ns + self.phase_ns
 
     def due(self, t_ns: int) -> bool:
-        if self.next_ns is None:
-            self.next_ns = self._grid_after(t_ns, inclusive=True)
-        if t_ns < self.next_ns:
+        nxt = self.next_ns
+        if nxt is None:
+            nxt = self.next_ns = self._grid_after(t_ns, inclusive=True)
+        if t_ns < nxt:
             return False
-        self.next_ns = self._grid_after(t_ns, inclusive=False)
+        # on its grid point (the usual call): the next one; after a jump: the grid point after t_ns
+        self.next_ns = nxt + self.period_ns if t_ns == nxt else self._grid_after(t_ns, inclusive=False)
         return True
 
     def next_due(self, t_ns: int) -> int:

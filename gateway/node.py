@@ -63,6 +63,9 @@ class FeedbackAssembler:
 
     def check(self, t_ns: int) -> bool:
         """True when every feedback frame is fresh; counts each frame's transition to timed out."""
+        last_ns = self.last_ns
+        if len(last_ns) == len(FEEDBACK_FRAMES) and t_ns - min(last_ns.values()) <= self.timeout_ns:
+            return True  # the usual cycle: all five in time (none can be marked timed out then)
         ok = True
         for n in FEEDBACK_FRAMES:
             last = self.last_ns.get(n)
