@@ -148,13 +148,18 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 
 @pytest.mark.slow
-def test_figure8_closed_loop_meets_the_papers_simulation_column():
+def test_figure8_closed_loop_holds_the_figures_reached():
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (README Table II:
+    e 0.861 m, Δφ 0.083 rad, β 0.657 rad, overshoot 0.057 rad, RMS sideslip error 0.097 rad),
+    far inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
-    assert not m["spun_out"] and m["completed"]
-    assert m["max_lateral_error_m"] <= 2.4
-    assert m["max_heading_error_rad"] <= 0.41
-    assert m["max_sideslip_rad"] <= 0.66  # paper sim 0.64, real 0.66; seed 0 gives 0.638
+    assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
+    assert m["max_lateral_error_m"] <= 0.95
+    assert m["max_heading_error_rad"] <= 0.092
+    assert m["max_sideslip_rad"] <= 0.67
+    assert m["max_sideslip_overshoot_rad"] <= 0.065
+    assert m["sideslip_error_rms_rad"] <= 0.107
 
 
 @pytest.mark.slow
@@ -170,6 +175,15 @@ def test_latency_without_predictor_becomes_catastrophic():
     for latency, predictor, spins in ((0.05, False, False), (0.15, False, True), (0.15, True, False)):
         sc = apply_overrides(base, [f"plant.extra_latency_s={latency}", f"controller.predictor={predictor}"])
         assert run(sc).metrics["spun_out"] == spins, (latency, predictor)
+
+
+@pytest.mark.slow
+def test_the_predictor_holds_a_quarter_second_of_dead_time():
+    """The latency sweep's 250 ms with the predictor, pinned ~5 % above what it reaches (README:
+    max β 0.726 rad, RMS sideslip error 0.078 rad)."""
+    m = run(apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.25"])).metrics
+    assert not m["spun_out"] and m["completed"]
+    assert m["max_sideslip_rad"] <= 0.76 and m["sideslip_error_rms_rad"] <= 0.083
 
 
 def test_ablation_switches_reach_the_controller(world):
