@@ -190,20 +190,10 @@ class EstimatorCore:
         ds = self.decoder.stats
         ds.received += 1
         ds.complete += 1
-        if NAV_TRIGGER_INIT <= nav <= NAV_TRIGGER_LOCKED:
-            self.stats.trigger_ignored += 1
-            return None
-        if nav > NAV_EXPIRED and nav != NAV_STATUS_ONLY:
-            self.stats.layout_ignored += 1
+        if not self._nav_usable(nav):
             return None
         timed = nav >= NAV_INITIALISING
-        minute_from_channel0 = False
-        if channel == 0:
-            status = packet_bytes[I_STATUS:I_STATUS + 8]
-            if timed:
-                self._gps_minutes = gps_minutes_from_channel0(status)
-                minute_from_channel0 = True
-            self._quality, self._quality_t_ns = channel0_quality(status), t_rx_ns
+        minute_from_channel0 = self._read_status(channel, packet_bytes[I_STATUS:I_STATUS + 8], timed, t_rx_ns)
         if nav == NAV_STATUS_ONLY:
             return None
         if jump:
@@ -229,14 +219,7 @@ class EstimatorCore:
         p = self.decoder.decode(packet_bytes)
         if p is None:
             return None
-        if NAV_TRIGGER_INIT <= p.nav_status <= NAV_TRIGGER_LOCKED:
-            self.stats.trigger_ignored += 1
-            return None
-        if p.nav_status > NAV_EXPIRED and p.nav_status != NAV_STATUS_ONLY:
-            # e.g. 11 ("internal"): the bytes after the status byte follow another layout; its
-            # "batch B" must never stand in for a position (a locked packet failing checksum 2
-            # next would publish it)
-            self.stats.layout_ignored += 1
+        if not self._nav_usable(p.nav_status):
             return None
         st = self.stats
         # GPS time only from status 2 (initialising) up, as OxTS's decoder: before, the INS's clock
@@ -244,11 +227,7 @@ class EstimatorCore:
         timed = p.nav_status >= NAV_INITIALISING
         minute_from_channel0 = False
         if p.valid_s:
-            if p.channel == 0:
-                if timed:
-                    self._gps_minutes = gps_minutes_from_channel0(p.status)
-                    minute_from_channel0 = True
-                self._quality, self._quality_t_ns = channel0_quality(p.status), t_rx_ns
+            minute_from_channel0 = self._read_status(p.channel, p.status, timed, t_rx_ns)
         elif p.valid_b:
             st.partial_no_status += 1  # checksum 3 failed: the status channel is not read
         else:
@@ -278,6 +257,29 @@ class EstimatorCore:
             self._update_time(p.time_ms, minute_from_channel0, t_rx_ns)
         self._accept(t_rx_ns, p.lat_rad, p.lon_rad, p.vel_n_mps, p.vel_e_mps)
         return self._publish(t_rx_ns, p.nav_status, *self._level_state(p))
+
+    def _nav_usable(self, nav: int) -> bool:
+        """False (and counted) for a trigger packet and for a packet of another layout (both paths)."""
+        if NAV_TRIGGER_INIT <= nav <= NAV_TRIGGER_LOCKED:
+            self.stats.trigger_ignored += 1
+            return False
+        if nav > NAV_EXPIRED and nav != NAV_STATUS_ONLY:
+            # e.g. 11 ("internal"): the bytes after the status byte follow another layout; its
+            # "batch B" must never stand in for a position (a locked packet failing checksum 2
+            # next would publish it)
+            self.stats.layout_ignored += 1
+            return False
+        return True
+
+    def _read_status(self, channel: int, status: bytes, timed: bool, t_rx_ns: int) -> bool:
+        """A valid status channel (both paths): channel 0 gives the GPS minutes (`timed`: from nav
+        status 2 up) and the fix quality. Returns whether this packet carried the minute."""
+        if channel != 0:
+            return False
+        if timed:
+            self._gps_minutes = gps_minutes_from_channel0(status)
+        self._quality, self._quality_t_ns = channel0_quality(status), t_rx_ns
+        return timed
 
     def _position_jump(self, p: NcomPacket, t_rx_ns: int) -> bool:
         """A position farther from the last accepted one than the car can have moved (POSITION_JUMP_M
