@@ -166,6 +166,24 @@ def to_geodetic(o, rot, e, n, u):
 
 
 @njit(cache=True)
+def ins_to_cg(x_m, y_m, psi_rad, vx_mps, vy_mps, r_radps, ax_mps2, ay_mps2, lx_m, ly_m):
+    """frames.ins_to_cg."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    r2 = r_radps * r_radps
+    return (x_m - (lx_m * c - ly_m * s), y_m - (lx_m * s + ly_m * c), vx_mps + r_radps * ly_m,
+            vy_mps - r_radps * lx_m, ax_mps2 + r2 * lx_m, ay_mps2 + r2 * ly_m)
+
+
+@njit(cache=True)
+def cg_to_ins(x_m, y_m, psi_rad, vx_mps, vy_mps, r_radps, ax_mps2, ay_mps2, lx_m, ly_m):
+    """frames.cg_to_ins."""
+    c, s = math.cos(psi_rad), math.sin(psi_rad)
+    r2 = r_radps * r_radps
+    return (x_m + (lx_m * c - ly_m * s), y_m + (lx_m * s + ly_m * c), vx_mps - r_radps * ly_m,
+            vy_mps + r_radps * lx_m, ax_mps2 - r2 * lx_m, ay_mps2 - r2 * ly_m)
+
+
+@njit(cache=True)
 def normal_gravity(lat_rad, alt_m):
     """frames.normal_gravity."""
     s = math.sin(lat_rad)
@@ -404,12 +422,8 @@ def ncom_state(buf, work, prm, ref, dt_ns, out):
     east, north = ve, vn  # frames.ned_to_enu
     c, s = math.cos(psi), math.sin(psi)  # frames.enu_to_body
     vx, vy = east * c + north * s, -east * s + north * c
-    if prm[P_LEVER_ON] != 0.0:  # frames.ins_to_cg
-        lx, ly = prm[P_LEVER_X], prm[P_LEVER_Y]
-        r2 = rate_z * rate_z
-        x, y = x - (lx * c - ly * s), y - (lx * s + ly * c)
-        vx, vy = vx + rate_z * ly, vy - rate_z * lx
-        ax, ay = ax + r2 * lx, ay + r2 * ly
+    if prm[P_LEVER_ON] != 0.0:
+        x, y, vx, vy, ax, ay = ins_to_cg(x, y, psi, vx, vy, rate_z, ax, ay, prm[P_LEVER_X], prm[P_LEVER_Y])
     speed = py_hypot(vx, vy)  # frames.speed_and_sideslip
     beta = math.atan2(vy, vx) if speed > prm[P_MIN_SPEED] else 0.0
     out[0], out[1], out[2], out[3], out[4] = x, y, psi, vx, vy

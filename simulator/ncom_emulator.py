@@ -165,13 +165,8 @@ def _ins_packet_nb(work, g, x, aux, q, t_ns, kind):
     ax, ay = aux[tt.A_AX], aux[tt.A_AY]
     if not math.isfinite(psi):  # math.cos raises on an infinity there
         return False
-    if q[Q_LEVER_ON] != 0.0:  # frames.cg_to_ins: the INS measures at its mount
-        lx, ly = q[Q_LEVER_X], q[Q_LEVER_Y]
-        c, s = math.cos(psi), math.sin(psi)
-        r2 = r * r
-        px, py = px + (lx * c - ly * s), py + (lx * s + ly * c)
-        vx, vy = vx - r * ly, vy + r * lx
-        ax, ay = ax - r2 * lx, ay - r2 * ly
+    if q[Q_LEVER_ON] != 0.0:  # the INS measures at its mount
+        px, py, vx, vy, ax, ay = kernels.cg_to_ins(px, py, psi, vx, vy, r, ax, ay, q[Q_LEVER_X], q[Q_LEVER_Y])
     cs, sn = math.cos(psi), math.sin(psi)
     x_m, y_m = px + q[Q_POS] * g[3], py + q[Q_POS] * g[4]
     psi_m = kernels.wrap_angle(psi + q[Q_YAW] * g[2])

@@ -79,6 +79,9 @@ def test_geodesy_and_imu_terms_are_the_python_ones():
         a = args.tolist()
         assert _bits(*kernels.level_to_oxts_fields(*a)) == _bits(*frames.level_to_oxts_fields(*a))
         assert _bits(*kernels.oxts_to_level_fields(*a)) == _bits(*frames.oxts_to_level_fields(*a))
+        m = (rng.normal(0, 1, 10) * [500, 500, 3, 15, 5, 1.5, 8, 8, 0.5, 0.3]).tolist()
+        assert _bits(*kernels.ins_to_cg(*m)) == _bits(*frames.ins_to_cg(*m))
+        assert _bits(*kernels.cg_to_ins(*m)) == _bits(*frames.cg_to_ins(*m))
     for lat in (-1.5707963267948966, 0.0, 0.8, 1.5707963267948966):
         for alt in (-10_000.0, 0.0, 520.0, 49_000.0):
             assert _bits(kernels.normal_gravity(lat, alt)) == _bits(frames.normal_gravity(lat, alt))
