@@ -40,7 +40,6 @@ from .plant import Plant
 from .sensors import Sensors
 
 COMMAND_FRAMES = ("DRIFT_MODE_CMD", "DRIFT_STEER_CMD", "DRIFT_TORQUE_CMD", "DRIFT_BRAKE_CMD")
-FEEDBACK_ORDER = ("STEER_FB", "ENGINE_FB", "WHEEL_SPEEDS", "BRAKE_FB", "VEHICLE_STATUS")
 # Track-frame origin shared by the OxTS emulation and the estimator (any fixed point will do for
 # the simulation; on the car the estimator's config gives the real one).
 DEFAULT_ORIGIN = GeodeticOrigin(48.1351, 11.5820, 520.0)
@@ -180,7 +179,6 @@ class SimCar:
         self.ins_dropout_ns = int(round(sc.sim.ins_dropout_at_s * 1e9))
         self.set_points = (float(x0[tt.S_DELTA]), 0.0, float(driver_brake_nm))
         self.wheel_meas = 0.0  # rear wheel speed of the last feedback cycle
-        self.encode_errors = 0
         self.truth_seq = 0
         self.nfev_ticks = 0
 
@@ -207,8 +205,12 @@ class SimCar:
         frames = enc.encode(x, self.sensors.feedback_sample(x), self.gear, ecu.mode, ecu.cmd_seq,
                             ecu.driver(t_ns), ecu.driver_steer_torque_nm)
         self.wheel_meas = float(enc.vals[2, 2])  # WHEEL_SPEEDS.WheelSpeedRL
-        self.encode_errors = enc.errors
         return frames
+
+    @property
+    def encode_errors(self) -> int:
+        """Feedback frames the ECU could not encode (counted by its encoder)."""
+        return self.feedback_encoder.errors
 
     def on_frame(self, arbitration_id: int, data: bytes, is_extended: bool, t_ns: int) -> bool:
         return self.ecu.on_frame(arbitration_id, data, is_extended, t_ns)
