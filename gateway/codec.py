@@ -383,7 +383,6 @@ class Codec:
         specs = _load_specs(self.dbc_path)
         self._layout = {spec["name"]: _Layout(spec, self) for spec in specs}
         self._layout_by_id = {lay.frame_id: lay for lay in self._layout.values()}
-        self._crc_byte = {name: lay.crc_byte for name, lay in self._layout.items()}
 
     @property
     def db(self):
