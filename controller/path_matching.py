@@ -229,6 +229,15 @@ def match_interp(ss, xs, ys, nrm, cols, x, y, course_angle, s_prev, window_m, ou
 
 
 @njit(cache=True)
+def match_global_interp(ss, xs, ys, psis, nrm, cols, x, y, course_angle, tol_m, out):
+    """`_match_global` then `interp_ref` into out, in one call (a matcher's first step; one compiled
+    function to load instead of three): returns (s, e, idx, psi_ref, dphi) as `match_interp`."""
+    s, e, idx = _match_global(ss, xs, ys, psis, nrm, x, y, course_angle, tol_m)
+    interp_ref(ss, cols, s, idx, out)
+    return s, e, idx, wrap_angle(out[REF_PSI]), wrap_angle(course_angle - out[REF_PSI])
+
+
+@njit(cache=True)
 def interp_column(ss, col, s):
     """Linear interpolation of one column at s (clamped to the path)."""
     n = ss.shape[0]
@@ -303,11 +312,9 @@ class PathMatcher:
     def update(self, x: float, y: float, course_angle: float) -> MatchResult:
         o = self._out
         if self.s_prev is None:
-            s, e, idx = _match_global(self._ss, self._xs, self._ys, self._psis, self._nrm, float(x), float(y),
-                                      float(course_angle), self.global_tol_m)
-            interp_ref(self._ss, self._cols, s, idx, o)
-            psi_ref = wrap_angle(o[REF_PSI])
-            dphi = wrap_angle(float(course_angle) - o[REF_PSI])
+            s, e, idx, psi_ref, dphi = match_global_interp(self._ss, self._xs, self._ys, self._psis, self._nrm,
+                                                           self._cols, float(x), float(y), float(course_angle),
+                                                           self.global_tol_m, o)
         else:  # the usual step: one call (the same operations)
             s, e, idx, psi_ref, dphi = match_interp(self._ss, self._xs, self._ys, self._nrm, self._cols, float(x),
                                                     float(y), float(course_angle), self.s_prev, self.window_m, o)

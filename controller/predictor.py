@@ -448,16 +448,16 @@ class Predictor:
         self.enabled = bool(enabled)
         self.n_steps = _whole_steps(horizon_s, self.dt, "horizon_s")
         self.horizon_s = self.n_steps * self.dt
-        self.n_omega = act.delay_steps(omega_delay_s, self.dt) if omega_delay_s > 0.0 else 0
+        self.n_omega = act.delay_steps_py(omega_delay_s, self.dt) if omega_delay_s > 0.0 else 0
         self.tp = load_tire(vp=vp)
         self.cp = pack_chassis(vp, rolling_resistance=rolling_resistance(self.tp))
         self.sp = act.pack_steering(vp, self.dt)
         self.ep = act.pack_engine(vp)
-        extra = act.delay_steps(extra_latency_s, self.dt)
-        self.n_delta = int(act.delay_steps(self.sp[act.S_DEAD], self.dt) + extra)
-        self.n_tau = int(act.delay_steps(self.ep[act.E_DEAD], self.dt) + extra)
+        extra = act.delay_steps_py(extra_latency_s, self.dt)
+        self.n_delta = int(act.delay_steps_py(self.sp[act.S_DEAD], self.dt) + extra)
+        self.n_tau = int(act.delay_steps_py(self.ep[act.E_DEAD], self.dt) + extra)
         n_max = max(self.n_delta, self.n_tau, 1)
-        self._cmd = act.delay_bank_init(2, n_max, 0.0)
+        self._cmd = act.delay_bank_init_py(2, n_max, 0.0)
         self._hist = np.zeros((self.n_omega + 1, N_H))
         self._meta = np.zeros(N_I, dtype=np.int64)
         self._obs = np.zeros(N_O)
@@ -476,8 +476,8 @@ class Predictor:
         """Forget all history: command lines filled with (delta_cmd, tau_cmd) as if held for
         ever (e.g. the equilibrium commands when starting in a steady drift), no stored states,
         steering rate observer at rest."""
-        act.delay_fill(self._cmd[0], float(delta_cmd))
-        act.delay_fill(self._cmd[1], float(tau_cmd))
+        act.delay_fill_py(self._cmd[0], float(delta_cmd))
+        act.delay_fill_py(self._cmd[1], float(tau_cmd))
         self._hist[:] = 0.0
         self._meta[:] = 0
         self._obs[:] = 0.0

@@ -75,14 +75,14 @@ def pack_plant(vp: VehicleParams, cfg: PlantConfig) -> PlantArrays:
     bp = act.pack_brake(vp, TICK_S)
     ep[act.E_UP : act.E_UP + act.E_MAX_BP] *= cfg.engine_rate_scale
     ep[act.E_DN : act.E_DN + act.E_MAX_BP] *= cfg.engine_rate_scale
-    extra = act.delay_steps(cfg.extra_latency_s, TICK_S)
+    extra = act.delay_steps_py(cfg.extra_latency_s, TICK_S)
     if cfg.ideal_actuators:
         base = np.zeros(3, dtype=np.int64)
     else:
         base = np.array(
-            [act.delay_steps(sp[act.S_DEAD] + cfg.steer_dead_time_offset_s, TICK_S),
-             act.delay_steps(ep[act.E_DEAD], TICK_S),
-             act.delay_steps(bp[act.B_DEAD], TICK_S)],
+            [act.delay_steps_py(sp[act.S_DEAD] + cfg.steer_dead_time_offset_s, TICK_S),
+             act.delay_steps_py(ep[act.E_DEAD], TICK_S),
+             act.delay_steps_py(bp[act.B_DEAD], TICK_S)],
             dtype=np.int64,
         )
     return PlantArrays(cp=cp, tp=tp, sp=sp, ep=ep, bp=bp, delay_n=base + extra, ideal=cfg.ideal_actuators)
@@ -101,6 +101,14 @@ def wheel_friction(x, cp, fh, fg, mu_out):
         wx = x[tt.S_X] + c * px - s * py
         wy = x[tt.S_Y] + s * px + c * py
         mu_out[i] = friction_at(fh, fg, wx, wy)
+
+
+@njit(cache=True)
+def refresh_outputs(x, u, fh, fg, cp, tp, sp, ep, bp, mu, dx, aux):
+    """The friction under the wheels and the auxiliary outputs (loads, forces) at state x with the
+    inputs u, without integrating (a reset)."""
+    wheel_friction(x, cp, fh, fg, mu)
+    tt.two_track_rhs(x, u, mu, cp, tp, sp, ep, bp, dx, aux)
 
 
 @njit(cache=True)
@@ -154,7 +162,7 @@ class Plant:
         self.fmap = fmap if fmap is not None else uniform_map(cfg.mu)
         self.method = METHOD_RK4 if cfg.integrator == "rk4" else METHOD_DOPRI
         n_max = int(max(int(self.arrays.delay_n.max()) + 1, 2))
-        self.bank = act.delay_bank_init(3, n_max, 0.0)
+        self.bank = act.delay_bank_init_py(3, n_max, 0.0)
         self.x = tt.initial_state()
         self.work = make_work()
         self.aux = make_aux()
@@ -171,14 +179,14 @@ class Plant:
         self.x = np.array(x0, dtype=np.float64)
         self.finite = True
         for k in range(3):
-            act.delay_fill(self.bank[k], float(cmd0[k]))
+            act.delay_fill_py(self.bank[k], float(cmd0[k]))
         self.cmd[:] = cmd0
         self.u[:] = cmd0
         self.h_state[:] = 0.0
         self.t = 0.0
-        wheel_friction(self.x, self.arrays.cp, self.fmap.header, self.fmap.grid, self.mu)
         a = self.arrays
-        tt.two_track_rhs(self.x, self.u, self.mu, a.cp, a.tp, a.sp, a.ep, a.bp, self.work[11], self.aux)
+        refresh_outputs(self.x, self.u, self.fmap.header, self.fmap.grid, a.cp, a.tp, a.sp, a.ep, a.bp, self.mu,
+                        self.work[11], self.aux)
 
     def advance(self, steer_cmd: float, torque_cmd: float, brake_cmd: float, n_ticks: int) -> None:
         step_at = self.cfg.mu_step_at_s

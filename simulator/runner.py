@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 from typing import Callable
 
 import msgspec
@@ -41,6 +40,7 @@ from . import operator as op
 from .car import DEFAULT_ORIGIN, SimCar
 from .drive import drive
 from .metrics import compute_metrics
+from .outputs import write_outputs  # noqa: F401  (runner.write_outputs: where callers find it)
 from .scenario import Scenario
 from .truthlog import LOG_BOOL_COLUMNS, LOG_FLOAT_COLUMNS, LOG_INT_COLUMNS, TruthLog, max_rows  # noqa: F401
 from .world import World, build_world, expected_duration_s
@@ -295,32 +295,3 @@ def run(
         chain=stats,
         controller_log=chain.trace.log() if chain.trace is not None else {},
     )
-
-
-def write_outputs(result: SimResult, out_dir: str | Path) -> dict[str, Path]:
-    import json
-
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {
-        "metrics": out / "metrics.json",
-        "log": out / "log.parquet",
-        "reference": out / "reference.parquet",
-        "scenario": out / "scenario.json",
-    }
-    pq.write_table(pa.table(result.log), paths["log"])
-    pq.write_table(pa.table(result.reference), paths["reference"])
-    paths["metrics"].write_text(json.dumps(result.metrics, indent=2) + "\n")
-    if result.controller_log:
-        paths["controller"] = out / "controller.parquet"
-        pq.write_table(pa.table(result.controller_log), paths["controller"])
-    meta = {
-        "scenario": msgspec.to_builtins(result.scenario),
-        "start_xy": result.start_xy,
-        "equilibrium": result.equilibrium,
-    }
-    paths["scenario"].write_text(json.dumps(meta, indent=2) + "\n")
-    return paths

@@ -38,6 +38,9 @@ def quantise(value: float, lsb: float) -> float:
     return round(value / lsb) * lsb
 
 
+NOISE_BLOCK = 64  # INS samples drawn per call of the random generator (Sensors.ins_noise)
+
+
 def wrap_angle(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -51,6 +54,10 @@ class Sensors:
         self._seq = 0
         self._params_of: SensorConfig | None = None  # the configuration `_params` holds (ins_params)
         self._params = np.zeros(8)
+        # the INS draws, NOISE_BLOCK samples at a time: the same stream as one standard_normal(8) per
+        # sample (numpy fills an array draw by draw), for a ninth of the calls' cost
+        self._noise = np.empty((0, 8))
+        self._noise_next = 0
 
     def reset(self, omega0: float) -> None:
         self._omega_hist.clear()
@@ -67,7 +74,12 @@ class Sensors:
     def ins_noise(self) -> np.ndarray:
         """The 8 standard-normal draws of one INS sample (velocity east, north, yaw, x, y, yaw rate,
         ax, ay)."""
-        return self.rng.standard_normal(8)
+        i = self._noise_next
+        if i == len(self._noise):
+            self._noise = self.rng.standard_normal((NOISE_BLOCK, 8))
+            i = 0
+        self._noise_next = i + 1
+        return self._noise[i]
 
     def ins_params(self) -> np.ndarray:
         """The INS noise and mount as the emulator's kernel takes them (float64: position, velocity,
@@ -108,7 +120,7 @@ class Sensors:
 
     def ins(self, t: float, x: np.ndarray, aux: np.ndarray) -> InsState:
         c = self.cfg
-        g = self.rng.standard_normal(8)
+        g = self.ins_noise()
         psi = x[tt.S_PSI]
         vx, vy = x[tt.S_VX], x[tt.S_VY]
         # world-frame velocity, as the INS measures it

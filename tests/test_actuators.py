@@ -297,3 +297,16 @@ def test_phase_delay_ignores_the_first_period_and_unmatched_peaks():
     assert A.phase_delay_peak_to_peak(t, cmd, act) == pytest.approx(0.2, abs=1e-5)
     assert math.isnan(A.phase_delay_peak_to_peak(t, np.zeros_like(t), act))
     assert math.isnan(A.phase_delay_peak_to_peak(t, cmd, np.zeros_like(t)))
+
+
+def test_python_twins_of_the_delay_line_set_up_are_the_compiled_ones():
+    for d, dt in ((0.0, 1e-3), (-0.01, 1e-3), (0.0665, 1e-3), (0.0665, 0.01), (0.0005, 1e-3), (0.196, 0.01),
+                  (0.015, 0.01), (1e-12, 1e-3)):
+        assert A.delay_steps_py(d, dt) == A.delay_steps(d, dt)
+    a, b = A.delay_bank_init_py(3, 7, 0.25), A.delay_bank_init(3, 7, 0.25)
+    assert a.shape == b.shape == (3, 9) and np.array_equal(a, b)
+    A.delay_push_pop(a[1], 4.0, 2)
+    A.delay_push_pop(b[1], 4.0, 2)
+    A.delay_fill_py(a[1], -1.5)
+    A.delay_fill(b[1], -1.5)
+    assert np.array_equal(a, b) and a[1, 0] == 0.0 and np.all(a[1, 1:] == -1.5)

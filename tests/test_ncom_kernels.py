@@ -17,7 +17,7 @@ from driftgate.estimator import frames, kernels, ncom
 from driftgate.estimator.core import EstimatorConfig, EstimatorCore
 from driftgate.simulator.ncom_emulator import NcomEmulator, NcomEmulatorConfig
 from driftgate.simulator.scenario import SensorConfig
-from driftgate.simulator.sensors import Sensors
+from driftgate.simulator.sensors import NOISE_BLOCK, Sensors
 from driftgate.vehicle import two_track as tt
 
 ORIGIN = frames.GeodeticOrigin(lat_deg=48.1351, lon_deg=11.5820, alt_m=520.0)
@@ -128,6 +128,22 @@ def test_encoder_declines_what_python_encodes_otherwise():
 
 
 # --- the car's kernel: Sensors.ins_sample + NcomEmulator.packet_enu ---------------------------
+
+
+def test_ins_noise_is_one_draw_of_eight_per_sample():
+    """The block-drawn INS noise is the stream of one standard_normal(8) per sample, across blocks,
+    whichever of ins / ins_noise takes it."""
+    s = Sensors(SensorConfig(), np.random.default_rng(11))
+    ref = np.random.default_rng(11)
+    x, aux = tt.initial_state(v=10.0), np.zeros(tt.N_AUX)
+    for k in range(3 * NOISE_BLOCK + 5):
+        want = ref.standard_normal(8)
+        if k % 7 == 3:  # ins() takes the same draw
+            probe = Sensors(SensorConfig(), np.random.default_rng(0))
+            probe._noise, probe._noise_next, probe._seq = want[None, :].copy(), 0, s._seq
+            assert s.ins(0.0, x, aux) == probe.ins(0.0, x, aux)
+        else:
+            assert np.array_equal(s.ins_noise(), want)
 
 
 def _sensor_pair(cfg: SensorConfig, seed: int):

@@ -422,6 +422,14 @@ def delay_steps(delay_s, dt_s):
     return int(np.floor(delay_s / dt_s + 0.5))
 
 
+# The set-up's calls from Python (the plant's and the predictor's delay lines): the same bodies run
+# by the interpreter, so that a process does not load three compiled functions from numba's cache
+# (~2 ms each) for a handful of calls before the run; the kernels call the compiled ones.
+delay_steps_py = getattr(delay_steps, "py_func", delay_steps)
+delay_bank_init_py = getattr(delay_bank_init, "py_func", delay_bank_init)
+delay_fill_py = getattr(delay_fill, "py_func", delay_fill)
+
+
 # ---------------------------------------------------------------------------
 # Standalone simulation (tests, fit)
 # ---------------------------------------------------------------------------

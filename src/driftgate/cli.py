@@ -47,7 +47,19 @@ def _load(args) -> "Scenario":  # noqa: F821
 
 
 def cmd_sim(args) -> int:
-    from driftgate.simulator.runner import run, write_outputs
+    # the output files' writer first: its process loads pyarrow (and matplotlib for --plot) on the
+    # other core while this one imports the simulator and runs (simulator/outputs.py)
+    from driftgate.simulator.outputs import OutputWriter
+
+    writer = OutputWriter(plot=bool(args.plot))
+    try:
+        return _sim(args, writer)
+    finally:
+        writer.close()
+
+
+def _sim(args, writer) -> int:
+    from driftgate.simulator.runner import run
     from driftgate.simulator.scenario import ScenarioError
 
     try:
@@ -55,6 +67,10 @@ def cmd_sim(args) -> int:
     except ScenarioError as exc:
         return _fail(str(exc))
     out = Path(args.out)
+    try:  # before the run, not after it
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _fail(f"--out {args.out}: {exc.strerror or exc}")
     bridge = None
     if args.rrd:
         import uuid
@@ -75,13 +91,11 @@ def cmd_sim(args) -> int:
             bridge.close()  # the .rrd is complete when this returns
     else:
         res = run(sc)
-    paths = write_outputs(res, out)
+    paths = writer.write(res, out, out / "report.png" if args.plot else None)
+    if writer.error:
+        print(f"driftgate: note: {writer.error}; the files were written by this process", file=sys.stderr)
     if bridge is not None:
         paths["rrd"] = Path(args.rrd)
-    if args.plot:
-        from driftgate.simulator.report import plot_run
-
-        paths["plot"] = plot_run(res, out / "report.png")
     m = res.metrics
     print(f"scenario {sc.name}: sim {m['sim_time_s']:.1f} s in {m['wall_time_s']:.2f} s wall")
     for key, val in m.items():
