@@ -31,6 +31,8 @@ LOG_FLOAT_COLUMNS = (
 )
 LOG_INT_COLUMNS = ("mode", "ecu_mode", "gateway_mode")
 LOG_BOOL_COLUMNS = ("in_drift_phase", "path_done")
+_COLUMN_TYPES = tuple([(k, np.float64) for k in LOG_FLOAT_COLUMNS] + [(k, np.int16) for k in LOG_INT_COLUMNS]
+                      + [(k, np.bool_) for k in LOG_BOOL_COLUMNS])
 REST_ROWS = 100  # at rest (V < 0.1 m/s) this many periods after the path is done: completed
 
 
@@ -39,10 +41,9 @@ class TruthLog:
         self.matcher = PathMatcher(traj)
         self.matcher.reset()
         self.n_max = int(n_max)
-        self._rows = np.zeros((self.n_max, len(LOG_FLOAT_COLUMNS)))  # one row per add: one numpy write
-        self.cols = {k: self._rows[:, i] for i, k in enumerate(LOG_FLOAT_COLUMNS)}
-        self.cols.update({k: np.zeros(self.n_max, dtype=np.int16) for k in LOG_INT_COLUMNS})
-        self.cols.update({k: np.zeros(self.n_max, dtype=bool) for k in LOG_BOOL_COLUMNS})
+        # one tuple per add, every column in LOG_COLUMNS' order (a list append; the columns are made
+        # once, by `log`: a numpy row write per period cost ~1 us more)
+        self._rows: list[tuple] = []
         self.n = 0
         self.entered = False
         self.recovering = False  # the controller gave the drift up (RECOVERY): it no longer follows the path
@@ -82,20 +83,14 @@ class TruthLog:
         self.last_t_ns = tr.t_ns
         beta = tr.beta_rad
         mt = self.matcher.update(tr.x_m, tr.y_m, tr.psi_rad + beta)
-        k = self.n
-        self._rows[k] = (
+        in_drift = bool(mt.in_drift)
+        self._rows.append((
             tr.t_ns * 1e-9, tr.x_m, tr.y_m, tr.psi_rad, beta, tr.yaw_rate_radps, tr.speed_mps, tr.vx_mps, tr.vy_mps,
             tr.omega_rear_radps, tr.omega_rear_meas_radps, tr.steer_angle_rad, tr.steer_cmd_rad, tr.engine_torque_nm,
             tr.engine_torque_cmd_nm, tr.brake_torque_nm, tr.brake_cmd_nm, mt.s, mt.e, mt.dphi, mt.beta_ref, mt.r_ref,
-            mt.V_ref, mt.kappa, tr.ax_mps2, tr.ay_mps2, tr.mu, tr.fz_rl_n, tr.fz_rr_n)
-        c = self.cols
-        c["mode"][k] = tr.controller_mode
-        c["ecu_mode"][k] = tr.ecu_mode
-        c["gateway_mode"][k] = tr.gateway_mode
-        in_drift = bool(mt.in_drift)
-        c["in_drift_phase"][k] = in_drift
-        c["path_done"][k] = mt.progress_done
-        self.n = k + 1
+            mt.V_ref, mt.kappa, tr.ax_mps2, tr.ay_mps2, tr.mu, tr.fz_rl_n, tr.fz_rr_n,
+            tr.controller_mode, tr.ecu_mode, tr.gateway_mode, in_drift, mt.progress_done))
+        self.n += 1
         self.entered = self.entered or in_drift
         self.recovering = self.recovering or tr.controller_mode == ControllerMode.RECOVERY
         # spun out: the sideslip beyond SPIN_BETA_RAD, or the path lost while the controller drives
@@ -121,15 +116,16 @@ class TruthLog:
         return True
 
     def log(self) -> dict[str, np.ndarray]:
-        return {key: np.ascontiguousarray(col[: self.n]) for key, col in self.cols.items()}
+        """The columns of every row so far (float64, int16 and bool as LOG_*_COLUMNS say)."""
+        cols = zip(*self._rows) if self._rows else ((),) * len(_COLUMN_TYPES)
+        return {key: np.array(col, dtype=dtype) for (key, dtype), col in zip(_COLUMN_TYPES, cols)}
 
     @property
     def last(self) -> dict[str, float]:
         """The newest row (for progress lines)."""
-        k = self.n - 1
-        if k < 0:
+        if not self._rows:
             return {}
-        return {key: float(col[k]) for key, col in self.cols.items() if col.dtype.kind == "f"}
+        return dict(zip(LOG_FLOAT_COLUMNS, map(float, self._rows[-1])))
 
 
 def max_rows(t_max_s: float, dt_s: float) -> int:
