@@ -122,6 +122,9 @@ class OutputWriter:
 
 
 def _serve(plot: bool) -> int:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the run's to handle: it closes our stdin
     import pyarrow  # noqa: F401  (the point of this process: loaded while the run goes on)
     import pyarrow.parquet  # noqa: F401
 

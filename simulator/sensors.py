@@ -55,7 +55,7 @@ class Sensors:
         self._params_of: SensorConfig | None = None  # the configuration `_params` holds (ins_params)
         self._params = np.zeros(8)
         # the INS draws, NOISE_BLOCK samples at a time: the same stream as one standard_normal(8) per
-        # sample (numpy fills an array draw by draw), for a ninth of the calls' cost
+        # sample (numpy fills an array draw by draw), one generator call in NOISE_BLOCK
         self._noise = np.empty((0, 8))
         self._noise_next = 0
 
