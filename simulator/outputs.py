@@ -19,6 +19,7 @@ the files in this process instead, so a run's outputs never depend on it.
 from __future__ import annotations
 
 import json
+import os
 import pickle
 import subprocess
 import sys
@@ -101,7 +102,7 @@ class OutputWriter:
                 pickle.dump((payload, str(out_dir), None if plot_path is None else str(plot_path)), proc.stdin,
                             protocol=pickle.HIGHEST_PROTOCOL)
                 proc.stdin.close()
-                reply = proc.stdout.read()
+                reply = proc.stdout.readline()
                 rc = proc.wait()
                 if rc == 0:
                     return {k: Path(v) for k, v in json.loads(reply).items()}
@@ -141,7 +142,7 @@ def _serve(plot: bool) -> int:
     except Exception as exc:  # the caller writes the files itself and shows the error in full
         print(f"driftgate: writer process: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
-    sys.stdout.write(json.dumps({k: str(v) for k, v in paths.items()}))
+    sys.stdout.write(json.dumps({k: str(v) for k, v in paths.items()}) + "\n")
     sys.stdout.flush()
     return 0
 
@@ -149,4 +150,6 @@ def _serve(plot: bool) -> int:
 if __name__ == "__main__":
     if sys.argv[1:2] != [_SERVE]:
         sys.exit("usage: python -m driftgate.simulator.outputs --serve [--plot]  (driftgate sim's writer process)")
-    sys.exit(_serve(_PLOT in sys.argv[2:]))
+    rc = _serve(_PLOT in sys.argv[2:])
+    sys.stderr.flush()
+    os._exit(rc)  # every file is closed: no interpreter teardown (pyarrow's, numpy's) for the run to wait on
