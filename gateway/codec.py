@@ -31,7 +31,7 @@ import math
 import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 # dbc/vehicle.dbc: beside the package in the repository (driftgate/dbc links to it), package data
 # in an installed wheel
@@ -245,6 +245,42 @@ def _crc_lines(lay: "_Layout", data: str) -> list[str]:
     return [f"    c = {lay.crc_start}"] + [f"    c = T[c ^ {data}[{i}]]" for i in range(lay.length) if i != lay.crc_byte]
 
 
+def _enc_lines(lay: "_Layout", ns: dict[str, Any], vals: Sequence[str], counter: str, p: str, fail: str,
+               pad: str) -> tuple[list[str], str]:
+    """The straight-line encoding of one frame from the value expressions `vals` (the payload's
+    signals in order) and `counter`: lines that check and convert them (`fail` on any check), and the
+    expression of the frame's bytes. `p` prefixes the local names and the constants put into `ns`
+    (several frames in one function)."""
+    lines = [f"{pad}if type({counter}) is not int or not 0 <= {counter} < 16:", f"{pad}    {fail}"]
+    if vals:
+        lines.append(f"{pad}if not ({' and '.join(f'isfinite({v})' for v in vals)}):")
+        lines.append(f"{pad}    {fail}")
+    for i, (sig, v) in enumerate(zip(lay.payload_sigs, vals)):
+        S, O, C, L, H = (f"{p}{k}{i}" for k in "SOCLH")
+        r = f"{p}r{i}"
+        ns[S], ns[O], ns[C], ns[L], ns[H] = sig.scale, sig.offset, sig.choices, sig.lo, sig.hi
+        if sig.kind == "identity":
+            lines.append(f"{pad}{r} = round({v})")
+        elif sig.kind == "linear":
+            lines.append(f"{pad}{r} = round(({v} - {O}) / {S})")
+        else:  # linear_int: exact when the scale divides
+            lines.append(f"{pad}{p}d{i} = {v} - {O}")
+            lines.append(f"{pad}{p}q{i}, {p}m{i} = divmod({p}d{i}, {S})")
+            lines.append(f"{pad}{r} = round({p}q{i} if {p}m{i} == 0 else {p}d{i} / {S})")
+        cond = f"({v} < {L} or {v} > {H})"
+        if sig.choices:
+            cond = f"({cond} and {r} not in {C})"
+        lines.append(f"{pad}if {cond} or {r} < {sig.raw_lo} or {r} > {sig.raw_hi}:")
+        lines.append(f"{pad}    {fail}")
+    word = [f"({counter} << {lay.counter_shift})"] + [f"(({p}r{i} & {sig.mask}) << {sig.shift})"
+                                                       for i, sig in enumerate(lay.payload_sigs)]
+    lines.append(f"{pad}{p}w = {' | '.join(word)}")
+    lines.append(f"{pad}{p}b = {p}w.to_bytes({lay.length}, 'little')")
+    lines += [ln.replace("    c", f"{pad}{p}c", 1).replace("T[c ^", f"T[{p}c ^")
+              for ln in _crc_lines(lay, f"{p}b")]
+    return lines, f"({p}w | (({p}c ^ 0xFF) << {8 * lay.crc_byte})).to_bytes({lay.length}, 'little')"
+
+
 def _compile_layout(lay: "_Layout"):
     """Straight-line Python for one frame layout (the same expressions as `Codec.encode_frame` /
     `decode_frame`'s loops, unrolled with the layout's constants): `enc(values, counter)` returns
@@ -254,42 +290,19 @@ def _compile_layout(lay: "_Layout"):
     written out (`_Signal.to_raw`)."""
     ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite}
     # exactly the payload's signals: as many as it has and each of them there (a missing one raises
-    # KeyError below; an unknown one then leaves one missing)
+    # KeyError below; an unknown one then leaves one missing); a value of another type than a
+    # number raises in the checks
+    vals = [f"v{i}" for i in range(len(lay.payload_sigs))]
+    body, data = _enc_lines(lay, ns, vals, "counter", "", "return None", "        ")
     enc = ["def enc(values, counter):",
-           f"    if len(values) != {len(lay.payload_sigs)} or type(counter) is not int or not 0 <= counter < 16:",
+           f"    if len(values) != {len(lay.payload_sigs)}:",
            "        return None",
            "    try:"]
-    names = []
-    for i, sig in enumerate(lay.payload_sigs):
-        names.append(f"v{i}")
-        enc.append(f"        v{i} = values[{sig.name!r}]")
-    if names:
-        enc.append(f"        if not ({' and '.join(f'isfinite({n})' for n in names)}):")
-        enc.append("            return None")
-    for i, sig in enumerate(lay.payload_sigs):
-        ns[f"S{i}"], ns[f"O{i}"], ns[f"C{i}"] = sig.scale, sig.offset, sig.choices
-        if sig.kind == "identity":
-            enc.append(f"        r{i} = round(v{i})")
-        elif sig.kind == "linear":
-            enc.append(f"        r{i} = round((v{i} - O{i}) / S{i})")
-        else:  # linear_int: exact when the scale divides
-            enc.append(f"        d{i} = v{i} - O{i}")
-            enc.append(f"        q{i}, m{i} = divmod(d{i}, S{i})")
-            enc.append(f"        r{i} = round(q{i} if m{i} == 0 else d{i} / S{i})")
-        ns[f"L{i}"], ns[f"H{i}"] = sig.lo, sig.hi
-        cond = f"(v{i} < L{i} or v{i} > H{i})"
-        if sig.choices:
-            cond = f"({cond} and r{i} not in C{i})"
-        enc.append(f"        if {cond} or r{i} < {sig.raw_lo} or r{i} > {sig.raw_hi}:")
-        enc.append("            return None")
+    enc += [f"        v{i} = values[{sig.name!r}]" for i, sig in enumerate(lay.payload_sigs)]
+    enc += body
     enc.append("    except Exception:")
     enc.append("        return None")
-    word = [f"(counter << {lay.counter_shift})"] + [f"((r{i} & {sig.mask}) << {sig.shift})"
-                                                     for i, sig in enumerate(lay.payload_sigs)]
-    enc.append(f"    w = {' | '.join(word)}")
-    enc.append(f"    b = w.to_bytes({lay.length}, 'little')")
-    enc += _crc_lines(lay, "b")
-    enc.append(f"    return (w | ((c ^ 0xFF) << {8 * lay.crc_byte})).to_bytes({lay.length}, 'little')")
+    enc.append(f"    return {data}")
 
     dec = ["def dec(data):", "    w = int.from_bytes(data, 'little')"]
     dec += _crc_lines(lay, "data")
@@ -310,6 +323,31 @@ def _compile_layout(lay: "_Layout"):
     src = "\n".join(enc + [""] + dec) + "\n"
     exec(compile(src, f"<codec {lay.name}>", "exec"), ns)
     return ns["enc"], ns["dec"]
+
+
+def _compile_group(lays: Sequence["_Layout"], fields: Sequence[Sequence[int]], n_args: int):
+    """`enc_group(counters, a0, a1, ...)`: the frames of `lays` in one straight line, frame k's
+    payload signals from the arguments `fields[k]` (indices into a0, a1, ...) and its alive counter
+    counters[name] (FrameSender.counters, each advanced by one when every frame was encoded); a
+    tuple of (frame id, bytes), or None when any check of any frame fails (nothing advanced: the
+    caller then encodes frame by frame, which raises the exact FrameError). The same lines as each
+    layout's `enc` (`_enc_lines`)."""
+    ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite}
+    args = [f"a{i}" for i in range(n_args)]
+    src = [f"def enc_group(counters, {', '.join(args)}):", "    try:"]
+    src += [f"        n{k} = counters[{lay.name!r}]" for k, lay in enumerate(lays)]
+    out = []
+    for k, (lay, idx) in enumerate(zip(lays, fields)):
+        body, data = _enc_lines(lay, ns, [args[i] for i in idx], f"n{k}", f"f{k}_", "return None", "        ")
+        src += body
+        src.append(f"        f{k}_data = {data}")
+        out.append(f"({lay.frame_id}, f{k}_data)")
+    src.append("    except Exception:")
+    src.append("        return None")
+    src += [f"    counters[{lay.name!r}] = (n{k} + 1) % {COUNTER_MODULUS}" for k, lay in enumerate(lays)]
+    src.append(f"    return [{', '.join(out)}]")
+    exec(compile("\n".join(src) + "\n", f"<codec group {'+'.join(lay.name for lay in lays)}>", "exec"), ns)
+    return ns["enc_group"]
 
 
 def _crc_layout(lay: "_Layout", data: bytes | bytearray) -> int:
@@ -594,6 +632,30 @@ class FrameSender:
     def __init__(self, codec: Codec):
         self.codec = codec
         self.counters = {n: 0 for n in codec.names}
+        self._groups: dict[tuple, Any] = {}  # encode_group's compiled groups (False: not covered)
+
+    def encode_group(self, frames: tuple[tuple[str, tuple[str, ...]], ...],
+                     values: Sequence[float]) -> list[tuple[int, bytes]] | None:
+        """The frames `frames` = ((name, (signal, ...)), ...) in one straight line, each signal's
+        value from `values` by the position of the signal's first appearance in `frames` (a signal
+        several frames carry is one value): the same bytes and counters as `encode` frame by frame.
+        None when any check of any frame fails: nothing is counted then, and the caller encodes frame
+        by frame (`encode`, which raises each frame's FrameError)."""
+        fn = self._groups.get(frames)
+        if fn is None:
+            fn = self._groups[frames] = self._compile(frames)
+        return fn(self.counters, *values) if fn else None
+
+    def _compile(self, frames: tuple):
+        order: dict[str, int] = {}
+        for _, sigs in frames:
+            for sig in sigs:
+                order.setdefault(sig, len(order))
+        lays = [self.codec._layout.get(name) for name, _ in frames]
+        if not all(lay is not None and lay.enc is not None and len(sigs) == len(lay.payload_sigs)
+                   and set(sigs) == lay.payload for lay, (_, sigs) in zip(lays, frames)):
+            return False  # a layout the straight line does not cover: always frame by frame
+        return _compile_group(lays, [[order[sig.name] for sig in lay.payload_sigs] for lay in lays], len(order))
 
     def encode(self, name: str, values: Mapping[str, float]) -> tuple[int, bytes]:
         """(arbitration id, data); the counter advances only when encoding succeeded."""

@@ -3,7 +3,7 @@
 command frames, vehicle/feedback, gateway/status). Pure and clock-free: every entry point gets
 the time from the caller (the service's injected clock; the lockstep simulator's time).
 
-    control/command --> GatewayCore.on_command --> command_frames --> FrameSender --> CAN
+    control/command --> GatewayCore.on_command --> command_values --> FrameSender.encode_group --> CAN
     operator/arm    --> GatewayCore.on_operator
     CAN feedback    --> FrameReceiver (CRC, alive counter) --> FeedbackAssembler
                         --> vehicle/feedback on VEHICLE_STATUS (the ECU's cycle ends with it)
@@ -98,20 +98,32 @@ class FeedbackAssembler:
         )
 
 
+# The four command frames and the signals each carries (the DBC's payload signals), and every
+# signal once, in the order of its first appearance there: the order of `command_values`
+COMMAND_FRAMES = (
+    ("DRIFT_STEER_CMD", ("SteerAngleCmd", "CmdSeq")),
+    ("DRIFT_TORQUE_CMD", ("EngineTorqueCmd", "CmdSeq")),
+    ("DRIFT_BRAKE_CMD", ("BrakeTorqueCmd", "CmdSeq")),
+    ("DRIFT_MODE_CMD", ("Mode", "CtrlMode", "CmdSeq")),
+)
+COMMAND_SIGNALS = tuple(dict.fromkeys(sig for _, sigs in COMMAND_FRAMES for sig in sigs))
+
+
+def command_values(shaped: ShapedCommand) -> tuple:
+    """The command frames' signal values of one shaped command, in COMMAND_SIGNALS' order. `CmdSeq`
+    is the low 16 bits of the ControlCommand.seq the set-points were shaped from (the DBC's
+    definition, used to match a frame to its command, e.g. by `driftgate bench latency`); frames the
+    gateway sends on its own timer (SAFE_STOP profile) repeat the last one, so a frame is "computed
+    from" command N only when it is the first to carry N. `CtrlMode` is that command's controller
+    mode (for the car's logger)."""
+    return (shaped.steer_angle_rad, shaped.source_seq % 65536, shaped.engine_torque_nm, shaped.brake_torque_nm,
+            shaped.mode, max(0, min(int(shaped.controller_mode), 15)))
+
+
 def command_frames(shaped: ShapedCommand) -> list[tuple[str, dict[str, float]]]:
-    """The four command frames of one shaped command. `CmdSeq` is the low 16 bits of the
-    ControlCommand.seq the set-points were shaped from (the DBC's definition, used to match a frame
-    to its command, e.g. by `driftgate bench latency`); frames the gateway sends on its own timer
-    (SAFE_STOP profile) repeat the last one, so a frame is "computed from" command N only when it
-    is the first to carry N. `CtrlMode` is that command's controller mode (for the car's logger)."""
-    seq = shaped.source_seq % 65536
-    return [
-        ("DRIFT_STEER_CMD", {"SteerAngleCmd": shaped.steer_angle_rad, "CmdSeq": seq}),
-        ("DRIFT_TORQUE_CMD", {"EngineTorqueCmd": shaped.engine_torque_nm, "CmdSeq": seq}),
-        ("DRIFT_BRAKE_CMD", {"BrakeTorqueCmd": shaped.brake_torque_nm, "CmdSeq": seq}),
-        ("DRIFT_MODE_CMD", {"Mode": shaped.mode, "CtrlMode": max(0, min(int(shaped.controller_mode), 15)),
-                            "CmdSeq": seq}),
-    ]
+    """The four command frames of one shaped command: (name, signal values) each (`command_values`)."""
+    v = dict(zip(COMMAND_SIGNALS, command_values(shaped)))
+    return [(name, {sig: v[sig] for sig in sigs}) for name, sigs in COMMAND_FRAMES]
 
 
 class TimerOutput(msgspec.Struct):
@@ -265,12 +277,14 @@ class GatewayNode:
         return self._last_core_t
 
     def _encode(self, shaped: ShapedCommand) -> list[Frame]:
-        frames: list[Frame] = []
-        for name, values in command_frames(shaped):
-            try:
-                frames.append(self.sender.encode(name, values))
-            except FrameError:
-                self.encode_errors += 1
+        frames = self.sender.encode_group(COMMAND_FRAMES, command_values(shaped))
+        if frames is None:  # a check failed: frame by frame, each frame that cannot be encoded counted
+            frames = []
+            for name, values in command_frames(shaped):
+                try:
+                    frames.append(self.sender.encode(name, values))
+                except FrameError:
+                    self.encode_errors += 1
         self.frames_tx += len(frames)
         return frames
 

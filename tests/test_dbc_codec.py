@@ -538,3 +538,47 @@ def test_another_dbc_gets_its_own_layouts(tmp_path, monkeypatch):
     corrupt = next((tmp_path / "codec").glob("*.json"))
     corrupt.write_text("{not json")  # a damaged cache file: parsed again
     assert C.Codec(other).names == a.names
+
+
+def _signal_value(data, sig, label):
+    lo, hi = float(sig.minimum), float(sig.maximum)
+    span = hi - lo
+    return data.draw(st.one_of(st.floats(lo - 0.01 * span, hi + 0.01 * span), st.integers(int(lo) - 2, int(hi) + 2),
+                               st.sampled_from([lo, hi, float("nan"), -float("inf"), True, "x", None])), label=label)
+
+
+@settings(max_examples=400, deadline=None)
+@given(data=st.data(), start=st.lists(st.integers(0, 15), min_size=4, max_size=4), rounds=st.integers(1, 4))
+def test_encode_group_is_frame_by_frame_encoding(data, start, rounds):
+    """FrameSender.encode_group (the gateway's four command frames in one straight line) gives the
+    frames and the counters of `encode` frame by frame, for any values (in and out of range, NaN,
+    infinities, wrong types) and any counters; where any frame cannot be encoded it returns None and
+    counts nothing, and frame by frame some frame raises."""
+    from driftgate.gateway.node import COMMAND_FRAMES, COMMAND_SIGNALS
+
+    group, single = C.FrameSender(CODEC), C.FrameSender(CODEC)
+    for (name, _), c in zip(COMMAND_FRAMES, start):
+        group.counters[name] = single.counters[name] = c
+    sigs = {s.name: s for name, _ in COMMAND_FRAMES for s in CODEC.db.get_message_by_name(name).signals}
+    for r in range(rounds):
+        values = tuple(_signal_value(data, sigs[s], f"{s}#{r}") for s in COMMAND_SIGNALS)
+        before = dict(group.counters)
+        got = group.encode_group(COMMAND_FRAMES, values)
+        by_name = dict(zip(COMMAND_SIGNALS, values))
+        outcomes = [_outcome(single.encode, name, {s: by_name[s] for s in frame_sigs})
+                    for name, frame_sigs in COMMAND_FRAMES]
+        if got is None:
+            assert group.counters == before
+            assert any(o[0] == "error" for o in outcomes)
+            for name, _ in COMMAND_FRAMES:  # frame by frame from here, as the gateway does
+                group.counters[name] = single.counters[name]
+        else:
+            assert [("ok", f) for f in got] == outcomes
+            assert group.counters == single.counters
+
+
+def test_encode_group_falls_back_for_a_group_it_does_not_cover():
+    s = C.FrameSender(CODEC)
+    assert s.encode_group((("DRIFT_STEER_CMD", ("SteerAngleCmd",)),), (0.1,)) is None  # CmdSeq missing
+    assert s.encode_group((("NO_SUCH_FRAME", ("X",)),), (0.1,)) is None
+    assert s.counters["DRIFT_STEER_CMD"] == 0
