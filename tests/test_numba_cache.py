@@ -50,3 +50,14 @@ def test_editing_a_numba_source_moves_the_cache(tmp_path, monkeypatch):
         folders.append(os.environ["NUMBA_CACHE_DIR"])
         assert config.CACHE_DIR == folders[-1]
     assert folders[0] == folders[1] != folders[2]
+
+
+def test_one_blas_thread_unless_the_environment_says_otherwise():
+    code = ("import os, driftgate, numpy; print(os.environ['OPENBLAS_NUM_THREADS'], "
+            "len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else 1)")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["1", "1"]  # numpy's and scipy's OpenBLAS started no worker thread
+    env["OPENBLAS_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "2"

@@ -96,6 +96,12 @@ def _preload_scipy_blas_capsules() -> None:
         return
 
 
+# One BLAS thread: OpenBLAS (numpy's and scipy's) otherwise starts a worker thread per core at
+# load time (~25 ms of every start-up on this 2-core machine, measured), threads that spin after
+# use beside the services' real-time threads; nothing here multiplies matrices large enough to gain
+# from them. Set before numpy is first imported (driftgate's own start-up imports it below), and
+# inherited by the processes it starts; an explicit setting is kept.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 _use_source_keyed_numba_cache()
 if os.environ.get("NUMBA_DISABLE_JIT", "0") in ("", "0"):
     _preload_scipy_blas_capsules()
