@@ -74,26 +74,29 @@ class ControllerTrace:
     speed scale, V_ref_ctrl the speed reference it drives to, mu_active 1 when the estimator measured."""
 
     def __init__(self, n_max: int):
-        self.rows = np.full((int(n_max), len(TRACE_COLUMNS)), np.nan)
-        self.n = 0
+        self.n_max = int(n_max)
+        self.rows: list[tuple[float, ...]] = []  # one tuple per step, the columns made by `log`
 
     def add(self, t_ns: int, core) -> None:
         fe = getattr(core, "mu_est", None)
         ra = getattr(core, "ref_adapt", None)
-        if fe is None or ra is None or self.n >= self.rows.shape[0] or t_ns < 0:
+        if fe is None or ra is None or len(self.rows) >= self.n_max or t_ns < 0:
             return
         mu0 = float(getattr(core, "mu_model", 1.0))
         mt = getattr(core, "last_match", None)
         drifting = int(getattr(core, "mode", 0)) in (2, 3, 4)  # DRIFT_ENTRY, DRIFT, EXIT
         v_ref = float("nan") if mt is None else (ra.k if drifting else ra.k_grip) * float(mt.V_ref)
-        self.rows[self.n] = (t_ns * 1e-9, fe.surface_scale * mu0, fe.scale * mu0, ra.mu_plan, ra.k, v_ref,
-                             1.0 if fe.active else 0.0)
-        self.n += 1
+        self.rows.append((t_ns * 1e-9, fe.surface_scale * mu0, fe.scale * mu0, ra.mu_plan, ra.k, v_ref,
+                          1.0 if fe.active else 0.0))
+
+    @property
+    def n(self) -> int:
+        return len(self.rows)
 
     def log(self) -> dict[str, np.ndarray]:
-        if self.n == 0:
+        if not self.rows:
             return {}
-        return {k: np.ascontiguousarray(self.rows[: self.n, i]) for i, k in enumerate(TRACE_COLUMNS)}
+        return {k: np.array(col, dtype=np.float64) for k, col in zip(TRACE_COLUMNS, zip(*self.rows))}
 
 
 def initial_plant_state(world: World) -> tuple[np.ndarray, tuple[float, float, float]]:
