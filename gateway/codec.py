@@ -311,13 +311,17 @@ def _compile_layout(lay: "_Layout"):
     items = []
     for i, sig in enumerate(lay.signals):
         ns[f"DS{i}"], ns[f"DO{i}"], ns[f"DL{i}"], ns[f"DH{i}"] = sig.scale, sig.offset, sig.dec_lo, sig.dec_hi
-        dec.append(f"    r = (w >> {sig.shift}) & {sig.mask}")
+        dec.append(f"    r = (w >> {sig.shift}) & {sig.mask}" if sig.shift else f"    r = w & {sig.mask}")
         if sig.sign_bit:
             dec.append(f"    if r & {sig.sign_bit}:")
             dec.append(f"        r -= {sig.span}")
         dec.append(f"    d{i} = r * DS{i} + DO{i}")
-        dec.append(f"    if d{i} < DL{i} or d{i} > DH{i}:")
-        dec.append("        return None")
+        # the range check, unless every raw value passes it: r * scale + offset is monotonic in r, so
+        # the two ends of the raw range, in the same operations, bound every decoded value
+        ends = (sig.raw_lo * sig.scale + sig.offset, sig.raw_hi * sig.scale + sig.offset)
+        if not (min(ends) >= sig.dec_lo and max(ends) <= sig.dec_hi):
+            dec.append(f"    if d{i} < DL{i} or d{i} > DH{i}:")
+            dec.append("        return None")
         items.append(f"{sig.name!r}: d{i}")
     dec.append(f"    return {{{', '.join(items)}}}")
     src = "\n".join(enc + [""] + dec) + "\n"
