@@ -197,15 +197,13 @@ def _clip(v, lo, hi):
 
 
 @njit(cache=True)
-def _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f, first):
-    """Steady-state-slip tyre forces of the four wheels into f (F_* layout, loads too);
-    `first` = 2: the rear wheels only (and all four loads), what the wheel's ODE needs."""
+def _tyre_forces(cp, tp, r, vx, vy, omega, cd, sd, ax, ay, mu, f, first):
+    """Steady-state-slip tyre forces of the four wheels into f (F_* layout, loads too) at the body
+    velocity (vx, vy) = V (cos beta, sin beta) and the steering's (cd, sd) = (cos delta, sin delta),
+    which the caller has computed for its own sums; `first` = 2: the rear wheels only (and all four
+    loads), what the wheel's ODE needs (cd, sd are then not used: the rear wheels are not steered)."""
     vlow = tp[T_VXLOW]
     rw = cp[C_RW]
-    vx = V * math.cos(beta)
-    vy = V * math.sin(beta)
-    cd = math.cos(delta)
-    sd = math.sin(delta)
     wheel_loads(cp, ax, ay, f[F_FZ0:F_FZ0 + 4])
     for i in range(first, 4):
         _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, r, cd, sd)
@@ -240,8 +238,9 @@ def _omega_dot_from_forces(cp, omega, tau, f):
 @njit(cache=True)
 def omega_dot(cp, tp, r, beta, V, omega, delta, ax, ay, tau, mu, f):
     """Rear-axle acceleration [rad/s^2] at a state (loads from a_x, a_y); f is scratch (N_F):
-    the loads and the rear wheels' entries are written, the front wheels' are not."""
-    _tyre_forces(cp, tp, r, beta, V, omega, delta, ax, ay, mu, f, 2)
+    the loads and the rear wheels' entries are written, the front wheels' are not (delta, the
+    steering, moves only the front wheels: it does not enter)."""
+    _tyre_forces(cp, tp, r, V * math.cos(beta), V * math.sin(beta), omega, 1.0, 0.0, ax, ay, mu, f, 2)
     return _omega_dot_from_forces(cp, omega, tau, f)
 
 
@@ -261,11 +260,13 @@ def f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, dx, f):
     delta = x[P_DELTA]
     cd = math.cos(delta)
     sd = math.sin(delta)
-    _tyre_forces(cp, tp, r, beta, V, omega, delta, x[P_AX], x[P_AY], mu, f, 0)
+    cb = math.cos(beta)
+    sb = math.sin(beta)
+    vx = V * cb
+    vy = V * sb
+    _tyre_forces(cp, tp, r, vx, vy, omega, cd, sd, x[P_AX], x[P_AY], mu, f, 0)
 
     # body-frame Newton–Euler sums (as the plant: wheel_kinematics positions)
-    vx = V * math.cos(beta)
-    vy = V * math.sin(beta)
     fx_body = 0.0
     fy_body = 0.0
     mz = 0.0
@@ -290,8 +291,6 @@ def f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, dx, f):
     f[F_AX] = ax
     f[F_AY] = ay
 
-    cb = math.cos(beta)
-    sb = math.sin(beta)
     v_eff = max(V, vlow)
     dx[P_R] = mz / cp[C_IZ]
     dx[P_BETA] = (cb * ay - sb * ax) / v_eff - r
