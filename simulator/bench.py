@@ -42,11 +42,11 @@ def _timed_run(seconds: float, integrator: str, record: bool = False) -> dict:
     samples: list[np.ndarray] = []
     orig = plant_mod.Plant.advance
 
-    def advance(self, steer, torque, brake, n_ticks):
+    def advance(self, steer, torque, brake, n_ticks, outputs=True):
         if record:  # the state, what the plant is told, for how long (the periods are split at events)
             samples.append(np.concatenate((self.x, [steer, torque, brake], self.u, self.mu, [n_ticks])))
         t0 = time.perf_counter_ns()
-        orig(self, steer, torque, brake, n_ticks)
+        orig(self, steer, torque, brake, n_ticks, outputs)
         wall[0] += time.perf_counter_ns() - t0
         ticks[0] += n_ticks
 

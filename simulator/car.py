@@ -225,9 +225,11 @@ class SimCar:
         return self.set_points
 
     # --- the plant ------------------------------------------------------------------------------
-    def advance(self, n_ticks: int) -> None:
+    def advance(self, n_ticks: int, outputs: bool = True) -> None:
+        """The plant n_ticks on with the set-points; `outputs`: its loads and forces evaluated at the
+        end (what the INS packet and the truth read; Plant.advance)."""
         steer, tau, brake = self.set_points
-        self.plant.advance(steer, tau, brake, n_ticks)
+        self.plant.advance(steer, tau, brake, n_ticks, outputs)
 
     def finite(self) -> bool:
         """The plant's state is finite (checked by the plant's integration, plant.advance_ticks)."""

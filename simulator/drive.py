@@ -43,7 +43,7 @@ class Port(Protocol):
 
     def ecu_time(self, t_ns: int) -> int: ...
 
-    def advance(self, car: SimCar, n_ticks: int, t_ns: int) -> None: ...
+    def advance(self, car: SimCar, n_ticks: int, t_ns: int, outputs: bool = True) -> None: ...
 
     def done(self) -> bool: ...
 
@@ -59,15 +59,29 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
           t0_ns: int = 0, hold_until_ns: int = 0) -> None:
     events = schedule(period_ns, feedback_offset_ns)
     # each event with the plant's ticks to the next one (the last: to the first of the next period)
-    plan = [(off, kind, ((events[i + 1][0] if i + 1 < len(events) else period_ns + events[0][0]) - off) // TICK_NS)
-            for i, (off, kind) in enumerate(events)]
+    ticks = [((events[i + 1][0] if i + 1 < len(events) else period_ns + events[0][0]) - off) // TICK_NS
+             for i, (off, _) in enumerate(events)]
+    # and whether an INS event (which reads the plant's loads and forces: `outputs`) comes before the
+    # plant's next advance
+    n_ev = len(events)
+
+    def ins_before_next_advance(i: int) -> bool:
+        for k in range(1, n_ev + 1):
+            j = (i + k) % n_ev
+            if events[j][1] == INS:
+                return True
+            if ticks[j] > 0:
+                return False
+        return True
+
+    plan = [(off, kind, ticks[i], ins_before_next_advance(i)) for i, (off, kind) in enumerate(events)]
     k = 0
     last_instant: int | None = None
     if port.done():
         return
     while True:
         base = t0_ns + k * period_ns
-        for off, kind, n in plan:
+        for off, kind, n, outputs in plan:
             t = base + off
             if t != last_instant:
                 port.instant(t)
@@ -86,7 +100,7 @@ def drive(car: SimCar, port: Port, *, period_ns: int = 10_000_000, feedback_offs
             if port.done():
                 return
             if n > 0 and t >= hold_until_ns:
-                port.advance(car, n, t)
+                port.advance(car, n, t, outputs)
                 if not car.finite():
                     raise FloatingPointError(f"plant state became non-finite at t={t * 1e-9:.2f} s")
         k += 1

@@ -113,12 +113,14 @@ def refresh_outputs(x, u, fh, fg, cp, tp, sp, ep, bp, mu, dx, aux):
 
 @njit(cache=True)
 def advance_ticks(
-    x, cmd, n_ticks, bank, delay_n, fh, fg, cp, tp, sp, ep, bp, ideal, method, work, aux, h_state, u, mu
+    x, cmd, n_ticks, bank, delay_n, fh, fg, cp, tp, sp, ep, bp, ideal, method, work, aux, h_state, u, mu, outputs
 ):
     """Advance the plant by n_ticks ticks of 1 ms with the controller command `cmd` held.
 
     Each tick pushes the command into the actuator delay lines, reads the delayed
-    command, looks up the friction under the wheels and integrates. Returns the
+    command, looks up the friction under the wheels and integrates; with `outputs` the auxiliary
+    outputs (loads, forces: aux) are then evaluated at the final state (without, aux holds the
+    integrator's last stage: an advance whose end nobody reads them at). Returns the
     number of right-hand-side evaluations, or -1 when the state is no longer finite (a NaN or inf
     anywhere in the state reaches the velocities and the pose within one tick: every state feeds
     the body's equations, so their sum tells).
@@ -144,8 +146,8 @@ def advance_ticks(
             x[tt.S_DELTA] = u[tt.U_DELTA]
             x[tt.S_TAU] = act.engine_target(ep, u[tt.U_TAU], cp[C_GEAR] * x[tt.S_W_R])
             x[tt.S_TB] = min(max(u[tt.U_BRAKE], 0.0), bp[act.B_MAX])
-    # refresh the auxiliary outputs (loads, forces) at the final state
-    tt.two_track_rhs(x, u, mu, cp, tp, sp, ep, bp, work[11], aux)
+    if outputs:  # the auxiliary outputs (loads, forces) at the final state
+        tt.two_track_rhs(x, u, mu, cp, tp, sp, ep, bp, work[11], aux)
     if not math.isfinite(x[tt.S_VX] + x[tt.S_VY] + x[tt.S_R] + x[tt.S_X] + x[tt.S_Y] + x[tt.S_W_R]
                          + x[tt.S_DELTA] + x[tt.S_TAU]):
         return -1
@@ -188,7 +190,10 @@ class Plant:
         refresh_outputs(self.x, self.u, self.fmap.header, self.fmap.grid, a.cp, a.tp, a.sp, a.ep, a.bp, self.mu,
                         self.work[11], self.aux)
 
-    def advance(self, steer_cmd: float, torque_cmd: float, brake_cmd: float, n_ticks: int) -> None:
+    def advance(self, steer_cmd: float, torque_cmd: float, brake_cmd: float, n_ticks: int,
+                outputs: bool = True) -> None:
+        """n_ticks of 1 ms with the commands held; `outputs`: evaluate `aux` (loads, forces) at the
+        end (the INS and the truth read them; the ECU's feedback cycle reads only the state)."""
         step_at = self.cfg.mu_step_at_s
         if step_at > 0.0 and not self._mu_stepped and self.t >= step_at - 1e-9:
             self._mu_stepped = True  # the step in friction (scenario plant.mu_step_at_s)
@@ -203,7 +208,7 @@ class Plant:
         nfev = advance_ticks(
             self.x, self.cmd, n_ticks, self.bank, a.delay_n, self.fmap.header, self.fmap.grid,
             a.cp, a.tp, a.sp, a.ep, a.bp, a.ideal, self.method, self.work, self.aux, self.h_state,
-            self.u, self.mu,
+            self.u, self.mu, outputs,
         )
         if nfev < 0:
             self.finite = False

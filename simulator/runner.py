@@ -206,8 +206,8 @@ class Chain:
     def ecu_time(self, t: int) -> int:
         return t
 
-    def advance(self, car: SimCar, n_ticks: int, t: int) -> None:
-        car.advance(n_ticks)
+    def advance(self, car: SimCar, n_ticks: int, t: int, outputs: bool = True) -> None:
+        car.advance(n_ticks, outputs)
 
     def done(self) -> bool:
         return self.log.done

@@ -198,9 +198,9 @@ class SimClockPort(_Port):
     def ecu_time(self, t: int) -> int:
         return t
 
-    def advance(self, car, n_ticks: int, t: int) -> None:
+    def advance(self, car, n_ticks: int, t: int, outputs: bool = True) -> None:
         with self.shell.lock:
-            car.advance(n_ticks)
+            car.advance(n_ticks, outputs)
 
 
 class WallClockPort(_Port):
@@ -265,7 +265,7 @@ class WallClockPort(_Port):
     def ecu_time(self, t: int) -> int:
         return self.shell.now()
 
-    def advance(self, car, n_ticks: int, t: int) -> None:
+    def advance(self, car, n_ticks: int, t: int, outputs: bool = True) -> None:
         sh = self.shell
         done = 0
         while done < n_ticks and not sh.stop.is_set():
@@ -274,7 +274,7 @@ class WallClockPort(_Port):
             with sh.lock:
                 w1 = time.monotonic_ns()
                 car.apply(sh.now(), t + done * 1_000_000)
-                car.advance(n)
+                car.advance(n, outputs or done + n < n_ticks)
             w2 = time.monotonic_ns()
             if w2 - w0 > self.SLOW_NS and self.slow_logged < 50:
                 self.slow_logged += 1

@@ -191,10 +191,10 @@ def test_a_non_finite_plant_state_ends_the_run_with_its_time():
     assert car.finite()
 
     class Poisoned(SimCar):
-        def advance(self, n_ticks):
+        def advance(self, n_ticks, outputs=True):
             if self.plant.t > 1.0:
                 self.plant.x[tt.S_R] = math.inf
-            super().advance(n_ticks)
+            super().advance(n_ticks, outputs)
 
     import driftgate.simulator.runner as runner_mod
 
@@ -205,3 +205,26 @@ def test_a_non_finite_plant_state_ends_the_run_with_its_time():
             run(sc)
     finally:
         runner_mod.SimCar = orig
+
+
+@pytest.mark.parametrize("offset_ms", [0, 5])
+def test_plant_outputs_skipped_only_where_nobody_reads_them(offset_ms, monkeypatch):
+    """drive() lets the plant skip its loads and forces at the end of an advance that no INS event
+    follows before the next one (simulator/drive.py): the log is that of a plant that evaluates them
+    after every advance, with the feedback cycle 5 ms after the INS and at the same instant."""
+    from driftgate.simulator import plant as plant_mod
+
+    sc = apply_overrides(BUILTINS["figure8"], [f"sim.feedback_offset_ms={offset_ms}", "sim.max_time_s=12"])
+    lean = run(sc).log
+    orig = plant_mod.Plant.advance
+    calls = []
+
+    def always(self, steer, torque, brake, n_ticks, outputs=True):
+        calls.append(outputs)
+        return orig(self, steer, torque, brake, n_ticks, True)
+
+    monkeypatch.setattr(plant_mod.Plant, "advance", always)
+    full = run(sc).log
+    assert lean.keys() == full.keys()
+    assert all(np.array_equal(lean[k], full[k]) for k in lean)
+    assert (False in calls) == (offset_ms != 0)  # with both events at one instant every advance leads to an INS
