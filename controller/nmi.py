@@ -117,7 +117,14 @@ def delta_offset(ctx):
 @njit(cache=True)
 def front_force(ctx, tp, delta):
     """Front-axle lateral force F_yf(delta) [N] (wheel frame, both wheels)."""
-    alpha = front_slip_angle(ctx, delta)
+    return _front_force(ctx, tp, delta, delta_offset(ctx))
+
+
+@njit(cache=True)
+def _front_force(ctx, tp, delta, theta):
+    """`front_force` with the context's zero-slip steering angle theta = delta_offset(ctx) given (a
+    solve evaluates the force at many angles on one state: its atan2 once)."""
+    alpha = delta - theta
     return mf_fy_pure(tp, ctx[N_FZFL], alpha, 0.0, ctx[N_MUF]) + mf_fy_pure(tp, ctx[N_FZFR], alpha, 0.0, ctx[N_MUF])
 
 
@@ -150,9 +157,10 @@ def _gamma_for_rdot(ctx, fyf, delta, rdot):
 
 
 @njit(cache=True)
-def _phidot_on_line(ctx, tp, delta, rdot):
-    """phi_dot along the line r_dot = const at steering delta (NMI3 / (m V)); nan if infeasible."""
-    return _phidot_given_fyf(ctx, front_force(ctx, tp, delta), delta, rdot)
+def _phidot_on_line(ctx, tp, delta, rdot, theta):
+    """phi_dot along the line r_dot = const at steering delta (NMI3 / (m V)); nan if infeasible
+    (theta = delta_offset(ctx))."""
+    return _phidot_given_fyf(ctx, _front_force(ctx, tp, delta, theta), delta, rdot)
 
 
 @njit(cache=True)
@@ -167,8 +175,8 @@ def _phidot_given_fyf(ctx, fyf, delta, rdot):
 
 
 @njit(cache=True)
-def _fill_solution(ctx, tp, delta, rdot, out, status):
-    phid, g, fyf = _phidot_on_line(ctx, tp, delta, rdot)
+def _fill_solution(ctx, tp, delta, rdot, out, status, theta):
+    phid, g, fyf = _phidot_on_line(ctx, tp, delta, rdot, theta)
     F = ctx[N_MUFR]
     out[O_DELTA] = delta
     out[O_GAMMA] = g
@@ -181,12 +189,12 @@ def _fill_solution(ctx, tp, delta, rdot, out, status):
 
 
 @njit(cache=True)
-def _refine_root(ctx, tp, rdot, phidot, lo, hi, flo, x0):
+def _refine_root(ctx, tp, rdot, phidot, lo, hi, flo, x0, theta):
     """Safeguarded Newton on f(delta) = phi_dot(delta) - phidot inside [lo, hi]
     (f(lo) = flo and f(hi) have opposite signs)."""
     x = min(max(x0, lo), hi)
     for _ in range(40):
-        fx, _, _ = _phidot_on_line(ctx, tp, x, rdot)
+        fx, _, _ = _phidot_on_line(ctx, tp, x, rdot, theta)
         if math.isnan(fx):
             x = 0.5 * (lo + hi)
             continue
@@ -200,8 +208,8 @@ def _refine_root(ctx, tp, rdot, phidot, lo, hi, flo, x0):
         else:
             hi = x
         h = 1e-6
-        fp, _, _ = _phidot_on_line(ctx, tp, x + h, rdot)
-        fm, _, _ = _phidot_on_line(ctx, tp, x - h, rdot)
+        fp, _, _ = _phidot_on_line(ctx, tp, x + h, rdot, theta)
+        fm, _, _ = _phidot_on_line(ctx, tp, x - h, rdot, theta)
         xn = math.nan
         if not (math.isnan(fp) or math.isnan(fm)) and fp != fm:
             xn = x - fx * 2.0 * h / (fp - fm)
@@ -229,6 +237,7 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
         return STATUS_NO_SOLUTION
     n = N_GRID
     d_lo, d_hi = steering_domain(ctx)
+    theta = delta_offset(ctx)  # the state's zero front slip steering angle (front_force's)
     step = (d_hi - d_lo) / (n - 1)
     # reachable r_dot over the box, to detect a line r_dot = r_dot_des that misses the space
     F = ctx[N_MUFR]
@@ -238,7 +247,7 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
     r_min = 1e300
     for k in range(n):
         d = d_lo + k * step
-        fyf = front_force(ctx, tp, d)
+        fyf = _front_force(ctx, tp, d, theta)
         ctx[N_FY0 + k] = fyf
         af = ctx[N_A] * fyf * math.cos(d)
         r_max = max(r_max, (af - ctx[N_B] * F * s_lo) / ctx[N_IZ])
@@ -283,23 +292,23 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
             dist = abs(mid - delta_prev)
             if dist < best_dist:
                 best_dist = dist
-                best_root = _refine_root(ctx, tp, rdot, phidot_des, prev_d, d, prev_f, mid)
+                best_root = _refine_root(ctx, tp, rdot, phidot_des, prev_d, d, prev_f, mid, theta)
         prev_d = d
         prev_f = f
     if ph_min > ph_max:
         # numerically empty line (only possible at the very edge): use the extreme steering
         d = d_lo if abs(d_lo - delta_prev) < abs(d_hi - delta_prev) else d_hi
-        _fill_solution(ctx, tp, d, rdot, out, STATUS_NO_SOLUTION)
+        _fill_solution(ctx, tp, d, rdot, out, STATUS_NO_SOLUTION, theta)
         out[O_PHIDOT] = phidot_des
         return STATUS_NO_SOLUTION
     if not math.isnan(best_root):
-        _fill_solution(ctx, tp, best_root, rdot, out, status)
+        _fill_solution(ctx, tp, best_root, rdot, out, status, theta)
         return status
     # YSPP: the demand lies off the achievable phi_dot range on this line
     d = d_at_max if phidot_des > ph_max else d_at_min
     if status == STATUS_INSIDE:
         status = STATUS_YSPP
-    _fill_solution(ctx, tp, d, rdot, out, status)
+    _fill_solution(ctx, tp, d, rdot, out, status, theta)
     return status
 
 

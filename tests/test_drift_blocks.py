@@ -129,7 +129,7 @@ def test_yspp_keeps_rdot_and_moves_phidot_to_the_boundary(world):
     best = -1e9
     d_lo, d_hi = nmi.steering_domain(ctx)
     for d in np.linspace(d_lo, d_hi, 2001):
-        ph, g, _ = nmi._phidot_on_line(ctx, tp, d, 0.2)
+        ph, g, _ = nmi._phidot_on_line(ctx, tp, d, 0.2, nmi.delta_offset(ctx))
         if not math.isnan(ph):
             best = max(best, ph)
     assert out[nmi.O_PHIDOT] == pytest.approx(best, abs=2e-3)
