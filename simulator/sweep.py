@@ -32,10 +32,11 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import msgspec
 import numpy as np
@@ -219,9 +220,21 @@ def _run_one(point: Point, logs_dir: str | None) -> dict[str, Any]:
     return row
 
 
-def _execute(plan: Plan, jobs: int, logs_dir: str | None, progress: bool) -> tuple[list[dict[str, Any]], bool]:
+def _warm_outputs() -> None:
+    """What the sweep's tables and plots load (pyarrow, matplotlib: ~0.5 s)."""
+    import pyarrow.parquet  # noqa: F401
+
+    from .report import _mpl
+
+    _mpl()
+
+
+def _execute(plan: Plan, jobs: int, logs_dir: str | None, progress: bool,
+             on_tail: Callable[[], None] | None = None) -> tuple[list[dict[str, Any]], bool]:
     """Run every point; returns (rows in plan order, interrupted). Ctrl-C stops submitting,
-    lets the runs in flight finish, and marks the rest ``error="interrupted"``."""
+    lets the runs in flight finish, and marks the rest ``error="interrupted"``. `on_tail` runs in a
+    thread of its own once every point is submitted and a worker has nothing left to do (a core is
+    free: the sweep's last runs), e.g. `_warm_outputs`; it is joined before this returns."""
     from tqdm import tqdm
 
     n = len(plan.points)
@@ -229,6 +242,7 @@ def _execute(plan: Plan, jobs: int, logs_dir: str | None, progress: bool) -> tup
     bar = tqdm(total=n, desc="sweep", unit="run", file=sys.stderr, disable=not progress, dynamic_ncols=True)
     n_spun = n_err = 0
     interrupted = False
+    tail: threading.Thread | None = None
 
     def done(i: int, row: dict[str, Any]) -> None:
         nonlocal n_spun, n_err
@@ -252,16 +266,21 @@ def _execute(plan: Plan, jobs: int, logs_dir: str | None, progress: bool) -> tup
             window = 4 * jobs  # bounded in-flight work: memory stays flat for any sweep size
             todo = iter(plan.points)
             pending: dict[Future, int] = {}
+            submitted_all = False
             with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
                 try:
                     while True:
                         while len(pending) < window:
                             p = next(todo, None)
                             if p is None:
+                                submitted_all = True
                                 break
                             pending[ex.submit(_run_one, p, logs_dir)] = p.index
                         if not pending:
                             break
+                        if submitted_all and tail is None and on_tail is not None and len(pending) < jobs:
+                            tail = threading.Thread(target=on_tail, name="sweep-tail", daemon=True)
+                            tail.start()
                         finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                         for fut in finished:
                             i = pending.pop(fut)
@@ -278,6 +297,8 @@ def _execute(plan: Plan, jobs: int, logs_dir: str | None, progress: bool) -> tup
                     raise
     finally:
         bar.close()
+        if tail is not None:
+            tail.join()
     return [r if r is not None else {"error": "interrupted" if interrupted else "not run"} for r in rows], interrupted
 
 
@@ -483,8 +504,6 @@ def run_sweep(
 ):
     """Run the sweep; write runs.parquet, summary.csv, summary.png, sweep.json (and with map_xy,
     two numeric axes, the robustness map: map.png, map.md); return the runs table."""
-    import pyarrow.parquet as pq
-
     plan = plan_sweep(base, grid, mc, n_mc, seeds, mc_seed)
     if jobs < 0:
         raise SweepError(f"--jobs {jobs}: must be >= 0 (0 = one per core)")
@@ -509,8 +528,10 @@ def run_sweep(
     logs_dir = str(out / "runs") if keep_logs else None
 
     wall0 = time.perf_counter()
-    rows, interrupted = _execute(plan, jobs, logs_dir, progress)
+    # pyarrow and matplotlib load while the last runs finish, on the core they leave free
+    rows, interrupted = _execute(plan, jobs, logs_dir, progress, on_tail=_warm_outputs)
     wall = time.perf_counter() - wall0
+    import pyarrow.parquet as pq
 
     table = runs_table(plan, rows)
     pq.write_table(table, out / "runs.parquet")

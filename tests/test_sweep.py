@@ -142,3 +142,25 @@ def test_failed_run_is_recorded(tmp_path, monkeypatch):
     summ = sweep.summarize(tab, ["plant.mu"])
     assert summ[0]["n_errors"] == 1 and summ[1]["n_errors"] == 0
     assert (tmp_path / "summary.png").exists()
+
+
+def test_tail_work_runs_once_in_a_thread_and_is_joined():
+    """_execute's on_tail runs once, in a thread of its own, after the last point was submitted and
+    fewer runs than workers were in flight, and has finished when _execute returns; the sweep in
+    this process (one job) has no tail to fill."""
+    import threading
+    import time
+
+    plan = plan_sweep(TINY, [], ["sim.seed=0:100"], 3, 1, 0)
+    seen = []
+
+    def tail():
+        time.sleep(0.2)
+        seen.append(threading.current_thread().name)
+
+    rows, interrupted = sweep._execute(plan, 2, None, False, on_tail=tail)
+    assert not interrupted and len(rows) == 3 and all(r["error"] is None for r in rows)
+    assert seen == ["sweep-tail"]
+    seen.clear()
+    sweep._execute(plan_sweep(TINY, [], [], 0, 1, 0), 1, None, False, on_tail=tail)
+    assert seen == []
