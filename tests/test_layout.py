@@ -98,7 +98,8 @@ def test_a_non_editable_install_finds_its_dbc_and_data_without_warnings(tmp_path
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout + r.stderr
     assert not any(p.is_symlink() for p in target.rglob("*")), "the wheel carries files, not links"
-    probe = ("import driftgate, driftgate.gateway.codec as c, driftgate.vehicle.params as p; "
+    probe = ("import driftgate, driftgate.gateway.codec as c, driftgate.vehicle.params as p, "
+             "driftgate.simulator.outputs; "
              "assert driftgate.__file__.startswith(sys.argv[1]), driftgate.__file__; "
              "c.Codec(); p.load_params(); print(c.DEFAULT_DBC)")
     env = dict(os.environ, PYTHONPATH=str(target))
