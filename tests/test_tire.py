@@ -381,3 +381,24 @@ def test_free_rolling_fy_is_the_combined_fy_at_zero_slip_bit_for_bit(fz, alpha, 
     fy = T.mf_fy_free_rolling(tp, fz, alpha, gamma, mu)
     want = T.mf_fx_fy(tp, fz, 0.0, alpha, gamma, mu)[1]
     assert (fy == want and math.copysign(1.0, fy) == math.copysign(1.0, want)) or (math.isnan(fy) and math.isnan(want))
+
+
+def test_load_tire_packs_each_file_once_and_hands_out_copies(tmp_path):
+    import msgspec
+
+    vp = load_params()
+    path = T.default_tire_path(vp)
+    a = T.load_tire(vp=vp)
+    a[T.T_LMUY] = -1.0  # a caller's change stays its own
+    b = T.load_tire(vp=vp)
+    assert np.array_equal(b, T._pack_tire(read_tir(path), vp.tire))  # what parsing the file gives
+    edited = tmp_path / "edited.tir"  # another file's bytes: packed anew
+    edited.write_text(path.read_text(encoding="latin-1").replace("PDY1                     = 0.94002",
+                                                                 "PDY1                     = 0.84002", 1),
+                      encoding="latin-1")
+    c = T.load_tire(edited, vp=vp)
+    assert c[T.T_PDY1] == 0.84002 and b[T.T_PDY1] == 0.94002
+    vp2 = msgspec.structs.replace(vp, tire=msgspec.structs.replace(vp.tire, lmuy=vp.tire.lmuy * 0.5))
+    assert T.load_tire(vp=vp2)[T.T_LMUY] == pytest.approx(0.5 * b[T.T_LMUY])  # another scaling: anew
+    with pytest.raises(TirError):
+        T.load_tire(tmp_path / "missing.tir", vp=vp)

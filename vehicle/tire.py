@@ -390,7 +390,27 @@ def load_tire(path: str | Path | None = None, vp=None) -> np.ndarray:
     t = vp.tire
     if t.symmetric not in (0.0, 1.0):
         raise ParamError(f"{vp.source_file}: tire.symmetric must be 0 or 1, got {t.symmetric!r}")
-    tir = read_tir(Path(path) if path is not None else default_tire_path(vp))
+    p = Path(path) if path is not None else default_tire_path(vp)
+    try:  # the same file's bytes and the same scaling: the array packed before (a copy)
+        key = (p.read_bytes(), t.nominal_load_n, t.lmux, t.lmuy, t.lkx, t.lky, t.symmetric, t.lcx, t.lcy)
+    except OSError:
+        key = None  # read_tir reports it
+    if key is not None and key in _PACKED:
+        return _PACKED[key].copy()
+    tp = _pack_tire(read_tir(p), t)
+    if key is not None:
+        if len(_PACKED) >= 16:
+            _PACKED.clear()
+        _PACKED[key] = tp.copy()
+    return tp
+
+
+# load_tire's packed arrays by (file bytes, scaling): a simulation reads its tyre three times (plant,
+# controller, predictor), a sweep worker three times a run; parsing the file took ~2 ms each
+_PACKED: dict[tuple, np.ndarray] = {}
+
+
+def _pack_tire(tir: TirFile, t) -> np.ndarray:
     return tire_array(
         tir,
         nominal_load_n=t.nominal_load_n,
