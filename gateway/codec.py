@@ -239,10 +239,11 @@ class _Layout:
         return self.codec.db.get_message_by_name(self.name)
 
 
-def _crc_lines(lay: "_Layout", data: str) -> list[str]:
-    """Unrolled CRC over the bytes `data` of a frame except the Crc byte (the same result as
-    `_crc_layout`; c ^ 0xFF is the CRC)."""
-    return [f"    c = {lay.crc_start}"] + [f"    c = T[c ^ {data}[{i}]]" for i in range(lay.length) if i != lay.crc_byte]
+def _crc_lines(lay: "_Layout", data: str, c: str = "c", pad: str = "    ") -> list[str]:
+    """Unrolled CRC over the bytes `data` of a frame except the Crc byte into the variable `c` (the
+    same result as `_crc_layout`; c ^ 0xFF is the CRC)."""
+    return [f"{pad}{c} = {lay.crc_start}"] + [f"{pad}{c} = T[{c} ^ {data}[{i}]]" for i in range(lay.length)
+                                              if i != lay.crc_byte]
 
 
 def _enc_lines(lay: "_Layout", ns: dict[str, Any], vals: Sequence[str], counter: str, p: str, fail: str,
@@ -276,8 +277,7 @@ def _enc_lines(lay: "_Layout", ns: dict[str, Any], vals: Sequence[str], counter:
                                                        for i, sig in enumerate(lay.payload_sigs)]
     lines.append(f"{pad}{p}w = {' | '.join(word)}")
     lines.append(f"{pad}{p}b = {p}w.to_bytes({lay.length}, 'little')")
-    lines += [ln.replace("    c", f"{pad}{p}c", 1).replace("T[c ^", f"T[{p}c ^")
-              for ln in _crc_lines(lay, f"{p}b")]
+    lines += _crc_lines(lay, f"{p}b", f"{p}c", pad)
     return lines, f"({p}w | (({p}c ^ 0xFF) << {8 * lay.crc_byte})).to_bytes({lay.length}, 'little')"
 
 
@@ -333,7 +333,7 @@ def _compile_group(lays: Sequence["_Layout"], fields: Sequence[Sequence[int]], n
     """`enc_group(counters, a0, a1, ...)`: the frames of `lays` in one straight line, frame k's
     payload signals from the arguments `fields[k]` (indices into a0, a1, ...) and its alive counter
     counters[name] (FrameSender.counters, each advanced by one when every frame was encoded); a
-    tuple of (frame id, bytes), or None when any check of any frame fails (nothing advanced: the
+    list of (frame id, bytes), or None when any check of any frame fails (nothing advanced: the
     caller then encodes frame by frame, which raises the exact FrameError). The same lines as each
     layout's `enc` (`_enc_lines`)."""
     ns: dict[str, Any] = {"T": _J1850, "isfinite": math.isfinite}
