@@ -242,8 +242,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     rear_force: str = "mf"
     # the NMI's rear force: the estimated one times this margin (the estimator is unbiased since it
     # counts the brake force and the locked axle's yaw moment; the drift was tuned on an estimate
-    # ~5 % low, and a rear believed a little weaker than it is keeps the sideslip from overshooting)
-    rear_force_margin: float = 0.95
+    # ~5 % low, and a rear believed a little weaker than it is keeps the sideslip from overshooting;
+    # 0.95 -> 0.92 with the 200 ms horizon, whose earlier steering tracks the path better but
+    # overshot the sideslip on the wet patches: seeds 0-15 worst overshoot 0.085 -> 0.069 rad)
+    rear_force_margin: float = 0.92
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
     # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad
@@ -283,7 +285,7 @@ class DriftController:
         predictor: bool = True,
         brake: bool = True,
         dw_constraint: bool = True,
-        horizon_s: float = 0.17,
+        horizon_s: float = 0.20,  # ControllerConfig.horizon_s has why
         extra_latency_s: float = 0.0,
         mu_model: float = 1.0,
         mu_r: float | None = None,

@@ -48,7 +48,11 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     predictor: bool = True
     brake: bool = True
     dw_constraint: bool = True
-    horizon_s: float = 0.17
+    # the predictor's horizon (controller/predictor.py): the paper's empirical 170 ms on its car; on
+    # this plant (the worst-case model offsets) the re-run ablation over seeds 0-15 of figure8 is best
+    # at 200 ms, near the mean of the steering's 140 and the engine's 280 ms latency (the paper's rule:
+    # the horizon approximates the mean actuator latency); README "What moved" has the grid
+    horizon_s: float = 0.20
     mu_model: float = 1.0  # friction the controller assumes (a prior: the estimate takes over)
     # the friction-adaptive reference (controller/reference_adapt.py): V_ref re-planned from the
     # controller's own friction estimate

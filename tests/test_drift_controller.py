@@ -150,16 +150,17 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
     """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (README Table II:
-    e 0.861 m, Δφ 0.083 rad, β 0.657 rad, overshoot 0.057 rad, RMS sideslip error 0.097 rad),
+    e 0.845 m, Δφ 0.086 rad, β 0.642 rad, overshoot 0.042 rad, RMS sideslip error 0.110 rad; the
+    200 ms horizon and the 0.92 rear-force margin: before them 0.861 m, 0.083, 0.657, 0.057, 0.097),
     far inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
-    assert m["max_lateral_error_m"] <= 0.95
-    assert m["max_heading_error_rad"] <= 0.092
+    assert m["max_lateral_error_m"] <= 0.93
+    assert m["max_heading_error_rad"] <= 0.095
     assert m["max_sideslip_rad"] <= 0.67
-    assert m["max_sideslip_overshoot_rad"] <= 0.065
-    assert m["sideslip_error_rms_rad"] <= 0.107
+    assert m["max_sideslip_overshoot_rad"] <= 0.047
+    assert m["sideslip_error_rms_rad"] <= 0.121
 
 
 @pytest.mark.slow
@@ -180,10 +181,10 @@ def test_latency_without_predictor_becomes_catastrophic():
 @pytest.mark.slow
 def test_the_predictor_holds_a_quarter_second_of_dead_time():
     """The latency sweep's 250 ms with the predictor, pinned ~5 % above what it reaches (README:
-    max β 0.726 rad, RMS sideslip error 0.078 rad)."""
+    max β 0.702 rad, RMS sideslip error 0.067 rad; 0.726 / 0.078 before the 0.92 rear-force margin)."""
     m = run(apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.25"])).metrics
     assert not m["spun_out"] and m["completed"]
-    assert m["max_sideslip_rad"] <= 0.76 and m["sideslip_error_rms_rad"] <= 0.083
+    assert m["max_sideslip_rad"] <= 0.74 and m["sideslip_error_rms_rad"] <= 0.071
 
 
 def test_ablation_switches_reach_the_controller(world):

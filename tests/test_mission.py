@@ -17,7 +17,7 @@ def test_a_scenario_gives_the_controller_its_mission_sections_only():
     mc = sc.mission()
     assert set(msgspec.structs.asdict(mc)) == {"name", "description", "track", "vehicle", "controller"}
     assert mc.track.laps == 1 and mc.controller.brake is False
-    assert mc.controller.extra_latency_s == 0.0 and mc.controller.horizon_s == 0.17  # the plant's latency: unknown
+    assert mc.controller.extra_latency_s == 0.0 and mc.controller.horizon_s == 0.20  # the plant's latency: unknown (ControllerConfig.horizon_s)
     # an experiment may match the controller to the plant openly (the latency sweep does)
     lat = apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.12"]).mission()
     assert lat.controller.extra_latency_s == 0.12 and lat.controller.horizon_s == 0.12
