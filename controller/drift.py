@@ -235,7 +235,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
     # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)
     k_beta_i: float = 0.5
-    beta_i_limit_radps: float = 0.03  # clamp of the integral's yaw-rate contribution (0.05-0.15 wound up on the dry surface: overshoot on wet patches)
+    # clamp of the integral's yaw-rate contribution (0.05-0.15 wound up on the dry surface with the 0.95
+    # margin: overshoot on wet patches; 0.03 -> 0.06 with the 0.92 -> 0.90 margin, which holds the
+    # wet patches: seeds 0-15 worst e 1.46 -> 1.28 m, worst overshoot 0.069 -> 0.056 rad)
+    beta_i_limit_radps: float = 0.06
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
@@ -244,8 +247,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # counts the brake force and the locked axle's yaw moment; the drift was tuned on an estimate
     # ~5 % low, and a rear believed a little weaker than it is keeps the sideslip from overshooting;
     # 0.95 -> 0.92 with the 200 ms horizon, whose earlier steering tracks the path better but
-    # overshot the sideslip on the wet patches: seeds 0-15 worst overshoot 0.085 -> 0.069 rad)
-    rear_force_margin: float = 0.92
+    # overshot the sideslip on the wet patches: seeds 0-15 worst overshoot 0.085 -> 0.069 rad; 0.92
+    # -> 0.90 with the sideslip integral's clamp 0.03 -> 0.06, which takes the steady under-drift
+    # on the dry surface back: beta_i_limit_radps)
+    rear_force_margin: float = 0.90
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
     # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad

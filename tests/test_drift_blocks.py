@@ -251,7 +251,9 @@ def test_default_gains_sideslip_integral_and_path_stiffness():
     from driftgate.controller.drift import DriftGains
 
     g = DriftGains()
-    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.03, 0.45)
+    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.06, 0.45)
+    # the clamp and the NMI's rear-force margin are tuned as a pair (DriftGains' comments)
+    assert g.rear_force_margin == 0.90
 
 
 # -- wheel-speed loop and brake -------------------------------------------------------

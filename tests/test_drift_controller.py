@@ -150,17 +150,34 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
     """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (README Table II:
-    e 0.845 m, Δφ 0.086 rad, β 0.642 rad, overshoot 0.042 rad, RMS sideslip error 0.110 rad; the
-    200 ms horizon and the 0.92 rear-force margin: before them 0.861 m, 0.083, 0.657, 0.057, 0.097),
-    far inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
+    e 0.723 m, Δφ 0.089 rad, β 0.647 rad, overshoot 0.047 rad, RMS sideslip error 0.118 rad; the
+    200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s sideslip-integral clamp: before
+    them 0.861 m, 0.083, 0.657, 0.057, 0.097), far inside the paper's simulation column (2.4 m,
+    0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
-    assert m["max_lateral_error_m"] <= 0.93
-    assert m["max_heading_error_rad"] <= 0.095
+    assert m["max_lateral_error_m"] <= 0.80
+    assert m["max_heading_error_rad"] <= 0.098
     assert m["max_sideslip_rad"] <= 0.67
-    assert m["max_sideslip_overshoot_rad"] <= 0.047
-    assert m["sideslip_error_rms_rad"] <= 0.121
+    assert m["max_sideslip_overshoot_rad"] <= 0.052
+    assert m["sideslip_error_rms_rad"] <= 0.130
+
+
+@pytest.mark.slow
+def test_figure8_worst_seeds_hold_the_figures_reached():
+    """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
+    pinned ~10 % above what they reach: seed 5's lateral and course-angle error (1.282 m, 0.131 rad:
+    the 0.6-1.0 s after a figure-eight transition) and seed 12's sideslip overshoot (0.056 rad: its
+    entry on a wet patch). Before the 200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s
+    sideslip-integral clamp: 1.672 m, 0.142 rad and 0.107 rad."""
+    base = load_scenario("figure8")
+    m5 = run(apply_overrides(base, ["sim.seed=5"])).metrics
+    assert m5["completed"] and not (m5["spun_out"] or m5["aborted"] or m5["recovered"])
+    assert m5["max_lateral_error_m"] <= 1.41 and m5["max_heading_error_rad"] <= 0.144
+    m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
+    assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
+    assert m12["max_sideslip_overshoot_rad"] <= 0.062
 
 
 @pytest.mark.slow
@@ -181,7 +198,8 @@ def test_latency_without_predictor_becomes_catastrophic():
 @pytest.mark.slow
 def test_the_predictor_holds_a_quarter_second_of_dead_time():
     """The latency sweep's 250 ms with the predictor, pinned ~5 % above what it reaches (README:
-    max β 0.702 rad, RMS sideslip error 0.067 rad; 0.726 / 0.078 before the 0.92 rear-force margin)."""
+    max β 0.704 rad, RMS sideslip error 0.068 rad; 0.726 / 0.078 before the 0.90 rear-force margin
+    and the 0.06 rad/s sideslip-integral clamp)."""
     m = run(apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.25"])).metrics
     assert not m["spun_out"] and m["completed"]
     assert m["max_sideslip_rad"] <= 0.74 and m["sideslip_error_rms_rad"] <= 0.071
