@@ -433,7 +433,7 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
     pids: list[int] = []
     observer = None
     stop = threading.Event()
-    counts = {"puts": 0, "refused": 0, "joined": 0}
+    counts = {"puts": 0, "refused": 0, "joined": 0, "tries": 0}
 
     def attack() -> None:
         sec = acl.Secrets(out / "secrets")
@@ -449,6 +449,7 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
                 counts["puts"] += 3
                 if seq % 100 == 0:  # strangers: no credentials, a guessed password
                     for kw in ({}, {"auth": {"usrpwd": {"user": "operator", "password": "letmein"}}}):
+                        counts["tries"] += 1
                         try:
                             zs.open_session("client", connect=[endpoint], connect_timeout_ms=300, **kw).close()
                             counts["joined"] += 1
@@ -476,7 +477,10 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
     text = _text(tmp_path)
     assert rc == 0, text
     assert "SAFE_STOP" not in text, text
-    assert counts["puts"] > 3000 and counts["refused"] > 20 and counts["joined"] == 0, counts
+    # the attack went on through the drive (~100 Hz of each forged key; how many depends on how long
+    # the drive took on the wall clock), and every stranger was refused
+    assert counts["puts"] > 1000 and counts["tries"] >= 4, counts
+    assert counts["refused"] == counts["tries"] and counts["joined"] == 0, counts
     assert_same_log(ref, out)
     _assert_saw_everything(_observer_result(tmp_path / "trackside.json"), False, "trackside (authenticated)")
 

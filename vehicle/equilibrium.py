@@ -31,7 +31,6 @@ from .single_track import (
     SF_FYR,
     SF_FZR,
     ST_BETA,
-    ST_OMEGA,
     ST_R,
     ST_V,
     single_track_rhs,
