@@ -3,7 +3,8 @@ Latency Compensation", Fig. "predictor structure"; DESIGN.md "Controller", Predi
 
 The controller runs at 100 Hz on measurements that are "now", but every command it issues
 acts only after the actuator dead times (steering ~70 ms, engine ~200 ms) and the actuator
-dynamics. The predictor forecasts the vehicle state over a horizon (default 170 ms) by
+dynamics. The predictor forecasts the vehicle state over a horizon (default 170 ms, the paper's; the
+mission's controller uses 200 ms, mission/config.py) by
 integrating a two-track model with the commands that will be in force over it, all of which
 (up to the dead time) have already been issued and sit in the command history. The drift
 controller then uses the predicted state in place of the measured one.
