@@ -85,11 +85,6 @@ N_SIZE = N_FY0 + N_GRID
 
 
 @njit(cache=True)
-def front_slip_angle(ctx, delta):
-    return delta - delta_offset(ctx)
-
-
-@njit(cache=True)
 def steering_domain(ctx):
     """Admissible steering range: the lock, intersected with the front tyre's unsaturated
     branch |alpha_f| <= alpha_peak. Past the peak the front force falls again, the map

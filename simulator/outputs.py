@@ -84,7 +84,6 @@ class OutputWriter:
     """The writer process of one run (see the module docstring). Start it before the run."""
 
     def __init__(self, plot: bool = False):
-        self.plot = plot
         self.error: str | None = None  # why the files were written in this process instead
         try:
             self.proc: subprocess.Popen | None = subprocess.Popen(

@@ -41,10 +41,9 @@ class TruthLog:
         self.matcher = PathMatcher(traj)
         self.matcher.reset()
         self.n_max = int(n_max)
-        # one tuple per add, every column in LOG_COLUMNS' order (a list append; the columns are made
+        # one tuple per add, the columns in _COLUMN_TYPES' order (a list append; the columns are made
         # once, by `log`: a numpy row write per period cost ~1 us more)
         self._rows: list[tuple] = []
-        self.n = 0
         self.entered = False
         self.recovering = False  # the controller gave the drift up (RECOVERY): it no longer follows the path
         self.spun_out = False
@@ -55,6 +54,11 @@ class TruthLog:
         self.stop_rows = 0
         self.last_t_ns: int | None = None
         self.out_of_order = 0
+
+    @property
+    def n(self) -> int:
+        """Rows so far."""
+        return len(self._rows)
 
     @property
     def done(self) -> bool:
@@ -90,7 +94,6 @@ class TruthLog:
             tr.engine_torque_cmd_nm, tr.brake_torque_nm, tr.brake_cmd_nm, mt.s, mt.e, mt.dphi, mt.beta_ref, mt.r_ref,
             mt.V_ref, mt.kappa, tr.ax_mps2, tr.ay_mps2, tr.mu, tr.fz_rl_n, tr.fz_rr_n,
             tr.controller_mode, tr.ecu_mode, tr.gateway_mode, in_drift, mt.progress_done))
-        self.n += 1
         self.entered = self.entered or in_drift
         self.recovering = self.recovering or tr.controller_mode == ControllerMode.RECOVERY
         # spun out: the sideslip beyond SPIN_BETA_RAD, or the path lost while the controller drives

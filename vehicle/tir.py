@@ -235,15 +235,24 @@ def parse_tir(text: str, path: str | Path = "<string>") -> TirFile:
     return tir
 
 
-def read_tir(path: str | Path) -> TirFile:
-    """Read and parse a `.tir` file strictly."""
+def read_tir_bytes(path: str | Path) -> bytes:
+    """A `.tir` file's bytes (TirError when it cannot be read)."""
     p = Path(path)
     try:
-        data = p.read_bytes()
+        return p.read_bytes()
     except OSError as exc:
         raise TirError(f"{p}: cannot read: {exc.strerror}") from exc
+
+
+def parse_tir_bytes(data: bytes, path: str | Path = "<bytes>") -> TirFile:
+    """`parse_tir` of a file's bytes: UTF-8, else Latin-1."""
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
         text = data.decode("latin-1")  # old Adams files are often Latin-1; never fails
-    return parse_tir(text, p)
+    return parse_tir(text, Path(path))
+
+
+def read_tir(path: str | Path) -> TirFile:
+    """Read and parse a `.tir` file strictly."""
+    return parse_tir_bytes(read_tir_bytes(path), path)

@@ -74,7 +74,7 @@ import numpy as np
 from numba import njit
 
 from .params import DATA_DIR, ParamError, load_params
-from .tir import TirError, TirFile, read_tir
+from .tir import TirError, TirFile, parse_tir_bytes, read_tir_bytes
 
 __all__ = [
     "tire_array",
@@ -391,17 +391,15 @@ def load_tire(path: str | Path | None = None, vp=None) -> np.ndarray:
     if t.symmetric not in (0.0, 1.0):
         raise ParamError(f"{vp.source_file}: tire.symmetric must be 0 or 1, got {t.symmetric!r}")
     p = Path(path) if path is not None else default_tire_path(vp)
-    try:  # the same file's bytes and the same scaling: the array packed before (a copy)
-        key = (p.read_bytes(), t.nominal_load_n, t.lmux, t.lmuy, t.lkx, t.lky, t.symmetric, t.lcx, t.lcy)
-    except OSError:
-        key = None  # read_tir reports it
-    if key is not None and key in _PACKED:
+    data = read_tir_bytes(p)
+    # the same file's bytes and the same scaling: the array packed before (a copy)
+    key = (data, t.nominal_load_n, t.lmux, t.lmuy, t.lkx, t.lky, t.symmetric, t.lcx, t.lcy)
+    if key in _PACKED:
         return _PACKED[key].copy()
-    tp = _pack_tire(read_tir(p), t)
-    if key is not None:
-        if len(_PACKED) >= 16:
-            _PACKED.clear()
-        _PACKED[key] = tp.copy()
+    tp = _pack_tire(parse_tir_bytes(data, p), t)
+    if len(_PACKED) >= 16:
+        _PACKED.clear()
+    _PACKED[key] = tp.copy()
     return tp
 
 
