@@ -19,6 +19,7 @@ from .bench import run_pure_python
 
 DRIFT_MODES = (2, 3, 4)
 REPEATS = 5  # replays of the same inputs (the per-step minimum over them)
+GAP_NS = 10_000  # a busy loop's clock reading this much later than the last one: the machine took the core
 
 
 def _record(max_steps: int):
@@ -82,10 +83,39 @@ def replay_timings(max_steps: int = 0, boundary: bool = False, repeats: int = 1)
     return out
 
 
+def gap_stats(gaps_ns, duration_ns: int) -> dict:
+    """The machine's interruptions of a busy loop from the gaps it saw [ns] over `duration_ns`: their
+    rate [1/s], mean and max [us], and the fraction of the loop's time they took."""
+    g = np.asarray(gaps_ns, dtype=np.int64)
+    return {
+        "per_s": float(g.size * 1e9 / duration_ns),
+        "mean_us": float(g.mean() / 1e3) if g.size else 0.0,
+        "max_us": float(g.max() / 1e3) if g.size else 0.0,
+        "busy_fraction": float(g.sum() / duration_ns),
+    }
+
+
+def machine_interruptions(duration_s: float = 1.0, threshold_ns: int = GAP_NS, clock=time.perf_counter_ns) -> dict:
+    """How often the machine takes the core from a busy loop (timer ticks, the hypervisor, other
+    processes), measured beside the replays: every pair of consecutive clock readings more than
+    `threshold_ns` apart is a gap. A step of T us is hit in about rate x T of the steps; once that
+    is above 1 %, a replay's p99 reads a step plus an interruption."""
+    gaps = []
+    t0 = last = clock()
+    end = t0 + int(duration_s * 1e9)
+    while last < end:
+        now = clock()
+        if now - last > threshold_ns:
+            gaps.append(now - last)
+        last = now
+    return gap_stats(gaps, max(last - t0, 1))
+
+
 def bench_controller(baseline_steps: int = 300) -> dict:
     # warm-up: compile (or load the numba cache) outside the timed replay
     replay_timings(max_steps=1200, boundary=True)
     jit = replay_timings(repeats=REPEATS)
+    irq = machine_interruptions()
     jit_b = replay_timings(boundary=True)
     # the baseline records the approach too (Stanley) and times only the drift steps
     base = run_pure_python("driftgate.simulator.bench_controller", f"replay_timings(max_steps={int(baseline_steps) + 1000})",
@@ -96,6 +126,7 @@ def bench_controller(baseline_steps: int = 300) -> dict:
         "pure_python": base,
         "speedup_p50": base["p50_us"] / jit["p50_us"],
         "speedup_p99": base["p99_us"] / jit["p99_us"],
+        "interruptions": irq,
     }
     print("driftgate bench controller: one drift-controller step (figure8 replay, drift modes only)")
     print(f"  {'variant':34s} {'steps':>6s} {'p50 [us]':>10s} {'p99 [us]':>10s} {'max [us]':>10s}")
@@ -108,4 +139,9 @@ def bench_controller(baseline_steps: int = 300) -> dict:
     mn = jit["per_step_min"]
     print(f"  numba, every step's minimum over the {len(runs)} replays (its own cost, the machine's interruptions "
           f"removed): p50 {mn['p50_us']:.1f}, p99 {mn['p99_us']:.1f}, max {mn['max_us']:.1f} us")
+    hit = irq["per_s"] * mn["p50_us"] * 1e-6
+    print(f"  this machine's interruptions of a 1 s busy loop, measured after the replays: {irq['per_s']:.0f}/s longer than "
+          f"{GAP_NS / 1e3:.0f} us, mean {irq['mean_us']:.1f} us, max {irq['max_us']:.1f} us ({100 * irq['busy_fraction']:.1f} % of "
+          f"the core): a {mn['p50_us']:.0f} us step is hit in ~{100 * hit:.1f} % of the steps"
+          + (", so a replay's p99 is a step plus an interruption" if hit > 0.01 else ""))
     return out

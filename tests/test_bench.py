@@ -40,3 +40,20 @@ def test_bench_controller_replays_and_the_per_step_minimum():
     assert {x["steps"] for x in r["replays"]} == {r["per_step_min"]["steps"]} == {r["steps"]}
     for q in ("p50_us", "p99_us", "max_us"):  # a step's minimum is at most what any replay took
         assert 0 < r["per_step_min"][q] <= min(x[q] for x in r["replays"])
+
+
+def test_machine_interruptions_counts_the_gaps_of_a_busy_loop():
+    from driftgate.simulator.bench_controller import gap_stats, machine_interruptions
+
+    # a fake clock: 1 us per reading, with two gaps (25 us and 40 us) the machine took
+    stamps = iter([0, 1_000, 2_000, 27_000, 28_000, 68_000, 69_000, 70_000, 2_000_000])
+    r = machine_interruptions(duration_s=0.0015, threshold_ns=10_000, clock=lambda: next(stamps))
+    # the loop ended at the first reading past 1.5 ms: 2 ms; the last 1.93 ms gap counts too
+    assert r["per_s"] == pytest.approx(3 / 2e-3)
+    assert r["max_us"] == pytest.approx(1930.0)
+    assert r["mean_us"] == pytest.approx((25 + 40 + 1930) / 3)
+    assert r["busy_fraction"] == pytest.approx((25_000 + 40_000 + 1_930_000) / 2e6)
+    quiet = gap_stats([], 1_000_000_000)
+    assert quiet == {"per_s": 0.0, "mean_us": 0.0, "max_us": 0.0, "busy_fraction": 0.0}
+    live = machine_interruptions(duration_s=0.02)  # the real clock: numbers, not a timing assertion
+    assert live["per_s"] >= 0.0 and 0.0 <= live["busy_fraction"] <= 1.0
