@@ -177,7 +177,7 @@ BUILTINS: dict[str, Scenario] = {
     "latency": _from_mission(
         _C10, name="latency",
         description="circle10 with ideal actuators + a synthetic dead time (plant.extra_latency_s); the controller "
-        "models ideal actuators and its horizon = latency (paper Fig. 4; sweep plant.extra_latency_s x "
+        "models ideal actuators and its horizon = latency (paper Fig. 6; sweep plant.extra_latency_s x "
         "controller.predictor)",
         plant=PlantConfig(ideal_actuators=True),
         controller=ControllerConfig(actuator_model="ideal", recovery=False),
