@@ -70,7 +70,8 @@ T_R, T_B, T_TR, T_MU_MODEL, T_VLOW, T_MU_R, T_FMAX, T_DOMEGA, T_KAPPA_MIN = rang
 T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER = range(9, 15)
 T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE, T_MARGIN = range(15, 24)
 T_ENTRY_FF = 24  # set per step: the entry's force feed-forward (DriftGains.entry_ff; 0 off)
-N_TAIL = 25
+T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi; 0: the paper's YSPP)
+N_TAIL = 26
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
 
@@ -184,7 +185,10 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
             glo, ghi = _intersect_nb(glo, ghi, g_min, 0.5 * math.pi)
     ctx[nmi.N_GLO] = glo
     ctx[nmi.N_GHI] = ghi
-    status = nmi.nmi_solve(ctx, tp, rdot_des, phidot_des, last_delta, sol)
+    if pp[T_W_PHI] > 0.0:
+        status = nmi.nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, last_delta, sol, pp[T_W_PHI])
+    else:
+        status = nmi.nmi_solve(ctx, tp, rdot_des, phidot_des, last_delta, sol)
     delta = sol[nmi.O_DELTA]
     gamma = sol[nmi.O_GAMMA] if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
     fxr = sol[nmi.O_FXR] if status != nmi.STATUS_NO_SOLUTION else 0.0
@@ -251,6 +255,22 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # -> 0.90 with the sideslip integral's clamp 0.03 -> 0.06, which takes the steady under-drift
     # on the dry surface back: beta_i_limit_radps)
     rear_force_margin: float = 0.90
+    # [1/s] the projection of a demand outside the tangent space (nmi.nmi_solve_weighted): the
+    # achievable point closest to it in (r_dot - r_dot_des)^2 + (w (phi_dot - phi_dot_des))^2; 0: the
+    # paper's YSPP (r_dot_des kept, phi_dot given up). Issue 9 item 4: through a figure-eight
+    # transition the demand is infeasible ~1.3 s and YSPP gave up 0.3-0.6 rad/s of course rate for a
+    # yaw acceleration the 280 ms engine could not deliver in time: Delta phi 0.13 rad and the lateral
+    # error 0.6-1.0 s later (docs/CONTROLLER.md). 2 / 3 / 5 measured alike; 10 overshot
+    projection_w_phi: float = 3.0
+    # a thrust-angle range collapsed to a point (the drivetrain, Delta-omega and kappa_min limits
+    # disjoint): solve at that thrust angle for the closest r_dot (nmi._fill_degenerate) instead of
+    # the steering domain's edge, once the drift is established (DRIFT and EXIT: the edge steering
+    # was a 0.2-0.35 rad flick at the exit and at a transition's end); the entry keeps the edge (its
+    # flick initiates the drift from grip: with the closest r_dot seed 9 turned in late, e 2.3 m)
+    collapsed_closest: bool = True
+    # the entry's edge steering at a collapsed thrust-angle range (its drift-initiating flick):
+    # theta + this x (edge - theta), theta the zero-front-slip steering, the edge the front tyre's peak
+    entry_edge_fraction: float = 1.0
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
     # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad
@@ -421,6 +441,7 @@ class DriftController:
         pp[T_POWER_MAX] = dt_.engine_power_max_w
         pp[T_IDLE] = dt_.engine_idle_speed_radps
         pp[T_MARGIN] = g.rear_force_margin
+        pp[T_W_PHI] = g.projection_w_phi
         return pp
 
     # -- ControllerCore ------------------------------------------------------------
@@ -480,6 +501,8 @@ class DriftController:
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
             # the NMI's infeasibility counts once the drift is established: initiating it from grip
             # (DRIFT_ENTRY) starts outside the tangent space by nature
+            # (a collapsed thrust-angle range solved at its point, STATUS_COLLAPSED, is a solution: counted
+            # as "none" the exit's ~0.3 s at the collapsed range triggered the recovery on 6 of 16 seeds)
             if self.debug.status != nmi.STATUS_NO_SOLUTION or self.mode == Mode.DRIFT_ENTRY or self._nmi_ok_t is None:
                 self._nmi_ok_t = t
             if self.mu_est.surface_scale >= self.g.recovery.mu_collapse or self._mu_ok_t is None:
@@ -631,6 +654,10 @@ class DriftController:
         gripping = self.mode == Mode.DRIFT_ENTRY and abs(beta) < g.entry_ff_beta_rad and (
             omega * self.vp.wheels.wheel_radius_m < vx * (1.0 + g.kappa_min))
         self._tail[T_ENTRY_FF] = g.entry_ff if gripping else 0.0
+        # a collapsed thrust-angle range (nmi._fill_degenerate): the closest yaw acceleration once the
+        # drift is established; in the entry the paper's edge steering (see DriftGains.collapsed_closest)
+        self.ctx[nmi.N_DEGEN] = 1.0 if g.collapsed_closest and self.mode != Mode.DRIFT_ENTRY else 0.0
+        self.ctx[nmi.N_EDGE] = g.entry_edge_fraction
         delta, tau, gamma, fxr, omega_des, status = drift_tail(
             self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
             m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)

@@ -78,10 +78,13 @@ STATUS_INSIDE = 0  # demand achievable: exact inversion
 STATUS_YSPP = 1  # phi_dot projected along r_dot = r_dot_des
 STATUS_CLOSEST = 2  # r_dot_des unreachable: closest achievable r_dot, then phi_dot
 STATUS_NO_SOLUTION = 3  # degenerate state (no rear force, no speed)
+STATUS_COLLAPSED = 4  # the thrust-angle range collapsed to a point: closest r_dot at it (_fill_degenerate)
 
 V_FLOOR = 0.5
 N_GRID = 41  # steering grid over the admissible range (<= 1.7 deg); roots are refined by Newton
-N_SIZE = N_FY0 + N_GRID
+N_DEGEN = N_FY0 + N_GRID  # 1: a collapsed thrust-angle range solved at its point (_fill_degenerate)
+N_EDGE = N_DEGEN + 1  # the edge steering of a collapsed range (N_DEGEN 0): theta + this x (edge - theta)
+N_SIZE = N_EDGE + 1
 
 
 @njit(cache=True)
@@ -219,6 +222,40 @@ def _refine_root(ctx, tp, rdot, phidot, lo, hi, flo, x0, theta):
 
 
 @njit(cache=True)
+def _fill_degenerate(ctx, tp, rdot_des, phidot_des, d_lo, step, out):
+    """The solution at the grid steering closest to r_dot_des (then phi_dot_des) with the thrust
+    angle fixed at the admissible range's middle (the front forces on the grid in ctx)."""
+    g = 0.5 * (ctx[N_GLO] + ctx[N_GHI])
+    F = ctx[N_MUFR]
+    beta = ctx[N_BETA]
+    V = max(ctx[N_V], V_FLOOR)
+    best = 1e300
+    kb = 0
+    rb = 0.0
+    pb = 0.0
+    for k in range(N_GRID):
+        d = d_lo + k * step
+        fyf = ctx[N_FY0 + k]
+        rd = (ctx[N_A] * fyf * math.cos(d) - ctx[N_B] * F * math.sin(g)) / ctx[N_IZ]
+        pd = (fyf * math.cos(d - beta) + F * math.sin(g - beta)) / (ctx[N_M] * V)
+        J = abs(rd - rdot_des) + 1e-6 * abs(pd - phidot_des)
+        if J < best:
+            best = J
+            kb = k
+            rb = rd
+            pb = pd
+    out[O_DELTA] = d_lo + kb * step
+    out[O_GAMMA] = g
+    out[O_FYR] = F * math.sin(g)
+    out[O_FXR] = F * math.cos(g)
+    out[O_RDOT] = rb
+    out[O_PHIDOT] = pb
+    out[O_STATUS] = STATUS_COLLAPSED
+    out[O_FYF] = ctx[N_FY0 + kb]
+    return STATUS_COLLAPSED
+
+
+@njit(cache=True)
 def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
     """Invert the model for (r_dot_des, phi_dot_des) with YSPP projection.
 
@@ -291,8 +328,14 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
         prev_d = d
         prev_f = f
     if ph_min > ph_max:
-        # numerically empty line (only possible at the very edge): use the extreme steering
+        # numerically empty line: the thrust-angle range has (nearly) collapsed to a point (the
+        # drivetrain, Delta-omega and kappa_min limits disjoint), so the line r_dot = r_dot_des meets
+        # the box in no grid point. Keep the thrust angle at the range's middle and take the steering
+        # whose r_dot is closest to the demand (YSPP's priority), then the closest phi_dot there
+        if ctx[N_DEGEN] != 0.0:
+            return _fill_degenerate(ctx, tp, rdot_des, phidot_des, d_lo, step, out)
         d = d_lo if abs(d_lo - delta_prev) < abs(d_hi - delta_prev) else d_hi
+        d = theta + ctx[N_EDGE] * (d - theta)
         _fill_solution(ctx, tp, d, rdot, out, STATUS_NO_SOLUTION, theta)
         out[O_PHIDOT] = phidot_des
         return STATUS_NO_SOLUTION
@@ -375,6 +418,7 @@ def make_context(tp: np.ndarray | None = None, fz_front_wheel: float = 5400.0) -
     """A zeroed context; with the tyre, N_APEAK is set to its peak slip angle at the given load."""
     ctx = np.zeros(N_SIZE)
     ctx[N_APEAK] = 0.5 * math.pi
+    ctx[N_EDGE] = 1.0
     if tp is not None:
         ctx[N_APEAK] = peak_slip_angle(tp, fz_front_wheel)
     return ctx
@@ -396,3 +440,51 @@ def peak_slip_angle(tp: np.ndarray, fz: float) -> float:
             b = lo + g * (hi - lo)
             fb = mf_fy_pure(tp, fz, b, 0.0, 1.0)
     return 0.5 * (lo + hi)
+
+
+@njit(cache=True)
+def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_gamma=N_GRID):
+    """`nmi_solve`, with a demand outside the tangent space projected to the achievable point
+    minimising (r_dot - r_dot_des)^2 + (w_phi (phi_dot - phi_dot_des))^2 instead of YSPP's
+    (w_phi -> 0 is YSPP: r_dot_des kept). The minimum is searched on the admissible box's grid
+    (the solve's N_GRID steering angles x n_gamma thrust angles, the YSPP solution a candidate too)
+    and the model inverted exactly at the image point found (status STATUS_YSPP); where that
+    inversion fails, the YSPP solution stands."""
+    status = nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
+    if status == STATUS_INSIDE or status == STATUS_NO_SOLUTION or w_phi <= 0.0:
+        return status
+    j_best = (out[O_RDOT] - rdot_des) ** 2 + (w_phi * (out[O_PHIDOT] - phidot_des)) ** 2
+    d_lo, d_hi = steering_domain(ctx)
+    n = N_GRID
+    step = (d_hi - d_lo) / (n - 1)
+    glo = ctx[N_GLO]
+    ghi = ctx[N_GHI]
+    F = ctx[N_MUFR]
+    beta = ctx[N_BETA]
+    V = max(ctx[N_V], V_FLOOR)
+    r_b = math.nan
+    p_b = math.nan
+    d_b = 0.0
+    for k in range(n):
+        d = d_lo + k * step
+        fyf = ctx[N_FY0 + k]
+        af = ctx[N_A] * fyf * math.cos(d)
+        pf = fyf * math.cos(d - beta)
+        for jg in range(n_gamma):
+            g = glo + (ghi - glo) * jg / (n_gamma - 1)
+            rd = (af - ctx[N_B] * F * math.sin(g)) / ctx[N_IZ]
+            pd = (pf + F * math.sin(g - beta)) / (ctx[N_M] * V)
+            J = (rd - rdot_des) ** 2 + (w_phi * (pd - phidot_des)) ** 2
+            if J < j_best:
+                j_best = J
+                r_b = rd
+                p_b = pd
+                d_b = d
+    if math.isnan(r_b):
+        return status
+    st2 = nmi_solve(ctx, tp, r_b, p_b, d_b, out)
+    if st2 == STATUS_NO_SOLUTION:
+        return nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
+    st = STATUS_COLLAPSED if status == STATUS_COLLAPSED else STATUS_YSPP
+    out[O_STATUS] = st
+    return st

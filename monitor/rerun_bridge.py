@@ -134,7 +134,7 @@ def _drift_mode(mode: int) -> bool:
 
 # the NMI's solution kinds (controller/nmi.py STATUS_*): exact inversion inside the region, the
 # YSPP projection onto its boundary, the closest achievable r_dot, none
-_TS_STATUS_NAMES = {0: "inside", 1: "YSPP", 2: "closest r_dot", 3: "none"}
+_TS_STATUS_NAMES = {0: "inside", 1: "YSPP", 2: "closest r_dot", 3: "none", 4: "collapsed thrust range"}
 
 
 def parse_grpc_addr(addr: str) -> tuple[str, Any]:

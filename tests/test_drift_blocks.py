@@ -152,6 +152,58 @@ def test_unreachable_rdot_takes_the_closest_achievable(world):
     assert out[nmi.O_GAMMA] == pytest.approx(g0 - 0.05, abs=1e-9)
 
 
+def test_weighted_projection_is_the_closest_point_in_its_metric(world):
+    """DriftGains.projection_w_phi: a demand outside goes to the achievable point minimising
+    (r_dot - r_dot_des)^2 + (w (phi_dot - phi_dot_des))^2 (to the box grid's resolution); it gives
+    up yaw acceleration for course rate where YSPP gives up only course rate; inside, the exact
+    inversion is unchanged."""
+    vp, cp, tp, eq = world
+    ctx = _context(vp, cp, eq, tp=tp)
+    out, yspp = np.zeros(nmi.O_SIZE), np.zeros(nmi.O_SIZE)
+    rd, pd, w = 0.2, 5.0, 3.0
+    assert nmi.nmi_solve(ctx, tp, rd, pd, eq.steer_rad, yspp) == nmi.STATUS_YSPP
+    assert nmi.nmi_solve_weighted(ctx, tp, rd, pd, eq.steer_rad, out, w) == nmi.STATUS_YSPP
+    J = lambda o: (o[nmi.O_RDOT] - rd) ** 2 + (w * (o[nmi.O_PHIDOT] - pd)) ** 2  # noqa: E731
+    assert J(out) < J(yspp)
+    assert out[nmi.O_PHIDOT] > yspp[nmi.O_PHIDOT] and out[nmi.O_RDOT] != pytest.approx(rd)
+    # no box point on a fine grid is better than the solution by more than the grid's resolution
+    d_lo, d_hi = nmi.steering_domain(ctx)
+    best = min((nmi.ts_map(ctx, tp, d, g)[0] - rd) ** 2 + (w * (nmi.ts_map(ctx, tp, d, g)[1] - pd)) ** 2
+               for d in np.linspace(d_lo, d_hi, 161) for g in np.linspace(-0.5 * math.pi, 0.5 * math.pi, 161))
+    assert J(out) <= best * 1.01 + 1e-6
+    r_map, p_map = nmi.ts_map(ctx, tp, out[nmi.O_DELTA], out[nmi.O_GAMMA])
+    assert (r_map, p_map) == pytest.approx((out[nmi.O_RDOT], out[nmi.O_PHIDOT]), abs=1e-9)
+    # inside: the exact inversion, as nmi_solve
+    V = eq.speed_mps
+    assert nmi.nmi_solve_weighted(ctx, tp, 0.0, V / R_CIRCLE, eq.steer_rad, out, w) == nmi.STATUS_INSIDE
+    assert out[nmi.O_DELTA] == pytest.approx(eq.steer_rad, abs=1e-6)
+
+
+def test_a_collapsed_thrust_range_takes_the_closest_rdot(world):
+    """A thrust-angle range collapsed to a point: with N_DEGEN the solve keeps that thrust angle and
+    takes the grid steering whose r_dot is closest to the demand (STATUS_COLLAPSED); without it the
+    steering domain's edge (the entry's flick), scaled towards zero front slip by N_EDGE."""
+    vp, cp, tp, eq = world
+    g0 = eq.thrust_angle_rad
+    ctx = _context(vp, cp, eq, g0, g0, tp=tp)
+    out = np.zeros(nmi.O_SIZE)
+    d_lo, d_hi = nmi.steering_domain(ctx)
+    theta = nmi.delta_offset(ctx)
+    assert nmi.nmi_solve(ctx, tp, 0.5, 0.6, eq.steer_rad, out) == nmi.STATUS_NO_SOLUTION
+    edge = d_lo if abs(d_lo - eq.steer_rad) < abs(d_hi - eq.steer_rad) else d_hi
+    assert out[nmi.O_DELTA] == pytest.approx(edge)
+    ctx[nmi.N_EDGE] = 0.5
+    nmi.nmi_solve(ctx, tp, 0.5, 0.6, eq.steer_rad, out)
+    assert out[nmi.O_DELTA] == pytest.approx(theta + 0.5 * (edge - theta))
+    ctx[nmi.N_DEGEN] = 1.0
+    assert nmi.nmi_solve(ctx, tp, 0.5, 0.6, eq.steer_rad, out) == nmi.STATUS_COLLAPSED
+    r_all = [nmi.ts_map(ctx, tp, d, g0)[0] for d in np.linspace(d_lo, d_hi, nmi.N_GRID)]
+    assert out[nmi.O_RDOT] == pytest.approx(min(r_all, key=lambda r: abs(r - 0.5)), rel=1e-9)
+    assert out[nmi.O_GAMMA] == pytest.approx(g0)
+    r_map, p_map = nmi.ts_map(ctx, tp, out[nmi.O_DELTA], out[nmi.O_GAMMA])
+    assert (r_map, p_map) == pytest.approx((out[nmi.O_RDOT], out[nmi.O_PHIDOT]), abs=1e-9)
+
+
 def test_steering_domain_is_the_front_tyres_unsaturated_branch(world):
     vp, cp, tp, eq = world
     ctx = _context(vp, cp, eq, tp=tp)

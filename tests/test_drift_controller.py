@@ -149,32 +149,39 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (README Table II:
-    e 0.723 m, Δφ 0.089 rad, β 0.647 rad, overshoot 0.047 rad, RMS sideslip error 0.118 rad; the
-    200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s sideslip-integral clamp: before
-    them 0.861 m, 0.083, 0.657, 0.057, 0.097), far inside the paper's simulation column (2.4 m,
-    0.41 rad): a regression shows here."""
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.674 m, Δφ 0.082
+    rad, β 0.646 rad, overshoot 0.046 rad, RMS sideslip error 0.116 rad with the weighted projection
+    and the collapsed thrust range's closest r_dot, DriftGains.projection_w_phi / collapsed_closest;
+    before them 0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force
+    margin and the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057, 0.097), far
+    inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
-    assert m["max_lateral_error_m"] <= 0.80
-    assert m["max_heading_error_rad"] <= 0.098
+    assert m["max_lateral_error_m"] <= 0.74
+    assert m["max_heading_error_rad"] <= 0.090
     assert m["max_sideslip_rad"] <= 0.67
-    assert m["max_sideslip_overshoot_rad"] <= 0.052
-    assert m["sideslip_error_rms_rad"] <= 0.130
+    assert m["max_sideslip_overshoot_rad"] <= 0.051
+    assert m["sideslip_error_rms_rad"] <= 0.128
 
 
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 5's lateral and course-angle error (1.282 m, 0.131 rad:
-    the 0.6-1.0 s after a figure-eight transition) and seed 12's sideslip overshoot (0.056 rad: its
-    entry on a wet patch). Before the 200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s
-    sideslip-integral clamp: 1.672 m, 0.142 rad and 0.107 rad."""
+    pinned ~10 % above what they reach: seed 7's lateral error (0.957 m, 0.1 s after the drift
+    entry; seed 6 reaches the same), seed 9's course-angle error (0.106 rad, the entry's turn-in)
+    and seed 12's sideslip overshoot (0.056 rad: its entry on a wet patch). Before the weighted
+    projection and the collapsed thrust range's closest r_dot (DriftGains.projection_w_phi,
+    collapsed_closest) the worst were seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after a figure-eight
+    transition (now 0.811 m, 0.092 rad); before the 200 ms horizon, the 0.90 rear-force margin and
+    the 0.06 rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
-    m5 = run(apply_overrides(base, ["sim.seed=5"])).metrics
-    assert m5["completed"] and not (m5["spun_out"] or m5["aborted"] or m5["recovered"])
-    assert m5["max_lateral_error_m"] <= 1.41 and m5["max_heading_error_rad"] <= 0.144
+    m7 = run(apply_overrides(base, ["sim.seed=7"])).metrics
+    assert m7["completed"] and not (m7["spun_out"] or m7["aborted"] or m7["recovered"])
+    assert m7["max_lateral_error_m"] <= 1.05
+    m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics
+    assert m9["completed"] and not (m9["spun_out"] or m9["aborted"] or m9["recovered"])
+    assert m9["max_heading_error_rad"] <= 0.117
     m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
     assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
     assert m12["max_sideslip_overshoot_rad"] <= 0.062
