@@ -268,9 +268,12 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # was a 0.2-0.35 rad flick at the exit and at a transition's end); the entry keeps the edge (its
     # flick initiates the drift from grip: with the closest r_dot seed 9 turned in late, e 2.3 m)
     collapsed_closest: bool = True
-    # the entry's edge steering at a collapsed thrust-angle range (its drift-initiating flick):
-    # theta + this x (edge - theta), theta the zero-front-slip steering, the edge the front tyre's peak
-    entry_edge_fraction: float = 1.0
+    # the entry's edge steering at a collapsed thrust-angle range (its drift-initiating flick, while
+    # the rear still rolls freely): theta + this x (edge - theta), theta the zero-front-slip steering,
+    # the edge the front tyre's peak slip angle (1: the paper's solve). The full flick (~0.36 rad on
+    # seed 9) over-rotated the turn-in: Delta phi 0.10 rad 0.6 s later, every seed's worst after the
+    # weighted projection; 0.5 / 0.6 / 0.7 / 0.85 measured alike (docs/CONTROLLER.md)
+    entry_edge_fraction: float = 0.6
     mu_r: float = 0.0  # rear saturated friction; 0: from the drift equilibrium at the reference
     # without a recovery (recovery.enabled false): ABORT beyond these in the drift modes; with it,
     # RECOVERY beyond them (or on recovery.py's earlier triggers), ABORT only past last_resort_beta_rad

@@ -149,17 +149,17 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.674 m, Δφ 0.082
-    rad, β 0.646 rad, overshoot 0.046 rad, RMS sideslip error 0.116 rad with the weighted projection
-    and the collapsed thrust range's closest r_dot, DriftGains.projection_w_phi / collapsed_closest;
-    before them 0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.673 m, Δφ 0.078
+    rad, β 0.646 rad, overshoot 0.046 rad, RMS sideslip error 0.116 rad with the weighted projection,
+    the collapsed thrust range's closest r_dot and the entry's 0.6 flick, DriftGains.projection_w_phi
+    / collapsed_closest / entry_edge_fraction; before them 0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force
     margin and the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057, 0.097), far
     inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
     assert m["max_lateral_error_m"] <= 0.74
-    assert m["max_heading_error_rad"] <= 0.090
+    assert m["max_heading_error_rad"] <= 0.086
     assert m["max_sideslip_rad"] <= 0.67
     assert m["max_sideslip_overshoot_rad"] <= 0.051
     assert m["sideslip_error_rms_rad"] <= 0.128
@@ -168,20 +168,21 @@ def test_figure8_closed_loop_holds_the_figures_reached():
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 7's lateral error (0.957 m, 0.1 s after the drift
-    entry; seed 6 reaches the same), seed 9's course-angle error (0.106 rad, the entry's turn-in)
-    and seed 12's sideslip overshoot (0.056 rad: its entry on a wet patch). Before the weighted
-    projection and the collapsed thrust range's closest r_dot (DriftGains.projection_w_phi,
-    collapsed_closest) the worst were seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after a figure-eight
+    pinned ~10 % above what they reach: seed 7's lateral error (0.861 m, in the drift entry; seed 6
+    reaches the same), seed 9's course-angle error (0.104 rad, at the entry's end) and seed 12's
+    sideslip overshoot (0.056 rad: its entry on a wet patch). With the entry's full flick
+    (entry_edge_fraction 1) 0.957 m and 0.106 rad (the turn-in); before the weighted projection and
+    the collapsed thrust range's closest r_dot (DriftGains.projection_w_phi, collapsed_closest) the
+    worst were seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after a figure-eight
     transition (now 0.811 m, 0.092 rad); before the 200 ms horizon, the 0.90 rear-force margin and
     the 0.06 rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
     m7 = run(apply_overrides(base, ["sim.seed=7"])).metrics
     assert m7["completed"] and not (m7["spun_out"] or m7["aborted"] or m7["recovered"])
-    assert m7["max_lateral_error_m"] <= 1.05
+    assert m7["max_lateral_error_m"] <= 0.95
     m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics
     assert m9["completed"] and not (m9["spun_out"] or m9["aborted"] or m9["recovered"])
-    assert m9["max_heading_error_rad"] <= 0.117
+    assert m9["max_heading_error_rad"] <= 0.115
     m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
     assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
     assert m12["max_sideslip_overshoot_rad"] <= 0.062
