@@ -233,8 +233,11 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     reference: ReferenceAdaptGains = ReferenceAdaptGains()  # the friction-adaptive reference
     probe: FrictionProbeGains = FrictionProbeGains()  # the launch's friction probe (an unknown surface)
     # the entry's force feed-forward: in DRIFT_ENTRY while |beta| < entry_ff_beta_rad the wheel-speed
-    # loop's force is at least entry_ff times the model's longitudinal force at omega_des (0: off)
-    entry_ff: float = 0.6
+    # loop's force is at least entry_ff times the model's longitudinal force at omega_des (0: off);
+    # 0.6 -> 0.7 with the entry's 0.6 flick (entry_edge_fraction): the smaller flick turns in on less
+    # yaw and the rear must break loose on more thrust (seeds 0-15 worst e 0.861 -> 0.812 m; 0.5 /
+    # 0.8 / 0.9: 0.882 / 0.811 / 0.827 m)
+    entry_ff: float = 0.7
     entry_ff_beta_rad: float = 0.15
     # [1/s^2] integral of the sideslip error (error_dynamics.sideslip_integral; 0 until issue 9: the dry
     # circles' ~0.1 rad under-drift carried into every figure-eight transition, docs/CONTROLLER.md)

@@ -149,12 +149,13 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.673 m, Δφ 0.078
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.675 m, Δφ 0.079
     rad, β 0.646 rad, overshoot 0.046 rad, RMS sideslip error 0.116 rad with the weighted projection,
-    the collapsed thrust range's closest r_dot and the entry's 0.6 flick, DriftGains.projection_w_phi
-    / collapsed_closest / entry_edge_fraction; before them 0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force
-    margin and the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057, 0.097), far
-    inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
+    the collapsed thrust range's closest r_dot, the entry's 0.6 flick and its 0.7 force feed-forward,
+    DriftGains.projection_w_phi / collapsed_closest / entry_edge_fraction / entry_ff; before them
+    0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force margin and
+    the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057, 0.097), far inside the
+    paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
@@ -168,24 +169,22 @@ def test_figure8_closed_loop_holds_the_figures_reached():
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 7's lateral error (0.861 m, in the drift entry; seed 6
-    reaches the same), seed 9's course-angle error (0.104 rad, at the entry's end) and seed 12's
-    sideslip overshoot (0.056 rad: its entry on a wet patch). With the entry's full flick
-    (entry_edge_fraction 1) 0.957 m and 0.106 rad (the turn-in); before the weighted projection and
+    pinned ~10 % above what they reach: seed 12's lateral error (0.812 m) and sideslip overshoot
+    (0.056 rad: its entry on a wet patch) and seed 9's course-angle error (0.101 rad, at the entry's
+    end). With the entry's 0.6 force feed-forward (entry_ff) seed 7's 0.861 m and seed 9's 0.104 rad;
+    with the entry's full flick (entry_edge_fraction 1) 0.957 m and 0.106 rad (the turn-in); before
+    the weighted projection and
     the collapsed thrust range's closest r_dot (DriftGains.projection_w_phi, collapsed_closest) the
     worst were seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after a figure-eight
     transition (now 0.811 m, 0.092 rad); before the 200 ms horizon, the 0.90 rear-force margin and
     the 0.06 rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
-    m7 = run(apply_overrides(base, ["sim.seed=7"])).metrics
-    assert m7["completed"] and not (m7["spun_out"] or m7["aborted"] or m7["recovered"])
-    assert m7["max_lateral_error_m"] <= 0.95
     m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics
     assert m9["completed"] and not (m9["spun_out"] or m9["aborted"] or m9["recovered"])
-    assert m9["max_heading_error_rad"] <= 0.115
+    assert m9["max_heading_error_rad"] <= 0.111
     m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
     assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
-    assert m12["max_sideslip_overshoot_rad"] <= 0.062
+    assert m12["max_sideslip_overshoot_rad"] <= 0.062 and m12["max_lateral_error_m"] <= 0.90
 
 
 @pytest.mark.slow
