@@ -219,6 +219,43 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     return delta, tau, gamma, fxr, omega_des, status
 
 
+class LatencyScheduleGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
+    """What the controller changes with the synthetic dead time its model knows of
+    (`ControllerConfig.extra_latency_s`, L; the latency sweep tells it openly). At L = 0 (every
+    mission but the latency sweep) the schedule is the identity: today's controller, bit for bit.
+
+    The predictor's error correction (`Predictor.correction_gain`, a filtered Smith predictor's):
+    the present measurement of r, beta, V, omega minus what was predicted for now one horizon ago
+    is added to the prediction, weighted correction_gain * min(L / correction_full_latency_s, 1).
+    Why: over a horizon of L the model's mismatch to the worst-case plant (friction, cornering
+    stiffness, mass, inertia) accumulates: at 200 / 300 / 400 ms the predicted sideslip was 0.023 /
+    0.038 / 0.056 rad short of the one reached a horizon later (the yaw rate 0.045 / 0.097 / 0.159
+    rad/s), and the controller regulated the prediction, not the car, to the reference."""
+
+    correction_gain: float = 0.75  # the weight from correction_full_latency_s on (0: off)
+    correction_full_latency_s: float = 0.4
+    correction_filter_s: float = 0.05  # first-order low-pass of the prediction error
+
+
+class LatencySchedule(msgspec.Struct, frozen=True):
+    """The scheduled values at one latency (`latency_schedule`)."""
+
+    correction_gain: float = 0.0
+
+
+def _ramp(lat: float, full_s: float) -> float:
+    """0 at no latency, rising linearly to 1 at full_s (a step if full_s <= 0)."""
+    if lat <= 0.0:
+        return 0.0
+    return 1.0 if full_s <= 0.0 else min(lat / full_s, 1.0)
+
+
+def latency_schedule(g: LatencyScheduleGains, extra_latency_s: float) -> LatencySchedule:
+    """The schedule at the model's synthetic dead time (LatencyScheduleGains; identity at 0)."""
+    lat = max(float(extra_latency_s), 0.0)
+    return LatencySchedule(correction_gain=g.correction_gain * _ramp(lat, g.correction_full_latency_s))
+
+
 class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     ied: IedGains = IedGains()
     wheel: WheelSpeedGains = WheelSpeedGains()
@@ -261,6 +298,7 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     last_resort_beta_rad: float = 1.2  # (the spin-out bound of metrics.py: the ABORT brakes the front, which feeds a spin)
     stale_s: float = 0.05  # INS older than this (or a gap in t), or feedback invalid this long -> ABORT
     n_boundary: int = 24  # points per edge of the tangent-space boundary output
+    latency: LatencyScheduleGains = LatencyScheduleGains()  # the schedule on the model's extra dead time
 
 
 class DriftDebug(msgspec.Struct):
@@ -325,7 +363,10 @@ class DriftController:
             raise ValueError(f"FrictionEstimatorGains.mode={self.g.friction.mode!r}: expected 'scale' or 'force'")
         self.matcher = PathMatcher(traj)
         self.stanley = StanleyController(vp)
-        self.predictor = Predictor(vp, horizon_s=horizon_s, extra_latency_s=extra_latency_s, enabled=predictor)
+        self.latency_schedule = latency_schedule(self.g.latency, extra_latency_s)
+        self.predictor = Predictor(vp, horizon_s=horizon_s, extra_latency_s=extra_latency_s, enabled=predictor,
+                                   correction_s=self.g.latency.correction_filter_s,
+                                   correction_gain=self.latency_schedule.correction_gain)
         self.mu_r = float(mu_r if mu_r is not None else (self.g.mu_r if self.g.mu_r > 0 else 0.75 * mu_model))
         fz_front_wheel = 0.5 * vp.chassis.mass_kg * vp.chassis.gravity_mps2 * vp.chassis.cg_to_rear_axle_m / vp.chassis.wheelbase_m
         self.ctx = nmi.make_context(self.tp, fz_front_wheel)

@@ -93,6 +93,17 @@ from omega_meas at t_i - N_omega h to t_i over the stored states with Heun's met
 and k+1 both stored): omega_present = omega_meas + sum_k h (omega'_k + omega'_k+1)/2. Until N_omega
 states are stored after a reset the oldest stored one stands in for the missing ones.
 
+Prediction-error correction (off by default)
+--------------------------------------------
+With correction_gain g > 0 (the controller schedules it on the synthetic dead time its model
+knows of, controller/drift.py LatencyScheduleGains; 0 at no extra latency): each call stores its
+prediction X_P for t_i + n h; n calls later the present state (row 0) minus that prediction is
+the model's error over one horizon, low-passed over correction_s into c, and the prediction
+returned is X_P + g c on r, beta, V, omega (the pose and the actuator states are not moved). This
+is the filtered Smith predictor's output correction: a steady model mismatch (the worst-case
+plant's friction, stiffness, mass) no longer accumulates over a long horizon into a steady
+offset of what the controller regulates. `horizon` keeps the raw prediction.
+
 Semantics
 ---------
 * horizon_s = 0: X_P is the present state: the measured one with omega = omega_present
@@ -412,6 +423,12 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     return omega_present
 
 
+# the states the prediction-error correction moves: the dynamic ones (r, beta, V, omega), not the
+# pose (correcting x, y, psi as well moved nothing in the drift, and the return's stop at the path's
+# end became less repeatable) nor the actuator states
+_CORRECTED = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+
 def _whole_steps(value_s: float, dt: float, name: str) -> int:
     if not math.isfinite(value_s) or value_s < 0.0:
         raise ValueError(f"{name} must be a finite number >= 0 s, got {value_s!r}")
@@ -438,6 +455,8 @@ class Predictor:
         extra_latency_s: float = 0.0,
         omega_delay_s: float = 0.03,
         enabled: bool = True,
+        correction_s: float = 0.0,
+        correction_gain: float = 0.0,
     ):
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive finite number, got {dt!r}")
@@ -469,6 +488,16 @@ class Predictor:
         self._f = np.zeros(N_F)
         self.horizon = np.zeros((self.n_steps + 1, N_P))
         self.omega_present = 0.0
+        # the prediction-error correction (a filtered Smith predictor's): the present measurement
+        # minus what was predicted for now one horizon ago, low-passed over correction_s, added
+        # times correction_gain to the prediction (0: off)
+        if not (math.isfinite(correction_s) and correction_s >= 0.0 and math.isfinite(correction_gain)):
+            raise ValueError(f"correction_s={correction_s!r}, correction_gain={correction_gain!r}")
+        self.correction_gain = float(correction_gain)
+        self.correction_a = self.dt / (self.dt + correction_s) if correction_s > 0.0 else 1.0
+        self._past = np.zeros((max(self.n_steps, 1), N_P))
+        self.correction = np.zeros(N_P)
+        self._n_past = 0
         self.reset()
 
     # -- history -------------------------------------------------------------------------
@@ -483,6 +512,9 @@ class Predictor:
         self._obs[:] = 0.0
         self.horizon[:] = 0.0
         self.omega_present = 0.0
+        self._past[:] = 0.0
+        self.correction[:] = 0.0
+        self._n_past = 0
 
     def push_command(self, delta_cmd: float, tau_cmd: float) -> None:
         """Record the command the controller just issued (once per step, after predict)."""
@@ -520,4 +552,14 @@ class Predictor:
         ))
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]
-        return self.horizon[n].copy()
+        out = self.horizon[n].copy()
+        if self.correction_gain != 0.0 and n > 0:
+            k = self._n_past % n  # the slot of the prediction made n steps ago (for now)
+            if self._n_past >= n:
+                e = self.horizon[0] - self._past[k]
+                e[P_PSI] = math.remainder(e[P_PSI], 2.0 * math.pi)
+                self.correction += self.correction_a * (e - self.correction)
+            self._past[k] = out
+            self._n_past += 1
+            out += self.correction_gain * self.correction * _CORRECTED
+        return out

@@ -256,6 +256,21 @@ def test_default_gains_sideslip_integral_and_path_stiffness():
     assert g.rear_force_margin == 0.90
 
 
+def test_latency_schedule_hand_values_and_identity_at_zero_latency():
+    """The schedule on the model's synthetic dead time (LatencyScheduleGains): nothing at L = 0
+    (every mission but the latency sweep: today's controller), the prediction-error correction's
+    weight 0.75 * min(L / 0.4 s, 1) beyond."""
+    from driftgate.controller.drift import DriftGains, LatencyScheduleGains, latency_schedule
+
+    g = DriftGains().latency
+    assert (g.correction_gain, g.correction_full_latency_s, g.correction_filter_s) == (0.75, 0.4, 0.05)
+    assert latency_schedule(g, 0.0).correction_gain == 0.0
+    for lat, w in ((0.1, 0.1875), (0.2, 0.375), (0.25, 0.46875), (0.3, 0.5625), (0.4, 0.75), (0.5, 0.75)):
+        assert latency_schedule(g, lat).correction_gain == pytest.approx(w, abs=1e-12), lat
+    assert latency_schedule(LatencyScheduleGains(correction_full_latency_s=0.0), 0.05).correction_gain == 0.75
+    assert latency_schedule(LatencyScheduleGains(correction_gain=0.0), 0.5).correction_gain == 0.0
+
+
 # -- wheel-speed loop and brake -------------------------------------------------------
 def test_wheel_speed_torque_hand_value_and_limits():
     R, Ir, eta, G = 0.36, 15.0, 0.92, 9.1

@@ -196,13 +196,28 @@ def test_latency_without_predictor_becomes_catastrophic():
 
 
 @pytest.mark.slow
-def test_the_predictor_holds_a_quarter_second_of_dead_time():
-    """The latency sweep's 250 ms with the predictor, pinned ~5 % above what it reaches (README:
-    max β 0.704 rad, RMS sideslip error 0.068 rad; 0.726 / 0.078 before the 0.90 rear-force margin
-    and the 0.06 rad/s sideslip-integral clamp)."""
-    m = run(apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.25"])).metrics
-    assert not m["spun_out"] and m["completed"]
-    assert m["max_sideslip_rad"] <= 0.74 and m["sideslip_error_rms_rad"] <= 0.071
+@pytest.mark.parametrize("latency, beta_max, rms", [(0.25, 0.66, 0.050), (0.3, 0.68, 0.056), (0.5, 0.79, 0.10)])
+def test_the_predictor_holds_the_dead_time(latency, beta_max, rms):
+    """The latency sweep with the predictor, pinned a few % above what it reaches (max β / RMS
+    sideslip error: 250 ms 0.635 / 0.047 rad, 300 ms 0.652 / 0.052, 500 ms 0.753 / 0.095 and the
+    run completes; before the latency schedule's prediction-error correction 0.704 / 0.068,
+    0.747 / 0.094, and 500 ms aborted at β 1.03 rad; 250 ms 0.726 / 0.078 before the 0.90
+    rear-force margin and the 0.06 rad/s sideslip-integral clamp)."""
+    m = run(apply_overrides(load_scenario("latency"), [f"plant.extra_latency_s={latency}"])).metrics
+    assert not m["spun_out"] and not m["aborted"] and m["completed"]
+    assert m["max_sideslip_rad"] <= beta_max and m["sideslip_error_rms_rad"] <= rms
+
+
+def test_the_controller_schedules_its_predictor_on_the_latency_it_is_told(world):
+    from driftgate.controller.drift import DriftController
+
+    sc, w = world
+    vp = w.mission.vp_model
+    c0 = DriftController(vp, w.traj)
+    assert c0.predictor.correction_gain == 0.0 and c0.latency_schedule.correction_gain == 0.0
+    c3 = DriftController(vp, w.traj, horizon_s=0.3, extra_latency_s=0.3)
+    assert c3.predictor.correction_gain == pytest.approx(0.5625)
+    assert c3.predictor.correction_a == pytest.approx(0.01 / 0.06)
 
 
 def test_ablation_switches_reach_the_controller(world):

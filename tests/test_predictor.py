@@ -458,3 +458,57 @@ def test_omega_prepredictor_on_an_accelerating_wheel(vp, drift):
     assert e_pres[spin_up].mean() < 0.15 * e_meas[spin_up].mean()
     assert e_pres.max() < 0.3
     assert np.all(e_pres[:20] < 1e-2)  # at the equilibrium before the step
+
+
+# ---------------------------------------------------------------------------
+# prediction-error correction (the latency schedule's, controller/drift.py LatencyScheduleGains)
+# ---------------------------------------------------------------------------
+def test_correction_off_by_default_and_the_raw_prediction_unchanged(vp, drift):
+    _, xs = drift
+    m = measured(xs)
+    m.update(tau=600.0)
+    a = P.Predictor(vp, horizon_s=0.2)
+    b = P.Predictor(vp, horizon_s=0.2, correction_s=0.05, correction_gain=0.0)
+    assert a.correction_gain == 0.0
+    for _ in range(30):
+        a.push_command(-0.3, 600.0)
+        b.push_command(-0.3, 600.0)
+        assert np.array_equal(a.predict(**m), b.predict(**m))
+    assert not np.any(b.correction)  # nothing accumulated with the gain 0
+
+
+def test_correction_removes_a_steady_model_error(vp, drift):
+    """A car that stands still in a state the model moves away from: after one horizon the
+    corrected prediction of r, beta, V, omega is the present state (the error of the prediction
+    made one horizon ago, unfiltered, gain 1), the pose and the actuator states are not moved;
+    half the gain moves them half way."""
+    _, xs = drift
+    m = measured(xs)
+    m.update(delta=-0.2, tau=600.0, omega_meas=40.0)  # off-equilibrium: the model moves
+    n = 10
+    full = P.Predictor(vp, horizon_s=n * DT, omega_delay_s=0.0, correction_s=0.0, correction_gain=1.0)
+    half = P.Predictor(vp, horizon_s=n * DT, omega_delay_s=0.0, correction_s=0.0, correction_gain=0.5)
+    raw = P.Predictor(vp, horizon_s=n * DT, omega_delay_s=0.0)
+    for p in (full, half, raw):
+        p.reset(-0.2, 600.0)
+    for k in range(n + 1):
+        xf, xh, xr = (p.predict(**m) for p in (full, half, raw))
+        if k < n:  # no prediction for now yet: the raw one
+            assert np.array_equal(xf, xr) and np.array_equal(xh, xr)
+    dyn = [P.P_R, P.P_BETA, P.P_V, P.P_OMEGA]
+    rest = [P.P_X, P.P_Y, P.P_PSI, P.P_DELTA, P.P_TAU]
+    x0 = as_x(m)
+    assert np.max(np.abs(xr[dyn] - x0[dyn])) > 0.05  # the model's drift over the horizon
+    np.testing.assert_allclose(xf[dyn], x0[dyn], atol=1e-9)
+    np.testing.assert_allclose(xh[dyn], 0.5 * (xr[dyn] + x0[dyn]), atol=1e-9)
+    assert np.array_equal(xf[rest], xr[rest]) and np.array_equal(xh[rest], xr[rest])
+    full.reset(-0.2, 600.0)  # forgets the error
+    assert not np.any(full.correction)
+    assert np.array_equal(full.predict(**m), xr)
+
+
+def test_correction_arguments_checked(vp):
+    with pytest.raises(ValueError):
+        P.Predictor(vp, correction_s=-0.1, correction_gain=1.0)
+    with pytest.raises(ValueError):
+        P.Predictor(vp, correction_s=0.05, correction_gain=math.nan)
