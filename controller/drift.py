@@ -222,11 +222,13 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
 class LatencyScheduleGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     """What the controller changes with the synthetic dead time its model knows of
     (`ControllerConfig.extra_latency_s`, L; the latency sweep tells it openly). At L = 0 (every
-    mission but the latency sweep) the schedule is the identity: today's controller, bit for bit.
+    mission but the latency sweep) the schedule is the identity: the unscheduled gains, bit for bit.
 
     The predictor's error correction (`Predictor.correction_gain`, a filtered Smith predictor's):
     the present measurement of r, beta, V, omega minus what was predicted for now one horizon ago
-    is added to the prediction, weighted correction_gain * min(L / correction_full_latency_s, 1).
+    is added to the prediction, weighted w0 + (correction_gain - w0) * min(L /
+    correction_full_latency_s, 1), w0 = DriftGains.prediction_correction (the weight over the car's
+    own dead times).
     Why: over a horizon of L the model's mismatch to the worst-case plant (friction, cornering
     stiffness, mass, inertia) accumulates: at 200 / 300 / 400 ms the predicted sideslip was 0.023 /
     0.038 / 0.056 rad short of the one reached a horizon later (the yaw rate 0.045 / 0.097 / 0.159
@@ -250,10 +252,12 @@ def _ramp(lat: float, full_s: float) -> float:
     return 1.0 if full_s <= 0.0 else min(lat / full_s, 1.0)
 
 
-def latency_schedule(g: LatencyScheduleGains, extra_latency_s: float) -> LatencySchedule:
-    """The schedule at the model's synthetic dead time (LatencyScheduleGains; identity at 0)."""
+def latency_schedule(g: LatencyScheduleGains, extra_latency_s: float, correction_base: float = 0.0) -> LatencySchedule:
+    """The schedule at the model's synthetic dead time (LatencyScheduleGains; identity at 0: the
+    prediction-error correction's weight is then correction_base, DriftGains.prediction_correction)."""
     lat = max(float(extra_latency_s), 0.0)
-    return LatencySchedule(correction_gain=g.correction_gain * _ramp(lat, g.correction_full_latency_s))
+    w = _ramp(lat, g.correction_full_latency_s)
+    return LatencySchedule(correction_gain=correction_base + (g.correction_gain - correction_base) * w)
 
 
 class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -274,8 +278,10 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     k_beta_i: float = 0.5
     # clamp of the integral's yaw-rate contribution (0.05-0.15 wound up on the dry surface with the 0.95
     # margin: overshoot on wet patches; 0.03 -> 0.06 with the 0.92 -> 0.90 margin, which holds the
-    # wet patches: seeds 0-15 worst e 1.46 -> 1.28 m, worst overshoot 0.069 -> 0.056 rad)
-    beta_i_limit_radps: float = 0.06
+    # wet patches: seeds 0-15 worst e 1.46 -> 1.28 m, worst overshoot 0.069 -> 0.056 rad; 0.06 -> 0.09
+    # with the prediction-error correction (prediction_correction), which takes the overshoot: seeds
+    # 0-15 worst e 1.28 -> 1.12 m, the 200-run map's worst beta 0.769 -> 0.695 rad)
+    beta_i_limit_radps: float = 0.09
     tsm: str = "mf"  # "paper": TSMmod (isotropic tyre); "mf": invert the MF5.2 rear force direction
     # NMI rear force magnitude: "mf": s * |F_MF(predicted state)| (s the estimated surface scale);
     # "constant": mu_r_hat * F_zr (the paper's friction circle of fixed radius)
@@ -299,6 +305,11 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     stale_s: float = 0.05  # INS older than this (or a gap in t), or feedback invalid this long -> ABORT
     n_boundary: int = 24  # points per edge of the tangent-space boundary output
     latency: LatencyScheduleGains = LatencyScheduleGains()  # the schedule on the model's extra dead time
+    # the predictor's prediction-error correction at no synthetic latency (the car's own dead times;
+    # Predictor.correction_gain, filter latency.correction_filter_s; 0: off). 0 -> 0.7 with the
+    # sideslip-integral clamp 0.06 -> 0.09 (issue 9, the 200-run map's sideslip overshoot: the
+    # predicted state's bias against the worst-case plant, docs/CONTROLLER.md)
+    prediction_correction: float = 0.7
 
 
 class DriftDebug(msgspec.Struct):
@@ -363,7 +374,7 @@ class DriftController:
             raise ValueError(f"FrictionEstimatorGains.mode={self.g.friction.mode!r}: expected 'scale' or 'force'")
         self.matcher = PathMatcher(traj)
         self.stanley = StanleyController(vp)
-        self.latency_schedule = latency_schedule(self.g.latency, extra_latency_s)
+        self.latency_schedule = latency_schedule(self.g.latency, extra_latency_s, self.g.prediction_correction)
         self.predictor = Predictor(vp, horizon_s=horizon_s, extra_latency_s=extra_latency_s, enabled=predictor,
                                    correction_s=self.g.latency.correction_filter_s,
                                    correction_gain=self.latency_schedule.correction_gain)

@@ -95,8 +95,9 @@ states are stored after a reset the oldest stored one stands in for the missing 
 
 Prediction-error correction (off by default)
 --------------------------------------------
-With correction_gain g > 0 (the controller schedules it on the synthetic dead time its model
-knows of, controller/drift.py LatencyScheduleGains; 0 at no extra latency): each call stores its
+With correction_gain g > 0 (the drift controller's DriftGains.prediction_correction, 0.7,
+scheduled on the synthetic dead time its model knows of, controller/drift.py
+LatencyScheduleGains): each call stores its
 prediction X_P for t_i + n h; n calls later the present state (row 0) minus that prediction is
 the model's error over one horizon, low-passed over correction_s into c, and the prediction
 returned is X_P + g c on r, beta, V, omega (the pose and the actuator states are not moved). This

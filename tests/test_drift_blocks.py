@@ -251,21 +251,28 @@ def test_default_gains_sideslip_integral_and_path_stiffness():
     from driftgate.controller.drift import DriftGains
 
     g = DriftGains()
-    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.06, 0.45)
-    # the clamp and the NMI's rear-force margin are tuned as a pair (DriftGains' comments)
-    assert g.rear_force_margin == 0.90
+    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.09, 0.45)
+    # the clamp, the NMI's rear-force margin and the prediction-error correction are tuned together
+    # (DriftGains' comments)
+    assert g.rear_force_margin == 0.90 and g.prediction_correction == 0.7
 
 
 def test_latency_schedule_hand_values_and_identity_at_zero_latency():
-    """The schedule on the model's synthetic dead time (LatencyScheduleGains): nothing at L = 0
-    (every mission but the latency sweep: today's controller), the prediction-error correction's
-    weight 0.75 * min(L / 0.4 s, 1) beyond."""
+    """The schedule on the model's synthetic dead time (LatencyScheduleGains): at L = 0 (every
+    mission but the latency sweep) exactly the unscheduled value (DriftGains.prediction_correction),
+    beyond it the prediction-error correction's weight moves linearly to 0.75 at L = 0.4 s."""
     from driftgate.controller.drift import DriftGains, LatencyScheduleGains, latency_schedule
 
-    g = DriftGains().latency
+    dg = DriftGains()
+    g = dg.latency
     assert (g.correction_gain, g.correction_full_latency_s, g.correction_filter_s) == (0.75, 0.4, 0.05)
-    assert latency_schedule(g, 0.0).correction_gain == 0.0
-    for lat, w in ((0.1, 0.1875), (0.2, 0.375), (0.25, 0.46875), (0.3, 0.5625), (0.4, 0.75), (0.5, 0.75)):
+    for base in (0.0, 0.3, 0.7, 1.0):
+        assert latency_schedule(g, 0.0, base).correction_gain == base  # bit for bit
+    # today's default base 0.7: 0.7 + 0.05 min(L / 0.4, 1)
+    for lat, w in ((0.1, 0.7125), (0.2, 0.725), (0.25, 0.73125), (0.3, 0.7375), (0.4, 0.75), (0.5, 0.75)):
+        assert latency_schedule(g, lat, dg.prediction_correction).correction_gain == pytest.approx(w, abs=1e-12), lat
+    # without a base (the latency sweep's first schedule): 0.75 min(L / 0.4, 1)
+    for lat, w in ((0.1, 0.1875), (0.2, 0.375), (0.3, 0.5625), (0.4, 0.75), (0.5, 0.75)):
         assert latency_schedule(g, lat).correction_gain == pytest.approx(w, abs=1e-12), lat
     assert latency_schedule(LatencyScheduleGains(correction_full_latency_s=0.0), 0.05).correction_gain == 0.75
     assert latency_schedule(LatencyScheduleGains(correction_gain=0.0), 0.5).correction_gain == 0.0

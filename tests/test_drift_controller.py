@@ -149,35 +149,38 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (README Table II:
-    e 0.723 m, Δφ 0.089 rad, β 0.647 rad, overshoot 0.047 rad, RMS sideslip error 0.118 rad; the
-    200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s sideslip-integral clamp: before
-    them 0.861 m, 0.083, 0.657, 0.057, 0.097), far inside the paper's simulation column (2.4 m,
-    0.41 rad): a regression shows here."""
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.728 m, Δφ 0.088
+    rad, β 0.644 rad, overshoot 0.044 rad, RMS sideslip error 0.133 rad; the prediction-error
+    correction 0.7 and the 0.09 rad/s sideslip-integral clamp: before them 0.723 m, 0.089, 0.647,
+    0.047, 0.118 (the correction's cost: more steady under-drift); the 200 ms horizon, the 0.90
+    rear-force margin and the 0.06 rad/s clamp: before them 0.861 m, 0.083, 0.657, 0.057, 0.097),
+    far inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
     assert m["max_lateral_error_m"] <= 0.80
-    assert m["max_heading_error_rad"] <= 0.098
+    assert m["max_heading_error_rad"] <= 0.097
     assert m["max_sideslip_rad"] <= 0.67
-    assert m["max_sideslip_overshoot_rad"] <= 0.052
-    assert m["sideslip_error_rms_rad"] <= 0.130
+    assert m["max_sideslip_overshoot_rad"] <= 0.049
+    assert m["sideslip_error_rms_rad"] <= 0.146
 
 
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
-    """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 5's lateral and course-angle error (1.282 m, 0.131 rad:
-    the 0.6-1.0 s after a figure-eight transition) and seed 12's sideslip overshoot (0.056 rad: its
-    entry on a wet patch). Before the 200 ms horizon, the 0.90 rear-force margin and the 0.06 rad/s
-    sideslip-integral clamp: 1.672 m, 0.142 rad and 0.107 rad."""
+    """The worst of seeds 0-15 (`driftgate sweep --scenario figure8 --seeds 16`), pinned ~10 % above
+    what they reach: seed 1's lateral error (1.117 m), seed 3's course-angle error (0.120 rad) and
+    seed 2's sideslip overshoot (0.054 rad). Before the prediction-error correction 0.7 and the
+    0.09 rad/s sideslip-integral clamp the worst were seed 5's 1.282 m and 0.131 rad and seed 12's
+    0.056 rad (now 1.032 m, 0.100 rad; 0.027 rad); before the 200 ms horizon, the 0.90 rear-force
+    margin and the 0.06 rad/s clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
-    m5 = run(apply_overrides(base, ["sim.seed=5"])).metrics
-    assert m5["completed"] and not (m5["spun_out"] or m5["aborted"] or m5["recovered"])
-    assert m5["max_lateral_error_m"] <= 1.41 and m5["max_heading_error_rad"] <= 0.144
-    m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
-    assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
-    assert m12["max_sideslip_overshoot_rad"] <= 0.062
+    ok = lambda m: m["completed"] and not (m["spun_out"] or m["aborted"] or m["recovered"])  # noqa: E731
+    m1 = run(apply_overrides(base, ["sim.seed=1"])).metrics
+    assert ok(m1) and m1["max_lateral_error_m"] <= 1.23
+    m3 = run(apply_overrides(base, ["sim.seed=3"])).metrics
+    assert ok(m3) and m3["max_heading_error_rad"] <= 0.132
+    m2 = run(apply_overrides(base, ["sim.seed=2"])).metrics
+    assert ok(m2) and m2["max_sideslip_overshoot_rad"] <= 0.059
 
 
 @pytest.mark.slow
@@ -196,28 +199,34 @@ def test_latency_without_predictor_becomes_catastrophic():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("latency, beta_max, rms", [(0.25, 0.66, 0.050), (0.3, 0.68, 0.056), (0.5, 0.79, 0.10)])
+@pytest.mark.parametrize("latency, beta_max, rms", [(0.25, 0.65, 0.052), (0.3, 0.675, 0.054), (0.5, 0.80, 0.102)])
 def test_the_predictor_holds_the_dead_time(latency, beta_max, rms):
     """The latency sweep with the predictor, pinned a few % above what it reaches (max β / RMS
-    sideslip error: 250 ms 0.635 / 0.047 rad, 300 ms 0.652 / 0.052, 500 ms 0.753 / 0.095 and the
-    run completes; before the latency schedule's prediction-error correction 0.704 / 0.068,
-    0.747 / 0.094, and 500 ms aborted at β 1.03 rad; 250 ms 0.726 / 0.078 before the 0.90
-    rear-force margin and the 0.06 rad/s sideslip-integral clamp)."""
+    sideslip error: 250 ms 0.626 / 0.049 rad, 300 ms 0.649 / 0.051, 500 ms 0.772 / 0.097 and the
+    run completes; before the prediction-error correction (the latency schedule's, and the 0.7
+    at no latency with the 0.09 rad/s sideslip-integral clamp) 0.704 / 0.068, 0.747 / 0.094, and
+    500 ms aborted at β 1.03 rad; 250 ms 0.726 / 0.078 before the 0.90 rear-force margin and the
+    0.06 rad/s clamp)."""
     m = run(apply_overrides(load_scenario("latency"), [f"plant.extra_latency_s={latency}"])).metrics
     assert not m["spun_out"] and not m["aborted"] and m["completed"]
     assert m["max_sideslip_rad"] <= beta_max and m["sideslip_error_rms_rad"] <= rms
 
 
 def test_the_controller_schedules_its_predictor_on_the_latency_it_is_told(world):
-    from driftgate.controller.drift import DriftController
+    from driftgate.controller.drift import DriftController, DriftGains
 
     sc, w = world
     vp = w.mission.vp_model
     c0 = DriftController(vp, w.traj)
-    assert c0.predictor.correction_gain == 0.0 and c0.latency_schedule.correction_gain == 0.0
+    assert c0.predictor.correction_gain == 0.7 and c0.latency_schedule.correction_gain == 0.7
     c3 = DriftController(vp, w.traj, horizon_s=0.3, extra_latency_s=0.3)
-    assert c3.predictor.correction_gain == pytest.approx(0.5625)
+    assert c3.predictor.correction_gain == pytest.approx(0.7375)
     assert c3.predictor.correction_a == pytest.approx(0.01 / 0.06)
+    off = msgspec.structs.replace(DriftGains(), prediction_correction=0.0)
+    assert DriftController(vp, w.traj, gains=off).predictor.correction_gain == 0.0
+    # the predictor off (the paper's baselines): nothing to correct
+    nopred = DriftController(vp, w.traj, predictor=False)
+    assert nopred.predictor.predict(0.5, -0.5, 8.0, 30.0, 0.0, 0.0, 0.0, -0.2, 300.0, 0.0, 4.0)[0] == 0.5
 
 
 def test_ablation_switches_reach_the_controller(world):
