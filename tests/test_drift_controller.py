@@ -203,13 +203,34 @@ def test_latency_without_predictor_becomes_catastrophic():
 
 
 @pytest.mark.slow
-def test_the_predictor_holds_a_quarter_second_of_dead_time():
-    """The latency sweep's 250 ms with the predictor, pinned ~5 % above what it reaches (README:
-    max β 0.704 rad, RMS sideslip error 0.068 rad; 0.726 / 0.078 before the 0.90 rear-force margin
-    and the 0.06 rad/s sideslip-integral clamp)."""
-    m = run(apply_overrides(load_scenario("latency"), ["plant.extra_latency_s=0.25"])).metrics
-    assert not m["spun_out"] and m["completed"]
-    assert m["max_sideslip_rad"] <= 0.74 and m["sideslip_error_rms_rad"] <= 0.071
+@pytest.mark.parametrize("latency, beta_max, rms", [(0.25, 0.65, 0.052), (0.3, 0.675, 0.054), (0.5, 0.80, 0.102)])
+def test_the_predictor_holds_the_dead_time(latency, beta_max, rms):
+    """The latency sweep with the predictor, pinned a few % above what it reaches (max β / RMS
+    sideslip error: 250 ms 0.626 / 0.049 rad, 300 ms 0.649 / 0.051, 500 ms 0.772 / 0.097 and the
+    run completes; before the prediction-error correction (the latency schedule's, and the 0.7
+    at no latency with the 0.09 rad/s sideslip-integral clamp) 0.704 / 0.068, 0.747 / 0.094, and
+    500 ms aborted at β 1.03 rad; 250 ms 0.726 / 0.078 before the 0.90 rear-force margin and the
+    0.06 rad/s clamp)."""
+    m = run(apply_overrides(load_scenario("latency"), [f"plant.extra_latency_s={latency}"])).metrics
+    assert not m["spun_out"] and not m["aborted"] and m["completed"]
+    assert m["max_sideslip_rad"] <= beta_max and m["sideslip_error_rms_rad"] <= rms
+
+
+def test_the_controller_schedules_its_predictor_on_the_latency_it_is_told(world):
+    from driftgate.controller.drift import DriftController, DriftGains
+
+    sc, w = world
+    vp = w.mission.vp_model
+    c0 = DriftController(vp, w.traj)
+    assert c0.predictor.correction_gain == 0.7 and c0.latency_schedule.correction_gain == 0.7
+    c3 = DriftController(vp, w.traj, horizon_s=0.3, extra_latency_s=0.3)
+    assert c3.predictor.correction_gain == pytest.approx(0.7375)
+    assert c3.predictor.correction_a == pytest.approx(0.01 / 0.06)
+    off = msgspec.structs.replace(DriftGains(), prediction_correction=0.0)
+    assert DriftController(vp, w.traj, gains=off).predictor.correction_gain == 0.0
+    # the predictor off (the paper's baselines): nothing to correct
+    nopred = DriftController(vp, w.traj, predictor=False)
+    assert nopred.predictor.predict(0.5, -0.5, 8.0, 30.0, 0.0, 0.0, 0.0, -0.2, 300.0, 0.0, 4.0)[0] == 0.5
 
 
 def test_ablation_switches_reach_the_controller(world):
