@@ -336,6 +336,16 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # sideslip-integral clamp 0.06 -> 0.09 (issue 9, the 200-run map's sideslip overshoot: the
     # predicted state's bias against the worst-case plant, docs/CONTROLLER.md)
     prediction_correction: float = 0.7
+    # the prediction-error correction's share in DRIFT_ENTRY while the measured |beta| is below
+    # entry_correction_beta_rad (the drift being initiated from grip; the error is filtered on
+    # regardless, Predictor.correction_scale; 1: the whole entry corrected). The flick's transient
+    # is a model error of the moment, not a bias: corrected, the turn-in over-rotated at the
+    # entry's end (seeds 9 and 3: Delta phi 0.121 / 0.110 rad). Off over the whole entry the
+    # 200-run map's entries on wet patches overshot (max beta 0.760 rad, 4 runs above 0.70): on
+    # again from 0.2 rad of sideslip (0.3: map run 744 0.701-0.710 rad; docs/CONTROLLER.md). Not
+    # under a synthetic latency (controller.extra_latency_s > 0: the whole entry corrected)
+    entry_correction: float = 0.0
+    entry_correction_beta_rad: float = 0.2
 
 
 class DriftDebug(msgspec.Struct):
@@ -404,6 +414,10 @@ class DriftController:
         self.predictor = Predictor(vp, horizon_s=horizon_s, extra_latency_s=extra_latency_s, enabled=predictor,
                                    correction_s=self.g.latency.correction_filter_s,
                                    correction_gain=self.latency_schedule.correction_gain)
+        # the entry's share of the correction (DriftGains.entry_correction) at the car's own dead
+        # times only: under a synthetic latency the entry keeps it (the latency sweep without it:
+        # 200 ms e 0.92 -> 2.27 m, 500 ms beta 0.774 -> 0.847 rad)
+        self._entry_correction = self.g.entry_correction if extra_latency_s <= 0.0 else 1.0
         self.mu_r = float(mu_r if mu_r is not None else (self.g.mu_r if self.g.mu_r > 0 else 0.75 * mu_model))
         fz_front_wheel = 0.5 * vp.chassis.mass_kg * vp.chassis.gravity_mps2 * vp.chassis.cg_to_rear_axle_m / vp.chassis.wheelbase_m
         self.ctx = nmi.make_context(self.tp, fz_front_wheel)
@@ -539,6 +553,9 @@ class DriftController:
         elif t - self._fb_bad_since > self.g.stale_s:
             stale = True
 
+        if self._entry_correction != 1.0:  # DriftGains.entry_correction (the previous period's mode)
+            self.predictor.correction_scale = self._entry_correction if (
+                self.mode == Mode.DRIFT_ENTRY and abs(ins.beta_rad) < self.g.entry_correction_beta_rad) else 1.0
         xp = self.predictor.predict(
             ins.yaw_rate_radps, ins.beta_rad, ins.speed_mps, fb.wheel_speed_rear_radps,
             ins.x_m, ins.y_m, ins.psi_rad, fb.steer_angle_rad, fb.engine_torque_nm,

@@ -28,8 +28,13 @@ from numba import njit
 
 
 class IedGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
-    k_e: float = 0.45  # [1/s^2] lateral error stiffness (omega_n ~ 0.67 rad/s; 0.35 before the sideslip integral)
-    k_edot: float = 1.0  # [1/s] lateral error damping (zeta ~ 0.85)
+    # [1/s^2] lateral error stiffness (omega_n ~ 0.74 rad/s; 0.35 before the sideslip integral, 0.45
+    # before the prediction-error correction and the weighted projection were combined)
+    k_e: float = 0.55
+    # [1/s] the course-angle term k_edot V sin(dphi) (zeta ~ 1.0; 1.0 until the combination: each
+    # transition left a course-angle error of 0.15-0.19 rad that the path law corrected too late,
+    # the 200-run map's worst e 2.36 m; 1.3 / 1.5 / 1.7 measured, 1.7 overshot a wet entry)
+    k_edot: float = 1.5
     k_beta: float = 1.4  # [1/s] sideslip error rate (1.6 before the surface-scale friction estimate)
     k_r: float = 3.5  # [1/s] yaw-rate error rate
     cos_dphi_min: float = 0.3  # floor of cos(dphi) in the path law

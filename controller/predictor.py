@@ -495,6 +495,9 @@ class Predictor:
         if not (math.isfinite(correction_s) and correction_s >= 0.0 and math.isfinite(correction_gain)):
             raise ValueError(f"correction_s={correction_s!r}, correction_gain={correction_gain!r}")
         self.correction_gain = float(correction_gain)
+        # the weight's share the caller applies per step (the drift controller's entry:
+        # DriftGains.entry_correction); the error is filtered on regardless
+        self.correction_scale = 1.0
         self.correction_a = self.dt / (self.dt + correction_s) if correction_s > 0.0 else 1.0
         self._past = np.zeros((max(self.n_steps, 1), N_P))
         self.correction = np.zeros(N_P)
@@ -562,5 +565,5 @@ class Predictor:
                 self.correction += self.correction_a * (e - self.correction)
             self._past[k] = out
             self._n_past += 1
-            out += self.correction_gain * self.correction * _CORRECTED
+            out += self.correction_gain * self.correction_scale * self.correction * _CORRECTED
         return out

@@ -303,7 +303,8 @@ def test_default_gains_sideslip_integral_and_path_stiffness():
     from driftgate.controller.drift import DriftGains
 
     g = DriftGains()
-    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e) == (0.5, 0.09, 0.45)
+    assert (g.k_beta_i, g.beta_i_limit_radps, g.ied.k_e, g.ied.k_edot) == (0.5, 0.09, 0.55, 1.5)
+    assert (g.entry_correction, g.entry_correction_beta_rad) == (0.0, 0.2)
     # the clamp, the NMI's rear-force margin and the prediction-error correction are tuned together
     # (DriftGains' comments)
     assert g.rear_force_margin == 0.90 and g.prediction_correction == 0.7

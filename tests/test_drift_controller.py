@@ -149,42 +149,47 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.675 m, Δφ 0.079
-    rad, β 0.646 rad, overshoot 0.046 rad, RMS sideslip error 0.116 rad with the weighted projection,
-    the collapsed thrust range's closest r_dot, the entry's 0.6 flick and its 0.7 force feed-forward,
-    DriftGains.projection_w_phi / collapsed_closest / entry_edge_fraction / entry_ff; before them
-    0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the 0.90 rear-force margin and
-    the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057, 0.097), far inside the
-    paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.605 m, Δφ 0.074
+    rad, β 0.645 rad, overshoot 0.045 rad, RMS sideslip error 0.131 rad with the path law's k_e 0.55
+    / k_ė 1.5 and the entry's uncorrected prediction below 0.2 rad of sideslip on the merged
+    transition work and prediction-error correction; the merge before them 0.780 m, 0.079, 0.647,
+    0.047, 0.131; before the prediction-error correction 0.675 m, 0.079, 0.646, 0.046, 0.116; before
+    the weighted projection, the collapsed thrust range's closest r_dot, the entry's 0.6 flick and
+    its 0.7 force feed-forward 0.723 m, 0.089, 0.647, 0.047, 0.118; before the 200 ms horizon, the
+    0.90 rear-force margin and the 0.06 rad/s sideslip-integral clamp 0.861 m, 0.083, 0.657, 0.057,
+    0.097), far inside the paper's simulation column (2.4 m, 0.41 rad): a regression shows here."""
     res = run(load_scenario("figure8"))
     m = res.metrics
     assert not m["spun_out"] and m["completed"] and not m["aborted"] and not m["recovered"]
-    assert m["max_lateral_error_m"] <= 0.74
-    assert m["max_heading_error_rad"] <= 0.086
-    assert m["max_sideslip_rad"] <= 0.67
-    assert m["max_sideslip_overshoot_rad"] <= 0.051
-    assert m["sideslip_error_rms_rad"] <= 0.128
+    assert m["max_lateral_error_m"] <= 0.67
+    assert m["max_heading_error_rad"] <= 0.082
+    assert m["max_sideslip_rad"] <= 0.71
+    assert m["max_sideslip_overshoot_rad"] <= 0.050
+    assert m["sideslip_error_rms_rad"] <= 0.144
 
 
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 12's lateral error (0.812 m) and sideslip overshoot
-    (0.056 rad: its entry on a wet patch) and seed 9's course-angle error (0.101 rad, at the entry's
-    end). With the entry's 0.6 force feed-forward (entry_ff) seed 7's 0.861 m and seed 9's 0.104 rad;
-    with the entry's full flick (entry_edge_fraction 1) 0.957 m and 0.106 rad (the turn-in); before
-    the weighted projection and
-    the collapsed thrust range's closest r_dot (DriftGains.projection_w_phi, collapsed_closest) the
-    worst were seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after a figure-eight
-    transition (now 0.811 m, 0.092 rad); before the 200 ms horizon, the 0.90 rear-force margin and
-    the 0.06 rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
+    pinned ~10 % above what they reach: seed 6's lateral error (0.788 m), seed 9's course-angle
+    error (0.104 rad, at the entry's end: the one seed above issue 9's 0.1 rad) and seed 10's
+    sideslip overshoot (0.051 rad). Before k_e 0.55 / k_ė 1.5 and the entry's uncorrected prediction
+    (DriftGains.entry_correction) the merge's worst were seed 9's 1.024 m and 0.121 rad and seed
+    10's 0.053 rad; before the prediction-error correction seed 12's 0.812 m and 0.056 rad and seed
+    9's 0.101 rad; with the entry's 0.6 force feed-forward (entry_ff) seed 7's 0.861 m and seed 9's
+    0.104 rad; with the entry's full flick (entry_edge_fraction 1) 0.957 m and 0.106 rad (the
+    turn-in); before the weighted projection and the collapsed thrust range's closest r_dot
+    (DriftGains.projection_w_phi, collapsed_closest) seed 5's 1.282 m and 0.131 rad, 0.6-1.0 s after
+    a figure-eight transition; before the 200 ms horizon, the 0.90 rear-force margin and the 0.06
+    rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
+    ok = lambda m: m["completed"] and not (m["spun_out"] or m["aborted"] or m["recovered"])  # noqa: E731
+    m6 = run(apply_overrides(base, ["sim.seed=6"])).metrics
+    assert ok(m6) and m6["max_lateral_error_m"] <= 0.87
     m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics
-    assert m9["completed"] and not (m9["spun_out"] or m9["aborted"] or m9["recovered"])
-    assert m9["max_heading_error_rad"] <= 0.111
-    m12 = run(apply_overrides(base, ["sim.seed=12"])).metrics
-    assert m12["completed"] and not (m12["spun_out"] or m12["aborted"] or m12["recovered"])
-    assert m12["max_sideslip_overshoot_rad"] <= 0.062 and m12["max_lateral_error_m"] <= 0.90
+    assert ok(m9) and m9["max_heading_error_rad"] <= 0.115
+    m10 = run(apply_overrides(base, ["sim.seed=10"])).metrics
+    assert ok(m10) and m10["max_sideslip_overshoot_rad"] <= 0.056
 
 
 @pytest.mark.slow
@@ -206,8 +211,9 @@ def test_latency_without_predictor_becomes_catastrophic():
 @pytest.mark.parametrize("latency, beta_max, rms", [(0.25, 0.65, 0.052), (0.3, 0.675, 0.054), (0.5, 0.80, 0.102)])
 def test_the_predictor_holds_the_dead_time(latency, beta_max, rms):
     """The latency sweep with the predictor, pinned a few % above what it reaches (max β / RMS
-    sideslip error: 250 ms 0.626 / 0.049 rad, 300 ms 0.649 / 0.051, 500 ms 0.772 / 0.097 and the
-    run completes; before the prediction-error correction (the latency schedule's, and the 0.7
+    sideslip error: 250 ms 0.626 / 0.049 rad, 300 ms 0.648 / 0.051, 500 ms 0.774 / 0.098 and the
+    run completes, re-measured with k_e 0.55 / k_ė 1.5; the pins kept where they were, below issue
+    9's 0.70 rad up to 300 ms; 500 ms 0.772 / 0.097 before them; before the prediction-error correction (the latency schedule's, and the 0.7
     at no latency with the 0.09 rad/s sideslip-integral clamp) 0.704 / 0.068, 0.747 / 0.094, and
     500 ms aborted at β 1.03 rad; 250 ms 0.726 / 0.078 before the 0.90 rear-force margin and the
     0.06 rad/s clamp)."""
@@ -226,6 +232,9 @@ def test_the_controller_schedules_its_predictor_on_the_latency_it_is_told(world)
     c3 = DriftController(vp, w.traj, horizon_s=0.3, extra_latency_s=0.3)
     assert c3.predictor.correction_gain == pytest.approx(0.7375)
     assert c3.predictor.correction_a == pytest.approx(0.01 / 0.06)
+    # the entry's uncorrected prediction (DriftGains.entry_correction) at the car's own dead times
+    # only: under a synthetic latency the entry keeps the correction
+    assert c0._entry_correction == 0.0 and c3._entry_correction == 1.0
     off = msgspec.structs.replace(DriftGains(), prediction_correction=0.0)
     assert DriftController(vp, w.traj, gains=off).predictor.correction_gain == 0.0
     # the predictor off (the paper's baselines): nothing to correct

@@ -507,6 +507,28 @@ def test_correction_removes_a_steady_model_error(vp, drift):
     assert np.array_equal(full.predict(**m), xr)
 
 
+def test_correction_scale_withholds_the_correction_but_keeps_filtering(vp, drift):
+    """Predictor.correction_scale (the drift controller's entry, DriftGains.entry_correction): at 0
+    the output is the raw prediction while the error is filtered on, so at 1 again the correction is
+    the one the unscaled predictor has."""
+    _, xs = drift
+    m = measured(xs)
+    m.update(delta=-0.2, tau=600.0, omega_meas=40.0)
+    n = 10
+    kw = dict(horizon_s=n * DT, omega_delay_s=0.0, correction_s=0.05, correction_gain=0.7)
+    held, ref = P.Predictor(vp, **kw), P.Predictor(vp, **kw)
+    raw = P.Predictor(vp, horizon_s=n * DT, omega_delay_s=0.0)
+    for p in (held, ref, raw):
+        p.reset(-0.2, 600.0)
+    held.correction_scale = 0.0
+    for _ in range(2 * n):
+        xh, xf, xr = (p.predict(**m) for p in (held, ref, raw))
+        assert np.array_equal(xh, xr)
+    assert np.array_equal(held.correction, ref.correction) and np.any(ref.correction)
+    held.correction_scale = 1.0
+    assert np.array_equal(held.predict(**m), ref.predict(**m))
+
+
 def test_correction_arguments_checked(vp):
     with pytest.raises(ValueError):
         P.Predictor(vp, correction_s=-0.1, correction_gain=1.0)
