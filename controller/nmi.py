@@ -84,7 +84,10 @@ V_FLOOR = 0.5
 N_GRID = 41  # steering grid over the admissible range (<= 1.7 deg); roots are refined by Newton
 N_DEGEN = N_FY0 + N_GRID  # 1: a collapsed thrust-angle range solved at its point (_fill_degenerate)
 N_EDGE = N_DEGEN + 1  # the edge steering of a collapsed range (N_DEGEN 0): theta + this x (edge - theta)
-N_SIZE = N_EDGE + 1
+# scratch of nmi_solve_weighted: per thrust angle of its grid, b F sin(gamma) and F sin(gamma - beta)
+N_WR0 = N_EDGE + 1
+N_WP0 = N_WR0 + N_GRID
+N_SIZE = N_WP0 + N_GRID
 
 
 @njit(cache=True)
@@ -256,10 +259,12 @@ def _fill_degenerate(ctx, tp, rdot_des, phidot_des, d_lo, step, out):
 
 
 @njit(cache=True)
-def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
+def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out, grid_ready=False):
     """Invert the model for (r_dot_des, phi_dot_des) with YSPP projection.
 
-    Writes the solution (O_*) into out and returns its status (STATUS_*).
+    Writes the solution (O_*) into out and returns its status (STATUS_*). grid_ready: the front
+    forces on the steering grid in ctx are this state's already (a second solve at the same state,
+    nmi_solve_weighted): they are not evaluated again.
     """
     lock = ctx[N_LOCK]
     if ctx[N_MUFR] <= 1.0 or ctx[N_V] < V_FLOOR or ctx[N_GHI] < ctx[N_GLO]:
@@ -279,8 +284,11 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out):
     r_min = 1e300
     for k in range(n):
         d = d_lo + k * step
-        fyf = _front_force(ctx, tp, d, theta)
-        ctx[N_FY0 + k] = fyf
+        if grid_ready:
+            fyf = ctx[N_FY0 + k]
+        else:
+            fyf = _front_force(ctx, tp, d, theta)
+            ctx[N_FY0 + k] = fyf
         af = ctx[N_A] * fyf * math.cos(d)
         r_max = max(r_max, (af - ctx[N_B] * F * s_lo) / ctx[N_IZ])
         r_min = min(r_min, (af - ctx[N_B] * F * s_hi) / ctx[N_IZ])
@@ -449,7 +457,9 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
     (w_phi -> 0 is YSPP: r_dot_des kept). The minimum is searched on the admissible box's grid
     (the solve's N_GRID steering angles x n_gamma thrust angles, the YSPP solution a candidate too)
     and the model inverted exactly at the image point found (status STATUS_YSPP); where that
-    inversion fails, the YSPP solution stands."""
+    inversion fails, the YSPP solution stands. The thrust angle's terms are computed once per grid
+    thrust angle (ctx scratch, n_gamma <= N_GRID) and the second solve reuses the first's front
+    forces: the same numbers as evaluating them at every grid point."""
     status = nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
     if status == STATUS_INSIDE or status == STATUS_NO_SOLUTION or w_phi <= 0.0:
         return status
@@ -462,6 +472,14 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
     F = ctx[N_MUFR]
     beta = ctx[N_BETA]
     V = max(ctx[N_V], V_FLOOR)
+    bF = ctx[N_B] * F
+    iz = ctx[N_IZ]
+    mV = ctx[N_M] * V
+    ng = min(n_gamma, N_GRID)
+    for jg in range(ng):
+        g = glo + (ghi - glo) * jg / (n_gamma - 1)
+        ctx[N_WR0 + jg] = bF * math.sin(g)
+        ctx[N_WP0 + jg] = F * math.sin(g - beta)
     r_b = math.nan
     p_b = math.nan
     d_b = 0.0
@@ -471,9 +489,15 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
         af = ctx[N_A] * fyf * math.cos(d)
         pf = fyf * math.cos(d - beta)
         for jg in range(n_gamma):
-            g = glo + (ghi - glo) * jg / (n_gamma - 1)
-            rd = (af - ctx[N_B] * F * math.sin(g)) / ctx[N_IZ]
-            pd = (pf + F * math.sin(g - beta)) / (ctx[N_M] * V)
+            if jg < ng:
+                wr = ctx[N_WR0 + jg]
+                wp = ctx[N_WP0 + jg]
+            else:
+                g = glo + (ghi - glo) * jg / (n_gamma - 1)
+                wr = bF * math.sin(g)
+                wp = F * math.sin(g - beta)
+            rd = (af - wr) / iz
+            pd = (pf + wp) / mV
             J = (rd - rdot_des) ** 2 + (w_phi * (pd - phidot_des)) ** 2
             if J < j_best:
                 j_best = J
@@ -482,9 +506,9 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
                 d_b = d
     if math.isnan(r_b):
         return status
-    st2 = nmi_solve(ctx, tp, r_b, p_b, d_b, out)
+    st2 = nmi_solve(ctx, tp, r_b, p_b, d_b, out, True)
     if st2 == STATUS_NO_SOLUTION:
-        return nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
+        return nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out, True)
     st = STATUS_COLLAPSED if status == STATUS_COLLAPSED else STATUS_YSPP
     out[O_STATUS] = st
     return st

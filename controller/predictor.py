@@ -361,10 +361,61 @@ def _omega_prepredict(hist, meta, n_omega, omega_meas, mu, h, cp, tp, f):
 
 
 @njit(cache=True)
+def _remainder(x, y):
+    """IEEE 754 remainder of x by y (math.remainder, which numba lacks; CPython's algorithm)."""
+    if math.isfinite(x) and math.isfinite(y):
+        if y == 0.0:
+            return math.nan
+        absx = abs(x)
+        absy = abs(y)
+        m = np.fmod(absx, absy)  # exact, as C fmod
+        c = absy - m
+        if m < c:
+            r = m
+        elif m > c:
+            r = -c
+        else:  # half-way: the even multiple
+            r = m - 2.0 * np.fmod(0.5 * (absx - m), absy)
+        return math.copysign(1.0, x) * r
+    if math.isnan(x):
+        return x
+    if math.isnan(y):
+        return y
+    if math.isinf(x):
+        return math.nan
+    return x
+
+
+@njit(cache=True)
+def _correct(horizon, n, past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out):
+    """The prediction-error correction (module docstring) on the prediction out = horizon[n]: the
+    prediction stored n calls ago for now against the present state (row 0), low-passed into corr,
+    added times corr_gain x corr_scale (the caller's share this step) on the states cmask selects;
+    this call's raw prediction stored (the error is filtered whenever corr_gain != 0)."""
+    if corr_gain == 0.0 or n <= 0:
+        return
+    k = cmeta[0] % n  # the slot of the prediction made n steps ago (for now)
+    if cmeta[0] >= n:
+        for i in range(N_P):
+            e = horizon[0, i] - past[k, i]
+            if i == P_PSI:
+                e = _remainder(e, 2.0 * math.pi)
+            corr[i] += corr_a * (e - corr[i])
+    for i in range(N_P):
+        past[k, i] = out[i]
+    cmeta[0] += 1
+    for i in range(N_P):
+        out[i] += corr_gain * corr_scale * corr[i] * cmask[i]
+
+
+@njit(cache=True)
 def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
-                 cmd_bank, hist, meta, obs, cp, tp, sp, ep, horizon, xi, k1, k2, xt, f):
+                 cmd_bank, hist, meta, obs, cp, tp, sp, ep, horizon, xi, k1, k2, xt, f,
+                 past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out):
     """One predictor call. meas: M_* vector (omega = delayed measurement). Writes horizon
-    (n_steps+1, N_P) and returns omega_present. Allocation-free."""
+    (n_steps+1, N_P), the prediction returned to the controller into out (N_P: the horizon's last
+    row, with the prediction-error correction when corr_gain != 0; `_correct`) and returns
+    omega_present. Allocation-free."""
     # 1) record the present state for the omega pre-predictor
     cap = hist.shape[0]
     head = meta[I_HEAD]
@@ -399,6 +450,7 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     if not enabled:
         for i in range(N_P):
             horizon[0, i] = meas[i]
+            out[i] = meas[i]
         return meas[M_OMEGA]
 
     # 3) omega pre-predictor
@@ -421,6 +473,9 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
         heun_step(xi, u_d, u_t, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
         for i in range(N_P):
             horizon[j + 1, i] = xi[i]
+    for i in range(N_P):
+        out[i] = horizon[n_steps, i]
+    _correct(horizon, n_steps, past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out)
     return omega_present
 
 
@@ -501,7 +556,7 @@ class Predictor:
         self.correction_a = self.dt / (self.dt + correction_s) if correction_s > 0.0 else 1.0
         self._past = np.zeros((max(self.n_steps, 1), N_P))
         self.correction = np.zeros(N_P)
-        self._n_past = 0
+        self._cmeta = np.zeros(1, dtype=np.int64)  # predictions stored since the reset
         self.reset()
 
     # -- history -------------------------------------------------------------------------
@@ -518,7 +573,7 @@ class Predictor:
         self.omega_present = 0.0
         self._past[:] = 0.0
         self.correction[:] = 0.0
-        self._n_past = 0
+        self._cmeta[:] = 0
 
     def push_command(self, delta_cmd: float, tau_cmd: float) -> None:
         """Record the command the controller just issued (once per step, after predict)."""
@@ -549,21 +604,14 @@ class Predictor:
         m[M_AX] = ax
         m[M_AY] = ay
         n = self.n_steps if self.enabled else 0
+        out = np.empty(N_P)
         self.omega_present = float(predict_core(
             m, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
             self._cmd, self._hist, self._meta, self._obs, self.cp, self.tp, self.sp, self.ep,
             self.horizon, self._xi, self._k1, self._k2, self._xt, self._f,
+            self._past, self.correction, _CORRECTED, self._cmeta, self.correction_a, self.correction_gain,
+            float(self.correction_scale), out,
         ))
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]
-        out = self.horizon[n].copy()
-        if self.correction_gain != 0.0 and n > 0:
-            k = self._n_past % n  # the slot of the prediction made n steps ago (for now)
-            if self._n_past >= n:
-                e = self.horizon[0] - self._past[k]
-                e[P_PSI] = math.remainder(e[P_PSI], 2.0 * math.pi)
-                self.correction += self.correction_a * (e - self.correction)
-            self._past[k] = out
-            self._n_past += 1
-            out += self.correction_gain * self.correction_scale * self.correction * _CORRECTED
         return out

@@ -403,3 +403,44 @@ def test_mf_rear_force_magnitude_at_the_equilibrium_is_the_friction_circle(world
     assert status == nmi.STATUS_INSIDE
     assert sol[nmi.O_DELTA] == pytest.approx(eq.steer_rad, abs=1e-4)
     assert sol[nmi.O_GAMMA] == pytest.approx(eq.thrust_angle_rad, abs=1e-4)
+
+
+def test_weighted_projection_searches_the_grid_it_states(world):
+    """nmi_solve_weighted's search, its thrust-angle terms computed once per grid angle and the
+    second solve reusing the first's front forces, against the plain evaluation at every point of
+    the N_GRID x N_GRID box grid: the same image point, to the last bit, and the same solution as a
+    fresh solve for it."""
+    vp, cp, tp, eq = world
+    w = 3.0
+    found = 0
+    for rd, pd in ((0.2, 5.0), (-3.0, 0.2), (4.0, -1.0), (1.0, 2.0)):
+        ctx = _context(vp, cp, eq, tp=tp)
+        out = np.zeros(nmi.O_SIZE)
+        nmi.nmi_solve_weighted(ctx, tp, rd, pd, eq.steer_rad, out, w)
+        ref = np.zeros(nmi.O_SIZE)
+        ctx2 = _context(vp, cp, eq, tp=tp)
+        nmi.nmi_solve(ctx2, tp, rd, pd, eq.steer_rad, ref)
+        best = (ref[nmi.O_RDOT] - rd) ** 2 + (w * (ref[nmi.O_PHIDOT] - pd)) ** 2
+        d_lo, d_hi = nmi.steering_domain(ctx2)
+        step = (d_hi - d_lo) / (nmi.N_GRID - 1)
+        glo, ghi, F, beta = ctx2[nmi.N_GLO], ctx2[nmi.N_GHI], ctx2[nmi.N_MUFR], ctx2[nmi.N_BETA]
+        V = max(ctx2[nmi.N_V], nmi.V_FLOOR)
+        point = None
+        for k in range(nmi.N_GRID):
+            d = d_lo + k * step
+            fyf = ctx2[nmi.N_FY0 + k]
+            for jg in range(nmi.N_GRID):
+                g = glo + (ghi - glo) * jg / (nmi.N_GRID - 1)
+                r_ = (ctx2[nmi.N_A] * fyf * math.cos(d) - ctx2[nmi.N_B] * F * math.sin(g)) / ctx2[nmi.N_IZ]
+                p_ = (fyf * math.cos(d - beta) + F * math.sin(g - beta)) / (ctx2[nmi.N_M] * V)
+                J = (r_ - rd) ** 2 + (w * (p_ - pd)) ** 2
+                if J < best:
+                    best, point = J, (r_, p_, d)
+        if point is None:  # no grid point beats YSPP's: its solution stands
+            assert np.array_equal(out, ref)
+            continue
+        found += 1
+        nmi.nmi_solve(ctx2, tp, point[0], point[1], point[2], ref)
+        assert out[nmi.O_DELTA] == ref[nmi.O_DELTA] and out[nmi.O_GAMMA] == ref[nmi.O_GAMMA]
+        assert out[nmi.O_RDOT] == ref[nmi.O_RDOT] and out[nmi.O_PHIDOT] == ref[nmi.O_PHIDOT]
+    assert found >= 2  # the search moved the solution in most of the cases
