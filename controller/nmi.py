@@ -176,17 +176,22 @@ def _phidot_given_fyf(ctx, fyf, delta, rdot):
 
 
 @njit(cache=True)
-def _fill_solution(ctx, tp, delta, rdot, out, status, theta):
-    phid, g, fyf = _phidot_on_line(ctx, tp, delta, rdot, theta)
-    F = ctx[N_MUFR]
+def _write_solution(out, F, delta, g, rdot, phidot, status, fyf):
+    """The solution vector (O_*) at steering delta and thrust angle g (rear force F)."""
     out[O_DELTA] = delta
     out[O_GAMMA] = g
     out[O_FYR] = F * math.sin(g)
     out[O_FXR] = F * math.cos(g)
     out[O_RDOT] = rdot
-    out[O_PHIDOT] = phid
+    out[O_PHIDOT] = phidot
     out[O_STATUS] = status
     out[O_FYF] = fyf
+
+
+@njit(cache=True)
+def _fill_solution(ctx, tp, delta, rdot, out, status, theta):
+    phid, g, fyf = _phidot_on_line(ctx, tp, delta, rdot, theta)
+    _write_solution(out, ctx[N_MUFR], delta, g, rdot, phid, status, fyf)
 
 
 @njit(cache=True)
@@ -247,14 +252,7 @@ def _fill_degenerate(ctx, tp, rdot_des, phidot_des, d_lo, step, out):
             kb = k
             rb = rd
             pb = pd
-    out[O_DELTA] = d_lo + kb * step
-    out[O_GAMMA] = g
-    out[O_FYR] = F * math.sin(g)
-    out[O_FXR] = F * math.cos(g)
-    out[O_RDOT] = rb
-    out[O_PHIDOT] = pb
-    out[O_STATUS] = STATUS_COLLAPSED
-    out[O_FYF] = ctx[N_FY0 + kb]
+    _write_solution(out, F, d_lo + kb * step, g, rb, pb, STATUS_COLLAPSED, ctx[N_FY0 + kb])
     return STATUS_COLLAPSED
 
 
