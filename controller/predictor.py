@@ -165,6 +165,10 @@ P_PSI = 6  # yaw [rad]
 P_DELTA = 7  # road-wheel angle [rad]
 P_TAU = 8  # engine torque [Nm]
 N_P = 9
+# the states the prediction-error correction moves (Predictor(correction_gain=...)): the dynamic ones
+# P_R .. P_OMEGA, not the pose (correcting x, y, psi as well moved nothing in the drift, and the
+# return's stop at the path's end became less repeatable) nor the actuator states
+N_CORRECTED = 4
 # --- internal integration states ------------------------------------------------------
 P_DELTA_DOT = 9  # steering PT2 rate state [rad/s]
 P_AX = 10  # lagged body accelerations for the load transfer [m/s^2]
@@ -361,57 +365,29 @@ def _omega_prepredict(hist, meta, n_omega, omega_meas, mu, h, cp, tp, f):
 
 
 @njit(cache=True)
-def _remainder(x, y):
-    """IEEE 754 remainder of x by y (math.remainder, which numba lacks; CPython's algorithm)."""
-    if math.isfinite(x) and math.isfinite(y):
-        if y == 0.0:
-            return math.nan
-        absx = abs(x)
-        absy = abs(y)
-        m = np.fmod(absx, absy)  # exact, as C fmod
-        c = absy - m
-        if m < c:
-            r = m
-        elif m > c:
-            r = -c
-        else:  # half-way: the even multiple
-            r = m - 2.0 * np.fmod(0.5 * (absx - m), absy)
-        return math.copysign(1.0, x) * r
-    if math.isnan(x):
-        return x
-    if math.isnan(y):
-        return y
-    if math.isinf(x):
-        return math.nan
-    return x
-
-
-@njit(cache=True)
-def _correct(horizon, n, past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out):
+def _correct(horizon, n, past, corr, cmeta, corr_a, corr_gain, corr_scale, out):
     """The prediction-error correction (module docstring) on the prediction out = horizon[n]: the
     prediction stored n calls ago for now against the present state (row 0), low-passed into corr,
-    added times corr_gain x corr_scale (the caller's share this step) on the states cmask selects;
-    this call's raw prediction stored (the error is filtered whenever corr_gain != 0)."""
+    added times corr_gain x corr_scale (the caller's share this step) on the dynamic states r, beta,
+    V, omega (P_R .. P_OMEGA; the pose and the actuator states are not moved); this call's raw
+    prediction stored (the error is filtered whenever corr_gain != 0)."""
     if corr_gain == 0.0 or n <= 0:
         return
     k = cmeta[0] % n  # the slot of the prediction made n steps ago (for now)
     if cmeta[0] >= n:
-        for i in range(N_P):
-            e = horizon[0, i] - past[k, i]
-            if i == P_PSI:
-                e = _remainder(e, 2.0 * math.pi)
-            corr[i] += corr_a * (e - corr[i])
-    for i in range(N_P):
+        for i in range(N_CORRECTED):
+            corr[i] += corr_a * ((horizon[0, i] - past[k, i]) - corr[i])
+    for i in range(N_CORRECTED):
         past[k, i] = out[i]
     cmeta[0] += 1
-    for i in range(N_P):
-        out[i] += corr_gain * corr_scale * corr[i] * cmask[i]
+    for i in range(N_CORRECTED):
+        out[i] += corr_gain * corr_scale * corr[i]
 
 
 @njit(cache=True)
 def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
                  cmd_bank, hist, meta, obs, cp, tp, sp, ep, horizon, xi, k1, k2, xt, f,
-                 past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out):
+                 past, corr, cmeta, corr_a, corr_gain, corr_scale, out):
     """One predictor call. meas: M_* vector (omega = delayed measurement). Writes horizon
     (n_steps+1, N_P), the prediction returned to the controller into out (N_P: the horizon's last
     row, with the prediction-error correction when corr_gain != 0; `_correct`) and returns
@@ -475,14 +451,8 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
             horizon[j + 1, i] = xi[i]
     for i in range(N_P):
         out[i] = horizon[n_steps, i]
-    _correct(horizon, n_steps, past, corr, cmask, cmeta, corr_a, corr_gain, corr_scale, out)
+    _correct(horizon, n_steps, past, corr, cmeta, corr_a, corr_gain, corr_scale, out)
     return omega_present
-
-
-# the states the prediction-error correction moves: the dynamic ones (r, beta, V, omega), not the
-# pose (correcting x, y, psi as well moved nothing in the drift, and the return's stop at the path's
-# end became less repeatable) nor the actuator states
-_CORRECTED = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 
 
 def _whole_steps(value_s: float, dt: float, name: str) -> int:
@@ -609,7 +579,7 @@ class Predictor:
             m, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
             self._cmd, self._hist, self._meta, self._obs, self.cp, self.tp, self.sp, self.ep,
             self.horizon, self._xi, self._k1, self._k2, self._xt, self._f,
-            self._past, self.correction, _CORRECTED, self._cmeta, self.correction_a, self.correction_gain,
+            self._past, self.correction, self._cmeta, self.correction_a, self.correction_gain,
             float(self.correction_scale), out,
         ))
         if not self.enabled:

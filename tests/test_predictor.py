@@ -535,26 +535,3 @@ def test_correction_arguments_checked(vp):
     with pytest.raises(ValueError):
         P.Predictor(vp, correction_s=0.05, correction_gain=math.nan)
 
-
-def test_correction_angle_remainder_is_math_remainder_bit_for_bit():
-    """The correction wraps the heading error with `_remainder` (numba lacks math.remainder):
-    the same double as CPython's, sign of zero included, for any finite or special input."""
-    from hypothesis import given, settings
-    from hypothesis import strategies as st
-
-    def same(a, b):
-        return (math.isnan(a) and math.isnan(b)) or (a == b and math.copysign(1.0, a) == math.copysign(1.0, b))
-
-    @settings(max_examples=400, deadline=None)
-    @given(st.floats(allow_nan=True, allow_infinity=True),
-           st.sampled_from([2.0 * math.pi, math.pi, 1.0, -3.0, 0.0, math.inf, math.nan]))
-    def check(x, y):
-        try:
-            want = math.remainder(x, y)
-        except ValueError:  # CPython raises where IEEE gives nan (y = 0, x infinite)
-            want = math.nan
-        assert same(P._remainder(x, y), want)
-
-    check()
-    for x in (math.pi, -math.pi, 3.0 * math.pi, 0.0, -0.0, 7.0, -7.0):  # half-way and signed zeros
-        assert same(P._remainder(x, 2.0 * math.pi), math.remainder(x, 2.0 * math.pi))
