@@ -449,14 +449,14 @@ def peak_slip_angle(tp: np.ndarray, fz: float) -> float:
 
 
 @njit(cache=True)
-def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_gamma=N_GRID):
+def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi):
     """`nmi_solve`, with a demand outside the tangent space projected to the achievable point
     minimising (r_dot - r_dot_des)^2 + (w_phi (phi_dot - phi_dot_des))^2 instead of YSPP's
     (w_phi -> 0 is YSPP: r_dot_des kept). The minimum is searched on the admissible box's grid
-    (the solve's N_GRID steering angles x n_gamma thrust angles, the YSPP solution a candidate too)
+    (the solve's N_GRID steering angles x N_GRID thrust angles, the YSPP solution a candidate too)
     and the model inverted exactly at the image point found (status STATUS_YSPP); where that
     inversion fails, the YSPP solution stands. The thrust angle's terms are computed once per grid
-    thrust angle (ctx scratch, n_gamma <= N_GRID) and the second solve reuses the first's front
+    thrust angle (ctx scratch) and the second solve reuses the first's front
     forces: the same numbers as evaluating them at every grid point."""
     status = nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
     if status == STATUS_INSIDE or status == STATUS_NO_SOLUTION or w_phi <= 0.0:
@@ -473,9 +473,8 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
     bF = ctx[N_B] * F
     iz = ctx[N_IZ]
     mV = ctx[N_M] * V
-    ng = min(n_gamma, N_GRID)
-    for jg in range(ng):
-        g = glo + (ghi - glo) * jg / (n_gamma - 1)
+    for jg in range(n):
+        g = glo + (ghi - glo) * jg / (n - 1)
         ctx[N_WR0 + jg] = bF * math.sin(g)
         ctx[N_WP0 + jg] = F * math.sin(g - beta)
     r_b = math.nan
@@ -486,16 +485,9 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi, n_
         fyf = ctx[N_FY0 + k]
         af = ctx[N_A] * fyf * math.cos(d)
         pf = fyf * math.cos(d - beta)
-        for jg in range(n_gamma):
-            if jg < ng:
-                wr = ctx[N_WR0 + jg]
-                wp = ctx[N_WP0 + jg]
-            else:
-                g = glo + (ghi - glo) * jg / (n_gamma - 1)
-                wr = bF * math.sin(g)
-                wp = F * math.sin(g - beta)
-            rd = (af - wr) / iz
-            pd = (pf + wp) / mV
+        for jg in range(n):
+            rd = (af - ctx[N_WR0 + jg]) / iz
+            pd = (pf + ctx[N_WP0 + jg]) / mV
             J = (rd - rdot_des) ** 2 + (w_phi * (pd - phidot_des)) ** 2
             if J < j_best:
                 j_best = J
