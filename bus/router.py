@@ -55,6 +55,8 @@ log = _log.get("router")
 
 
 RELAY_QUEUE = 20_000  # samples between the mesh and the router (~10 s of the car's traffic)
+RELAY_QUEUE_BYTES = 4 << 20  # and at most this much of them (payloads plus ~100 B of bookkeeping each)
+_ENTRY_OVERHEAD = 100  # a queued entry's tuple, bytes header and key reference, roughly
 
 
 class Relay:
@@ -63,10 +65,15 @@ class Relay:
     Outward, the mesh's Zenoh callback only appends the sample to a bounded queue; a thread of its
     own puts them on the router. So nothing the router side does (a client that does not keep up,
     this process's GIL) can hold up the callback that drains the mesh's links: the services'
-    low-latency writes to this process never wait. When the queue is full the oldest sample is
-    dropped and counted (`dropped`); the router's own queues drop rather than wait, too."""
+    low-latency writes to this process never wait. When the queue is full — `queue_size` samples or
+    `queue_bytes` of them — the oldest samples are dropped and counted (`dropped`); the router's own
+    queues drop rather than wait, too. The queue holds copies of the payloads' bytes, not Zenoh's
+    buffers (a zero-copy payload can pin the whole receive batch it arrived in), so its memory is
+    bounded by `queue_bytes` whatever arrives: measured, a starved sender thread under a flood of
+    garbage from a mesh peer grew the process by 60 MB when the queue held the samples' payloads."""
 
-    def __init__(self, mesh: zenoh.Session, router: zenoh.Session, queue_size: int = RELAY_QUEUE):
+    def __init__(self, mesh: zenoh.Session, router: zenoh.Session, queue_size: int = RELAY_QUEUE,
+                 queue_bytes: int = RELAY_QUEUE_BYTES):
         self.mesh, self.router = mesh, router
         self.out = 0
         self.inbound = 0
@@ -74,7 +81,10 @@ class Relay:
         self._out_pubs: dict[str, object] = {}
         self._in_pubs: dict[str, object] = {}
         self._lock = threading.Lock()
-        self._queue: collections.deque = collections.deque(maxlen=queue_size)
+        self._queue: collections.deque = collections.deque()
+        self._queue_size, self._queue_bytes = queue_size, queue_bytes
+        self._bytes = 0  # what the queue holds, by the entry cost below (under _qlock)
+        self._qlock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._sender = threading.Thread(target=self._send_loop, name="relay-out", daemon=True)
@@ -98,10 +108,15 @@ class Relay:
         return p
 
     def _outward(self, sample) -> None:
+        payload = sample.payload.to_bytes()
+        cost = len(payload) + _ENTRY_OVERHEAD
         q = self._queue
-        if len(q) == q.maxlen:
-            self.dropped += 1
-        q.append((str(sample.key_expr), sample.payload))
+        with self._qlock:
+            while q and (len(q) >= self._queue_size or self._bytes + cost > self._queue_bytes):
+                self._bytes -= q.popleft()[2]
+                self.dropped += 1
+            q.append((str(sample.key_expr), payload, cost))
+            self._bytes += cost
         self._wake.set()
 
     def _send_loop(self) -> None:
@@ -119,7 +134,9 @@ class Relay:
             self._wake.clear()
             while q:
                 try:
-                    key, payload = q.popleft()
+                    with self._qlock:
+                        key, payload, cost = q.popleft()
+                        self._bytes -= cost
                     # batched (not express) towards the clients: a transmit queue of 16 batches
                     # then holds hundreds of messages, and rides out a client's hiccup
                     self._pub(self.router, self._out_pubs, key, False).put(payload)

@@ -129,3 +129,82 @@ def test_make_config_is_a_zenoh_config():
         assert not s.is_closed()
     finally:
         s.close()
+
+
+class _FakeSession:
+    """Sessions for the relay without Zenoh: subscriptions are recorded, and every put blocks on
+    `gate` (a sender thread starved of the CPU, or a router that does not take the samples)."""
+
+    def __init__(self):
+        import threading
+
+        self.gate = threading.Event()
+        self.puts: list[tuple[str, bytes]] = []
+
+    def declare_subscriber(self, key, cb, **kw):  # noqa: ARG002
+        return type("Sub", (), {"undeclare": lambda self: None})()
+
+    def declare_publisher(self, key, express=True):  # noqa: ARG002
+        outer = self
+
+        class Pub:
+            def put(self, payload):
+                outer.gate.wait()
+                outer.puts.append((key, payload))
+        return Pub()
+
+
+class _FakeSample:
+    def __init__(self, key: str, payload: bytes):
+        self.key_expr = key
+        self.payload = type("P", (), {"to_bytes": lambda self: payload})()
+
+
+def test_the_relay_queue_is_bounded_in_bytes_and_drops_the_oldest_when_its_sender_is_starved():
+    """A mesh peer floods the relay while its sender is stuck: the queue never holds more than its
+    byte budget (payload copies plus their bookkeeping), drops the oldest, counts every drop, and
+    once the sender runs again delivers exactly the newest samples, in order."""
+    from driftgate.bus.router import _ENTRY_OVERHEAD, Relay
+
+    mesh, router = _FakeSession(), _FakeSession()
+    relay = Relay(mesh, router, queue_size=1000, queue_bytes=50 * (200 + _ENTRY_OVERHEAD))
+    try:
+        relay._outward(_FakeSample("drift/amg/ins/state", b"first"))  # the sender takes it and blocks in put
+        deadline = time.monotonic() + 5.0
+        while relay._queue and time.monotonic() < deadline:
+            time.sleep(0.01)
+        worst = 0
+        for i in range(500):
+            relay._outward(_FakeSample("drift/amg/ins/state", i.to_bytes(2, "big") * 100))  # 200 B
+            worst = max(worst, relay._bytes)
+        assert worst <= 50 * (200 + _ENTRY_OVERHEAD) and len(relay._queue) == 50
+        assert relay.dropped == 450
+        router.gate.set()
+        deadline = time.monotonic() + 5.0
+        while len(router.puts) < 51 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        got = [p for _, p in router.puts]
+        assert got[0] == b"first"
+        assert got[1:] == [i.to_bytes(2, "big") * 100 for i in range(450, 500)]
+        assert relay._bytes == 0 and relay.out == 51
+    finally:
+        router.gate.set()
+        relay.close()
+
+
+def test_the_relay_queue_count_bound_holds_for_small_samples():
+    from driftgate.bus.router import Relay
+
+    mesh, router = _FakeSession(), _FakeSession()
+    relay = Relay(mesh, router, queue_size=10)
+    try:
+        relay._outward(_FakeSample("drift/amg/ins/state", b"first"))
+        deadline = time.monotonic() + 5.0
+        while relay._queue and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for i in range(100):
+            relay._outward(_FakeSample("drift/amg/ins/state", bytes([i])))
+        assert len(relay._queue) == 10 and relay.dropped == 90
+    finally:
+        router.gate.set()
+        relay.close()

@@ -13,7 +13,13 @@
 
 What must hold: the estimator keeps publishing valid states (every one valid, no sequence number
 missing), the controller's deadline misses stay below 1 % of its steps, the services' memory
-stays flat, and the run writes the same log as `driftgate sim` (the garbage changed nothing)."""
+stays flat, and the run writes the same log as `driftgate sim` (the garbage changed nothing).
+
+"Flat" is a leak's test: the RSS of each process is sampled every 0.5 s, and in at least one of
+the flood's two halves (14 s each) it grows by less than 4 MiB — a leak of 290 kB/s (50 B per
+garbage message) fails in both. A single step of the allocator's high-water mark (a numba function
+loaded at its first call, a thread's first malloc arena, a transient queue) lands in one half
+only; the whole window is still held to 32 MiB."""
 
 from __future__ import annotations
 
@@ -39,6 +45,8 @@ from driftgate.simulator.up import free_udp_port
 pytestmark = pytest.mark.integration
 
 FLOOD_S = 30.0
+HALF_GROWTH_KIB = 4 * 1024  # per half of the flood, in at least one of them
+WINDOW_GROWTH_KIB = 32 * 1024
 LAPS = ["--set", "track.laps=8"]  # ~175 s simulated (60-90 s of wall time): the drift outlasts the flood
 
 
@@ -48,6 +56,40 @@ def _rss_kib(pid: int) -> int:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1])
     raise AssertionError(f"no VmRSS for {pid}")
+
+
+class _RssSampler:
+    """RSS (KiB) of each named process every `period_s`, from a thread of its own."""
+
+    def __init__(self, pids: dict[str, int], period_s: float = 0.5):
+        self.pids, self.period_s = pids, period_s
+        self.t: list[float] = []
+        self.kib: dict[str, list[int]] = {n: [] for n in pids}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        while not self._stop.is_set():
+            row = {n: _rss_kib(p) for n, p in self.pids.items()}
+            self.t.append(time.monotonic())
+            for n, v in row.items():
+                self.kib[n].append(v)
+            self._stop.wait(self.period_s)
+
+    def start(self):
+        self._thread.start()
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def at(self, name: str, t: float) -> int:
+        """The last sample at or before `t`."""
+        i = max(k for k, tk in enumerate(self.t) if tk <= t)
+        return self.kib[name][i]
+
+    def series(self, name: str, t0: float) -> list[tuple[float, int]]:
+        return [(round(tk - t0, 1), v) for tk, v in zip(self.t, self.kib[name])]
 
 
 def _garbage_pool(rng: random.Random, real: bytes) -> list[bytes]:
@@ -90,14 +132,17 @@ class _Flood:
             t.start()
 
     def _paced(self, rate_hz: float, fn):
+        # a thread that lost the CPU catches up at most 3 periods (30 ms of bursts): ten times the
+        # rates, not a hundred times them in the moment after a stall
         period = 1.0 / rate_hz
         nxt = time.monotonic()
         while not self.stop.is_set():
             fn()
             nxt += period
-            dt = nxt - time.monotonic()
-            if dt > 0:
-                time.sleep(dt)
+            now = time.monotonic()
+            nxt = max(nxt, now - 3 * period)
+            if nxt > now:
+                time.sleep(nxt - now)
 
     def _udp(self):
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -152,7 +197,7 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
     text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
     states: list[tuple[float, int, bool]] = []  # (wall, seq, valid) of every ins/state
     beats: dict[str, m.Heartbeat] = {}
-    observer = flood = None
+    observer = flood = sampler = None
     pids: dict[str, int] = {}
     window = [0.0, 0.0]
     rss: dict[str, list[int]] = {}
@@ -186,15 +231,18 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
         flood = _Flood(port, ncom_port, mesh)
         window[0] = time.monotonic()
         flood.start()
+        sampler = _RssSampler({n: pids[n] for n in ("estimator", "controller", "gateway", "router")})
+        sampler.start()
         time.sleep(2.0)  # buffers and caches settle under the load
-        rss = {n: [_rss_kib(pids[n])] for n in ("estimator", "controller", "gateway", "router")}
+        t_mem = [time.monotonic()]
         misses0 = {n: beats[n].deadline_misses for n in ("controller",) if n in beats}
         while time.monotonic() - window[0] < FLOOD_S:
             assert proc.poll() is None, text()
             time.sleep(0.5)
-        for n in rss:
-            rss[n].append(_rss_kib(pids[n]))
         window[1] = time.monotonic()
+        sampler.close()
+        t_mem += [(t_mem[0] + window[1]) / 2, window[1]]
+        rss = {n: [sampler.at(n, t) for t in t_mem] for n in sampler.pids}
         flood.close()
         flood_sent = dict(flood.sent)
         flood = None
@@ -202,6 +250,8 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
         hb_flood_end = dict(beats)
         rc = proc.wait(timeout=900)
     finally:
+        if sampler is not None:
+            sampler.close()
         if flood is not None:
             flood.close()
         stop_all(proc, list(pids.values()) or [])
@@ -227,14 +277,15 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
     assert misses < 0.01 * len(during), (misses, steps, ctl.note)
     # the services decoded the garbage that reached them and dropped it, counted
     assert hb_flood_end["gateway"].decode_errors > 1000 and hb_flood_end["controller"].decode_errors > 1000
-    # memory flat: under 8 MiB of growth in 28 s of flooding
-    for n, (a, b) in rss.items():
-        assert b - a < 8 * 1024, (n, a, b)
+    # memory flat (the module's docstring): no growth that a leak would give in both halves
+    for n, (a, mid, b) in rss.items():
+        why = (n, a, mid, b, sampler.series(n, window[0]))
+        assert min(mid - a, b - mid) < HALF_GROWTH_KIB and b - a < WINDOW_GROWTH_KIB, why
     # and nothing of it changed the drive: the log is `driftgate sim`'s
     assert_same_log(ref, out)
     summary = {"flood_s": round(secs, 1), "sent": flood_sent, "states_during": len(during),
                "controller_deadline_misses": misses, "estimator_foreign": foreign,
                "decode_errors": {n: hb_flood_end[n].decode_errors for n in ("gateway", "controller", "estimator")},
-               "rss_kib": rss}
+               "rss_kib": rss, "rss_series_kib": {n: sampler.series(n, window[0]) for n in rss}}
     (tmp_path / "flood.json").write_text(json.dumps(summary, indent=2))
     print("flood:", json.dumps(summary))
