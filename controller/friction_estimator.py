@@ -42,8 +42,16 @@ Two readings of the measurement (`mode`):
 
 r_dot comes from a first-order filtered difference of the measured yaw rate. The
 measurement is low-pass filtered and clamped to [mu_min, mu_max] times the nominal
-value, and only updated while the rear axle is sliding (|beta| above a threshold),
-where the saturation assumption holds.
+value, and only updated while the rear axle is saturated, where the saturation
+assumption holds: sliding (|beta| >= beta_min_rad, 0.25), or spinning (the rear
+wheel's longitudinal slip |kappa_r| >= kappa_min, 0.15: a drift's entry from grip,
+where the wheel spins up 20-45 % over the ground for ~0.5 s while beta is still small).
+Through the spin alone the estimate only goes down: it learns a wet patch under the
+entry ~0.3 s before beta reaches beta_min (seed 9 of figure8: the course-angle error
+at the entry's end 0.104 -> 0.090 rad), while the entry's violent transient (the
+front brake saturated, the engine's torque kick) cannot raise it — read both ways,
+the estimate rose to 1.05 on dry asphalt in seed 3's entry and that entry over-rotated
+(0.0996 -> 0.104 rad).
 """
 
 from __future__ import annotations
@@ -61,6 +69,7 @@ class FrictionEstimatorGains(msgspec.Struct, forbid_unknown_fields=True, frozen=
     min_scale: float = 0.5  # of the nominal mu_r (surfaces down to half the prior)
     max_scale: float = 1.2
     beta_min_rad: float = 0.25  # sliding rear axle only
+    kappa_min: float = 0.15  # or a spinning one: |kappa_r| at least this (0: sideslip only)
 
 
 class RearFrictionEstimator:
@@ -93,7 +102,7 @@ class RearFrictionEstimator:
         return self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0
 
     def update(self, r: float, ax: float, ay: float, V: float, beta: float, delta: float, fz_rear: float,
-               f_model: float = 0.0, brake_nm: float = 0.0, mz_model: float = 0.0) -> float:
+               f_model: float = 0.0, brake_nm: float = 0.0, mz_model: float = 0.0, kappa: float = 0.0) -> float:
         """f_model: the model's rear force magnitude [N] at the measured state (mode "scale";
         <= 0 falls back to "force"); brake_nm: the front axle's brake torque (measured); mz_model: the
         model's yaw moment of the rear longitudinal forces [Nm] at the measured state (scaled here by
@@ -105,7 +114,8 @@ class RearFrictionEstimator:
             self._rdot += dt / (dt + g.rdot_filter_s) * (raw - self._rdot)
         self._r_prev = r
         self.active = False
-        if not g.enabled or fz_rear <= 0.0 or abs(beta) < g.beta_min_rad:
+        sliding = abs(beta) >= g.beta_min_rad or (g.kappa_min > 0.0 and abs(kappa) >= g.kappa_min)
+        if not g.enabled or fz_rear <= 0.0 or not sliding:
             return self.mu
         self.active = True
         L = self.a + self.b
@@ -127,5 +137,7 @@ class RearFrictionEstimator:
         lo = g.min_scale * self.mu_nominal
         hi = g.max_scale * self.mu_nominal
         target = min(max(meas, lo), hi)
+        if abs(beta) < g.beta_min_rad:  # active through the wheel's spin only (an entry): downwards only
+            target = min(target, self.mu)
         self.mu += dt / (dt + g.time_constant_s) * (target - self.mu)
         return self.mu

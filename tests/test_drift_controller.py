@@ -149,8 +149,10 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 @pytest.mark.slow
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.605 m, Δφ 0.074
-    rad, β 0.645 rad, overshoot 0.045 rad, RMS sideslip error 0.131 rad with the path law's k_e 0.55
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.601 m, Δφ 0.074
+    rad, β 0.645 rad, overshoot 0.045 rad, RMS sideslip error 0.131 rad with the friction estimate
+    learnt downwards through the entry's wheel spin; before it 0.605 m, 0.074, 0.645, 0.045, 0.131
+    with the path law's k_e 0.55
     / k_ė 1.5 and the entry's uncorrected prediction below 0.2 rad of sideslip on the merged
     transition work and prediction-error correction; the merge before them 0.780 m, 0.079, 0.647,
     0.047, 0.131; before the prediction-error correction 0.675 m, 0.079, 0.646, 0.046, 0.116; before
@@ -171,9 +173,12 @@ def test_figure8_closed_loop_holds_the_figures_reached():
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 6's lateral error (0.788 m), seed 9's course-angle
-    error (0.104 rad, at the entry's end: the one seed above issue 9's 0.1 rad) and seed 10's
-    sideslip overshoot (0.051 rad). Before k_e 0.55 / k_ė 1.5 and the entry's uncorrected prediction
+    pinned ~10 % above what they reach: seed 6's lateral error (0.771 m), seed 3's course-angle
+    error (0.097 rad, at the entry's end), seed 9's (0.090 rad) and seed 10's sideslip overshoot
+    (0.051 rad). Before the friction estimate learnt downwards through the entry's wheel spin
+    (FrictionEstimatorGains.kappa_min) seed 6's 0.788 m, seed 9's 0.104 rad (the one seed above
+    issue 9's 0.1 rad: the entry's end on a wet patch, learnt 0.3 s late) and seed 3's 0.0996 rad;
+    learnt both ways through the spin seed 3's 0.104 rad. Before k_e 0.55 / k_ė 1.5 and the entry's uncorrected prediction
     (DriftGains.entry_correction) the merge's worst were seed 9's 1.024 m and 0.121 rad and seed
     10's 0.053 rad; before the prediction-error correction seed 12's 0.812 m and 0.056 rad and seed
     9's 0.101 rad; with the entry's 0.6 force feed-forward (entry_ff) seed 7's 0.861 m and seed 9's
@@ -185,9 +190,11 @@ def test_figure8_worst_seeds_hold_the_figures_reached():
     base = load_scenario("figure8")
     ok = lambda m: m["completed"] and not (m["spun_out"] or m["aborted"] or m["recovered"])  # noqa: E731
     m6 = run(apply_overrides(base, ["sim.seed=6"])).metrics
-    assert ok(m6) and m6["max_lateral_error_m"] <= 0.87
+    assert ok(m6) and m6["max_lateral_error_m"] <= 0.85
+    m3 = run(apply_overrides(base, ["sim.seed=3"])).metrics
+    assert ok(m3) and m3["max_heading_error_rad"] <= 0.105
     m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics
-    assert ok(m9) and m9["max_heading_error_rad"] <= 0.115
+    assert ok(m9) and m9["max_heading_error_rad"] <= 0.099
     m10 = run(apply_overrides(base, ["sim.seed=10"])).metrics
     assert ok(m10) and m10["max_sideslip_overshoot_rad"] <= 0.056
 

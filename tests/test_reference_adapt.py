@@ -148,6 +148,36 @@ def test_friction_estimator_counts_the_front_brake_force():
     assert fs.surface_scale == pytest.approx(1.0 / 0.9)
 
 
+
+def test_friction_estimator_learns_through_the_wheels_spin_downwards_only():
+    """Below beta_min the rear axle is saturated by its wheel's spin (|kappa| >= kappa_min, a drift's
+    entry from grip): the estimate is updated there, but only downwards (a wet patch is learnt
+    during the entry, the entry's transient never raises it); from beta_min on, both ways.
+    Scale mode, no filter (time_constant 0): the estimate is the measured over the model's force
+    magnitude, F_meas = hypot(F_xr, F_yr) with F_yr = a m a_y / L = 4666.67 N, F_xr = 0."""
+    g = FrictionEstimatorGains(time_constant_s=0.0, kappa_min=0.15)
+    fyr = 1.4 * 2000.0 * 5.0 / 3.0
+
+    def est(beta, kappa, f_model):
+        fe = RearFrictionEstimator(2000.0, 3000.0, 1.4, 1.6, 0.0, 0.8, g)
+        for _ in range(2):  # the first call only stores r
+            fe.update(0.5, 0.0, 5.0, 10.0, beta, 0.0, 10_000.0, f_model, 0.0, 0.0, kappa)
+        return fe
+    low, high = fyr / 0.8, fyr / 1.1  # a surface at 0.8 of the prior's, one at 1.1
+    assert not est(-0.1, 0.1, low).active and est(-0.1, 0.1, low).surface_scale == 1.0  # neither gate
+    spin_low = est(-0.1, 0.2, low)
+    assert spin_low.active and spin_low.surface_scale == pytest.approx(0.8)
+    assert est(-0.1, -0.2, low).surface_scale == pytest.approx(0.8)  # |kappa|: braking too
+    spin_high = est(-0.1, 0.2, high)
+    assert spin_high.active and spin_high.surface_scale == 1.0  # not raised through the spin
+    assert est(-0.6, 0.0, high).surface_scale == pytest.approx(1.1)  # sliding: raised
+    assert est(-0.6, 0.2, low).surface_scale == pytest.approx(0.8)
+    off = FrictionEstimatorGains(time_constant_s=0.0, kappa_min=0.0)  # 0: the sideslip gate only
+    fe = RearFrictionEstimator(2000.0, 3000.0, 1.4, 1.6, 0.0, 0.8, off)
+    for _ in range(2):
+        fe.update(0.5, 0.0, 5.0, 10.0, -0.1, 0.0, 10_000.0, low, 0.0, 0.0, 0.5)
+    assert not fe.active and fe.surface_scale == 1.0
+
 # --- the mission's table -----------------------------------------------------------------------------
 def test_the_mission_tabulates_the_drift_equilibrium_over_friction():
     mission = B.build_mission(load_scenario("circle10").mission(), cache=False)
