@@ -106,7 +106,8 @@ class RearFrictionEstimator:
         """f_model: the model's rear force magnitude [N] at the measured state (mode "scale";
         <= 0 falls back to "force"); brake_nm: the front axle's brake torque (measured); mz_model: the
         model's yaw moment of the rear longitudinal forces [Nm] at the measured state (scaled here by
-        the current surface scale)."""
+        the current surface scale); kappa: the rear wheel's longitudinal slip (the second gate,
+        `kappa_min`: below beta_min the estimate then only goes down)."""
         g = self.g
         dt = self.dt
         if self._r_prev is not None:
