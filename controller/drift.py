@@ -33,7 +33,7 @@ import numpy as np
 
 from driftgate.bus.messages import MODE_ACTIVE, MODE_SAFE_STOP, ControlCommand, InsState, VehicleFeedback
 from driftgate.vehicle.load_transfer import wheel_loads
-from driftgate.vehicle.params import C_RW, VehicleParams, pack_chassis
+from driftgate.vehicle.params import VehicleParams, pack_chassis
 from driftgate.vehicle.tire import T_VXLOW, load_tire
 
 from . import nmi
@@ -709,8 +709,8 @@ class DriftController:
             self.cp, self.tp, self.fz, self._ss, self._dr_ds, self._head, self._tail, self._head_state,
             ins.ax_mps2, ins.ay_mps2, m.s, m.dbeta_ref_ds, m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref,
             self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, k_ref)
-        vx = ins.speed_mps * math.cos(ins.beta_rad)
-        kappa_r = (self.predictor.omega_present * self.cp[C_RW] - vx) / max(abs(vx), self.v_low)
+        kappa_r = FrictionProbe.kappa_of(self.predictor.omega_present, ins.speed_mps * math.cos(ins.beta_rad),
+                                         self.vp.wheels.wheel_radius_m)
         mu_r = self.mu_est.update(
             ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
             f_model, fb.brake_torque_nm, mz_model, kappa_r,

@@ -155,6 +155,8 @@ class FrictionProbe:
 
     @staticmethod
     def kappa_of(omega: float, V: float, R: float) -> float:
+        """The rear wheel's longitudinal slip at wheel speed omega over the ground speed V along it
+        (the probe's straight: the speed; the friction estimator's drift entry: v_x = V cos beta)."""
         return (R * omega - V) / max(V, 1.0)
 
 
