@@ -115,8 +115,9 @@ class RearFrictionEstimator:
             self._rdot += dt / (dt + g.rdot_filter_s) * (raw - self._rdot)
         self._r_prev = r
         self.active = False
-        sliding = abs(beta) >= g.beta_min_rad or (g.kappa_min > 0.0 and abs(kappa) >= g.kappa_min)
-        if not g.enabled or fz_rear <= 0.0 or not sliding:
+        sliding = abs(beta) >= g.beta_min_rad
+        spinning = g.kappa_min > 0.0 and abs(kappa) >= g.kappa_min
+        if not g.enabled or fz_rear <= 0.0 or not (sliding or spinning):
             return self.mu
         self.active = True
         L = self.a + self.b
@@ -138,7 +139,7 @@ class RearFrictionEstimator:
         lo = g.min_scale * self.mu_nominal
         hi = g.max_scale * self.mu_nominal
         target = min(max(meas, lo), hi)
-        if abs(beta) < g.beta_min_rad:  # active through the wheel's spin only (an entry): downwards only
+        if not sliding:  # active through the wheel's spin only (an entry): downwards only
             target = min(target, self.mu)
         self.mu += dt / (dt + g.time_constant_s) * (target - self.mu)
         return self.mu
