@@ -43,7 +43,7 @@ import math
 import numpy as np
 from numba import njit
 
-from driftgate.vehicle.tire import mf_fy_pure
+from driftgate.vehicle.tire import N_FYC, fy_pure_at, fy_pure_coeffs, mf_fy_pure
 
 # context array ------------------------------------------------------------------
 N_A = 0
@@ -87,7 +87,9 @@ N_EDGE = N_DEGEN + 1  # the edge steering of a collapsed range (N_DEGEN 0): thet
 # scratch of nmi_solve_weighted: per thrust angle of its grid, b F sin(gamma) and F sin(gamma - beta)
 N_WR0 = N_EDGE + 1
 N_WP0 = N_WR0 + N_GRID
-N_SIZE = N_WP0 + N_GRID
+# scratch of nmi_solve: the front wheels' tyre coefficients at their loads (tire.fy_pure_coeffs), FL then FR
+N_FC0 = N_WP0 + N_GRID
+N_SIZE = N_FC0 + 2 * N_FYC
 
 
 @njit(cache=True)
@@ -130,6 +132,13 @@ def _front_force(ctx, tp, delta, theta):
 
 
 @njit(cache=True)
+def _front_force_c(ctx, tp, delta, theta):
+    """`_front_force` from the front tyres' coefficients nmi_solve stored in ctx (bit for bit)."""
+    alpha = delta - theta
+    return fy_pure_at(tp, ctx, N_FC0, alpha) + fy_pure_at(tp, ctx, N_FC0 + N_FYC, alpha)
+
+
+@njit(cache=True)
 def ts_map(ctx, tp, delta, gamma):
     """(r_dot, phi_dot) produced by inputs (delta, gamma) at the context's state."""
     fyf = front_force(ctx, tp, delta)
@@ -160,8 +169,8 @@ def _gamma_for_rdot(ctx, fyf, delta, rdot):
 @njit(cache=True)
 def _phidot_on_line(ctx, tp, delta, rdot, theta):
     """phi_dot along the line r_dot = const at steering delta (NMI3 / (m V)); nan if infeasible
-    (theta = delta_offset(ctx))."""
-    return _phidot_given_fyf(ctx, _front_force(ctx, tp, delta, theta), delta, rdot)
+    (theta = delta_offset(ctx); the front tyres' coefficients in ctx: within nmi_solve)."""
+    return _phidot_given_fyf(ctx, _front_force_c(ctx, tp, delta, theta), delta, rdot)
 
 
 @njit(cache=True)
@@ -271,6 +280,9 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out, grid_ready=False):
         out[O_STATUS] = STATUS_NO_SOLUTION
         return STATUS_NO_SOLUTION
     n = N_GRID
+    if not grid_ready:  # the front tyres' load-dependent coefficients, once per state
+        fy_pure_coeffs(tp, ctx[N_FZFL], 0.0, ctx[N_MUF], ctx, N_FC0)
+        fy_pure_coeffs(tp, ctx[N_FZFR], 0.0, ctx[N_MUF], ctx, N_FC0 + N_FYC)
     d_lo, d_hi = steering_domain(ctx)
     theta = delta_offset(ctx)  # the state's zero front slip steering angle (front_force's)
     step = (d_hi - d_lo) / (n - 1)
@@ -285,7 +297,7 @@ def nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out, grid_ready=False):
         if grid_ready:
             fyf = ctx[N_FY0 + k]
         else:
-            fyf = _front_force(ctx, tp, d, theta)
+            fyf = _front_force_c(ctx, tp, d, theta)
             ctx[N_FY0 + k] = fyf
         af = ctx[N_A] * fyf * math.cos(d)
         r_max = max(r_max, (af - ctx[N_B] * F * s_lo) / ctx[N_IZ])

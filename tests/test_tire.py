@@ -383,6 +383,23 @@ def test_free_rolling_fy_is_the_combined_fy_at_zero_slip_bit_for_bit(fz, alpha, 
     assert (fy == want and math.copysign(1.0, fy) == math.copysign(1.0, want)) or (math.isnan(fy) and math.isnan(want))
 
 
+@settings(max_examples=300, deadline=None)
+@given(fz=st.one_of(st.floats(-100.0, 12000.0), st.sampled_from([0.0, 1e-12])),
+       alphas=st.lists(st.one_of(st.floats(-3.0, 3.0), st.sampled_from([0.0, -0.0])), min_size=1, max_size=8),
+       gamma=st.sampled_from([0.0, -0.0, 0.02, -0.05]), mu=st.floats(-0.1, 1.5), sym=st.booleans())
+def test_fy_pure_split_in_load_and_slip_is_mf_fy_pure_bit_for_bit(fz, alphas, gamma, mu, sym):
+    """fy_pure_coeffs + fy_pure_at (the NMI's steering grid: one load, many slip angles) compute
+    exactly mf_fy_pure, the sign of a zero force included, at an offset into a shared array."""
+    tp = _SYM if sym else _ASYM
+    c = np.full(3 * T.N_FYC, np.nan)
+    T.fy_pure_coeffs(tp, fz, gamma, mu, c, T.N_FYC)
+    for a in alphas:
+        fy = T.fy_pure_at(tp, c, T.N_FYC, a)
+        want = T.mf_fy_pure(tp, fz, a, gamma, mu)
+        assert fy == want and math.copysign(1.0, fy) == math.copysign(1.0, want)
+    assert np.isnan(c[:T.N_FYC]).all() and np.isnan(c[2 * T.N_FYC:]).all()  # nothing outside its slots
+
+
 def test_load_tire_packs_each_file_once_and_hands_out_copies(tmp_path):
     import msgspec
 

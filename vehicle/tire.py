@@ -83,6 +83,9 @@ __all__ = [
     "mf_fx_fy",
     "mf_fx_pure",
     "mf_fy_pure",
+    "fy_pure_coeffs",
+    "fy_pure_at",
+    "N_FYC",
     "mf_peak_fx",
     "mf_peak_fy",
     "mf_cornering_stiffness",
@@ -695,6 +698,71 @@ def mf_fy_pure(tp, fz, alpha, gamma, mu):
     g = _clamp(tp[T_GAMMA_SIGN] * gamma, tp[T_CAMMIN], tp[T_CAMMAX])
     fy0, _ = _fy0(tp, fz, dfz, a, g, mu)
     return tp[T_FY_SIGN] * fy0
+
+
+# `mf_fy_pure` at one load for many slip angles (the NMI's steering grid): the load's coefficients
+# once (`fy_pure_coeffs`), then each slip angle (`fy_pure_at`), the same operations in the same
+# order: bit for bit `mf_fy_pure`
+FYC_MODE = 0  # 0: no load (force 0), 1: no grip (force SVy), 2: the Magic Formula
+FYC_SH1 = 1  # the slip-angle shifts (PHY1 + PHY2 dfz) LHY and PHY3 gamma_y, added in this order
+FYC_SH2 = 2
+FYC_SVY = 3
+FYC_DY = 4
+FYC_CY = 5
+FYC_BY = 6
+FYC_EY_POS = 7  # E_y for a shifted slip angle > 0, < 0 and = 0
+FYC_EY_NEG = 8
+FYC_EY_ZERO = 9
+N_FYC = 10
+
+
+@njit(cache=True, fastmath=False)
+def _ey_at(tp, dfz, gy, sgn):
+    ey = (tp[T_PEY1] + tp[T_PEY2] * dfz) * (1.0 - (tp[T_PEY3] + tp[T_PEY4] * gy) * sgn) * tp[T_LEY]
+    return 1.0 if ey > 1.0 else ey
+
+
+@njit(cache=True, fastmath=False)
+def fy_pure_coeffs(tp, fz, gamma, mu, c, o):
+    """The load-dependent part of `mf_fy_pure(tp, fz, ., gamma, mu)` into c[o:o + N_FYC]."""
+    c[o + FYC_MODE] = 0.0
+    if fz <= 0.0:
+        return
+    if mu < 0.0:
+        mu = 0.0
+    dfz = (fz - tp[T_FZ0P]) * tp[T_INV_FZ0P]
+    g = _clamp(tp[T_GAMMA_SIGN] * gamma, tp[T_CAMMIN], tp[T_CAMMAX])
+    gy = g * tp[T_LGAY]
+    c[o + FYC_SH1] = (tp[T_PHY1] + tp[T_PHY2] * dfz) * tp[T_LHY]
+    c[o + FYC_SH2] = tp[T_PHY3] * gy
+    c[o + FYC_SVY] = fz * ((tp[T_PVY1] + tp[T_PVY2] * dfz) * tp[T_LVY]
+                           + (tp[T_PVY3] + tp[T_PVY4] * dfz) * gy) * tp[T_LMUY] * mu
+    dy = _muy(tp, dfz, g, mu) * fz
+    if dy < _D_MIN:
+        c[o + FYC_MODE] = 1.0
+        return
+    cy = tp[T_PCY1] * tp[T_LCY]
+    c[o + FYC_MODE] = 2.0
+    c[o + FYC_DY] = dy
+    c[o + FYC_CY] = cy
+    c[o + FYC_BY] = _kya_file(tp, fz, g) / (cy * dy)
+    c[o + FYC_EY_POS] = _ey_at(tp, dfz, gy, 1.0)
+    c[o + FYC_EY_NEG] = _ey_at(tp, dfz, gy, -1.0)
+    c[o + FYC_EY_ZERO] = _ey_at(tp, dfz, gy, 0.0)
+
+
+@njit(cache=True, fastmath=False)
+def fy_pure_at(tp, c, o, alpha):
+    """`mf_fy_pure` at slip angle alpha from the coefficients `fy_pure_coeffs` wrote at c[o:]."""
+    mode = c[o + FYC_MODE]
+    if mode == 0.0:
+        return 0.0
+    if mode == 1.0:
+        return tp[T_FY_SIGN] * c[o + FYC_SVY]
+    a = _clamp(tp[T_ALPHA_SIGN] * alpha, tp[T_ALPMIN], tp[T_ALPMAX])
+    ay = a + c[o + FYC_SH1] + c[o + FYC_SH2]
+    ey = c[o + FYC_EY_POS] if ay > 0.0 else (c[o + FYC_EY_NEG] if ay < 0.0 else c[o + FYC_EY_ZERO])
+    return tp[T_FY_SIGN] * (_mf(c[o + FYC_BY], c[o + FYC_CY], c[o + FYC_DY], ey, ay) + c[o + FYC_SVY])
 
 
 @njit(cache=True, fastmath=False)
