@@ -74,6 +74,7 @@ T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi
 N_TAIL = 26
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
+_DRIFTING = frozenset((Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT))  # the drift modes (the NMI's)
 
 
 @njit(cache=True)
@@ -562,17 +563,16 @@ class DriftController:
             ins.ax_mps2, ins.ay_mps2, self.ref_adapt.mu_predictor,
         )
         self.x_pred[:] = xp
-        r, beta, V = float(xp[P_R]), float(xp[P_BETA]), float(xp[P_V])
-        omega = float(xp[P_OMEGA])
-        psi = float(xp[P_PSI])
+        xs = xp.tolist()
+        r, beta, V, omega, psi = xs[P_R], xs[P_BETA], xs[P_V], xs[P_OMEGA], xs[P_PSI]
         moving = ins.speed_mps > 0.5
         course = psi + beta if moving else ins.psi_rad
-        m = self.matcher.update(float(xp[P_X]), float(xp[P_Y]), course)
+        m = self.matcher.update(xs[P_X], xs[P_Y], course)
         self.last_match = m
 
         self._update_mode(ins, m, stale, t, V)
         self.mu_est.active = False  # set by this period's update (in the drift modes only)
-        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT):
+        if self.mode in _DRIFTING:
             delta, tau, brake = self._drift_step(ins, fb, m, r, beta, V, omega)
             # the NMI's infeasibility counts once the drift is established: initiating it from grip
             # (DRIFT_ENTRY) starts outside the tangent space by nature
@@ -608,7 +608,7 @@ class DriftController:
         g = self.g
         if self.mode == Mode.ABORT:
             return
-        drifting = self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT)
+        drifting = self.mode in _DRIFTING
         if stale and self.mode != Mode.STANDSTILL:
             self.mode = Mode.ABORT
             return
@@ -645,7 +645,7 @@ class DriftController:
         # out of the drift phase past its start (not a wobble of the matched s back across the entry's
         # first point: with noisy poses it went back 5 cm one period after the entry began, and the
         # drift was given up for the return)
-        if self.mode in (Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT) and not m.in_drift and m.s > self._s_entry:
+        if self.mode in _DRIFTING and not m.in_drift and m.s > self._s_entry:
             self.mode = Mode.RETURN
         if self.mode == Mode.RETURN and m.progress_done and ins.speed_mps < 0.3:
             self.mode = Mode.STOP

@@ -455,6 +455,13 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     return omega_present
 
 
+@njit(cache=True)
+def _push_pair(cmd_bank, delta_cmd, tau_cmd):
+    """`push_command`'s two delay lines in one call."""
+    act.delay_push_pop(cmd_bank[0], delta_cmd, 0)
+    act.delay_push_pop(cmd_bank[1], tau_cmd, 0)
+
+
 def _whole_steps(value_s: float, dt: float, name: str) -> int:
     if not math.isfinite(value_s) or value_s < 0.0:
         raise ValueError(f"{name} must be a finite number >= 0 s, got {value_s!r}")
@@ -547,8 +554,7 @@ class Predictor:
 
     def push_command(self, delta_cmd: float, tau_cmd: float) -> None:
         """Record the command the controller just issued (once per step, after predict)."""
-        act.delay_push_pop(self._cmd[0], float(delta_cmd), 0)
-        act.delay_push_pop(self._cmd[1], float(tau_cmd), 0)
+        _push_pair(self._cmd, float(delta_cmd), float(tau_cmd))
 
     def command_in_force(self, j: int) -> tuple[float, float]:
         """(delta_cmd, tau_cmd) the prediction uses over step j (diagnostics, tests)."""

@@ -43,6 +43,8 @@ floats).
 
 from __future__ import annotations
 
+import math
+
 import msgspec
 
 
@@ -110,6 +112,8 @@ class ReferenceAdapter:
         self.mu_grid = tuple(float(v) for v in mu_grid) if ok else ()
         self.v_grid = tuple(float(v) for v in v_grid) if ok else ()
         self.v_prior = self.v_eq(self.mu_prior)
+        self._scale_at = math.nan  # `scale`'s last argument and value
+        self._scale = 1.0
         self.reset()
 
     def reset(self) -> None:
@@ -136,8 +140,12 @@ class ReferenceAdapter:
         return max(mu, 1e-6) ** 0.5
 
     def scale(self, mu: float) -> float:
-        """k(mu) = V_eq(mu) / V_eq(mu_prior)."""
-        return self.v_eq(mu) / self.v_prior if self.v_prior > 0.0 else 1.0
+        """k(mu) = V_eq(mu) / V_eq(mu_prior) (the last one kept: the plan stands still most periods)."""
+        if mu == self._scale_at:
+            return self._scale
+        k = self.v_eq(mu) / self.v_prior if self.v_prior > 0.0 else 1.0
+        self._scale_at, self._scale = mu, k
+        return k
 
     def update(self, mu_hat: float, measuring: bool) -> float:
         """One control period: the estimate mu_hat (surface friction, the plant's units), whether
