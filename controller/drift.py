@@ -74,6 +74,7 @@ T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi
 N_TAIL = 26
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
+OMEGA_DES_BRACKET = 1.0  # [rad/s] half-width of the slip mapping's first bracket around the previous omega_des
 _DRIFTING = frozenset((Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT))  # the drift modes (the NMI's)
 
 
@@ -194,7 +195,9 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     gamma = sol[nmi.O_GAMMA] if status != nmi.STATUS_NO_SOLUTION else 0.5 * (glo + ghi)
     fxr = sol[nmi.O_FXR] if status != nmi.STATUS_NO_SOLUTION else 0.0
     if use_mf:
-        omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        # searched first next to the previous period's answer (the same root, fewer tyre evaluations)
+        omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low,
+                                 st[S_PREV] if st[S_PREV_OK] != 0.0 else -1.0, OMEGA_DES_BRACKET)
     else:
         omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, fz[2], fz[3])
     dt = 0.01

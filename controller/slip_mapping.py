@@ -132,12 +132,27 @@ def omega_range_mf(V, beta, R, t_rear, r, v_low):
 
 
 @njit(cache=True)
-def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low, w_guess=-1.0, dw=0.0):
     """Rear-axle speed whose MF force direction is gamma_des. The angle falls
     monotonically with wheel speed on the driving branch, so the root is bracketed by
     the free-rolling and the KAPPA_MAX speeds; the Illinois variant of regula falsi
-    converges superlinearly (typically 5-7 evaluations) and never leaves the bracket."""
+    converges superlinearly (typically 5-7 evaluations) and never leaves the bracket.
+
+    w_guess, dw > 0: the root is first looked for in [w_guess - dw, w_guess + dw] (within the
+    range; the previous period's answer, a drift's wheel speed moves little in 10 ms): where that
+    bracket holds it, the same root to the same tolerance in 2-4 evaluations; where it does not, the
+    whole range as without a guess."""
     lo, hi = omega_range_mf(V, beta, R, t_rear, r, v_low)
+    if dw > 0.0 and lo < w_guess < hi:
+        a = max(w_guess - dw, lo)
+        c = min(w_guess + dw, hi)
+        g_a, _ = rear_force_angle(a, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+        g_c, _ = rear_force_angle(c, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+        sgn = 1.0 if g_a >= g_c else -1.0
+        f_a = sgn * (g_a - gamma_des)
+        f_c = sgn * (g_c - gamma_des)
+        if f_a > 0.0 > f_c:
+            return _illinois(gamma_des, sgn, a, c, f_a, f_c, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
     g_lo, _ = rear_force_angle(lo, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
     g_hi, _ = rear_force_angle(hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
     # orientation: for a CCW drift gamma > 0 and it decreases with omega; CW mirrored
@@ -148,6 +163,12 @@ def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_lo
         return lo
     if f_hi >= 0.0:
         return hi
+    return _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+
+
+@njit(cache=True)
+def _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+    """`omega_des_mf`'s root in the bracket [lo, hi] (f_lo > 0 > f_hi, f = sgn (gamma - gamma_des))."""
     side = 0
     w = 0.5 * (lo + hi)
     for _ in range(60):

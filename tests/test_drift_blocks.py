@@ -383,6 +383,29 @@ def test_mf_slip_mapping_inverts_the_rear_force_direction(world):
     assert w == pytest.approx(eq.wheel_speed_radps, rel=1e-4)
 
 
+def test_mf_slip_mapping_from_a_guess_finds_the_same_root(world):
+    """omega_des_mf with the previous period's answer as a guess: the bracket around it when it holds
+    the root, the whole range when it does not (a far guess, one outside the range, a target beyond
+    the range's angles): the same wheel speed to the solve's tolerance."""
+    from driftgate.controller.slip_mapping import omega_des_mf, omega_range_mf, rear_force_angle
+
+    vp, cp, tp, eq = world
+    V, beta, r = eq.speed_mps, eq.beta_rad, eq.yaw_rate_radps
+    b, t, R = vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m, vp.wheels.wheel_radius_m
+    lo, hi = omega_range_mf(V, beta, R, t, r, 1.0)
+    for fzl, fzr in ((5000.0, 5000.0), (3000.0, 7000.0)):
+        for gamma in (0.5, 0.8, 1.1, -0.5, 3.0):
+            w0 = omega_des_mf(gamma, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
+            for guess in (w0, w0 + 0.4, w0 - 0.9, w0 + 5.0, lo - 1.0, hi + 1.0, -1.0):
+                w = omega_des_mf(gamma, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0, guess, 1.0)
+                assert w == pytest.approx(w0, abs=2e-6)
+                if lo < w0 < hi:
+                    assert rear_force_angle(w, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)[0] == pytest.approx(gamma, abs=1e-7)
+    # without a guess (dw = 0) the function is the cold solve itself
+    assert omega_des_mf(0.8, V, beta, r, b, t, R, 5000.0, 5000.0, tp, 1.0, 1.0, 30.0, 0.0) == \
+        omega_des_mf(0.8, V, beta, r, b, t, R, 5000.0, 5000.0, tp, 1.0, 1.0)
+
+
 def test_mf_rear_force_magnitude_at_the_equilibrium_is_the_friction_circle(world):
     """rear_force="mf": the NMI's rear force magnitude is the MF rear axle's at the state;
     at the drift equilibrium (surface scale 1) it is the equilibrium's |F_r|, so the NMI
