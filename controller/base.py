@@ -99,7 +99,8 @@ def make_controller(mission: "Mission") -> ControllerCore:
             vp = ideal_actuator_model(vp)
         return DriftController(
             vp, mission.traj, predictor=c.predictor, brake=c.brake, dw_constraint=c.dw_constraint,
-            horizon_s=c.horizon_s, extra_latency_s=c.extra_latency_s, mu_model=c.mu_model,
+            horizon_s=c.horizon_s, predictor_step=c.predictor_step, extra_latency_s=c.extra_latency_s,
+            mu_model=c.mu_model,
             mu_r=mission.rear_friction, grip_mu=mc.track.grip_mu, recovery=c.recovery,
             adapt_reference=c.adapt_reference, mu_start=c.mu_launch if c.surface == "unknown" else None,
             mu_speed=mission.mu_speed,

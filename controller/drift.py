@@ -380,6 +380,7 @@ class DriftController:
         brake: bool = True,
         dw_constraint: bool = True,
         horizon_s: float = 0.20,  # ControllerConfig.horizon_s has why
+        predictor_step: str = "adaptive",  # ControllerConfig.predictor_step
         extra_latency_s: float = 0.0,
         mu_model: float = 1.0,
         mu_r: float | None = None,
@@ -415,7 +416,10 @@ class DriftController:
         self.matcher = PathMatcher(traj)
         self.stanley = StanleyController(vp)
         self.latency_schedule = latency_schedule(self.g.latency, extra_latency_s, self.g.prediction_correction)
+        if predictor_step not in ("adaptive", "fixed"):
+            raise ValueError(f"predictor_step={predictor_step!r}: expected 'adaptive' or 'fixed'")
         self.predictor = Predictor(vp, horizon_s=horizon_s, extra_latency_s=extra_latency_s, enabled=predictor,
+                                   adaptive_step=predictor_step == "adaptive",
                                    correction_s=self.g.latency.correction_filter_s,
                                    correction_gain=self.latency_schedule.correction_gain)
         # the entry's share of the correction (DriftGains.entry_correction) at the car's own dead

@@ -72,6 +72,26 @@ disturbance, as in the paper), the friction map (one mu for all wheels).
 Integration: Heun's method (explicit trapezoidal RK2): k1 = f(x), k2 = f(x + h k1),
 x+ = x + h/2 (k1 + k2), h = dt = 10 ms, commands held over each step.
 
+Adaptive step (`Predictor(adaptive_step=True)`, the drift controller's default,
+`controller.predictor_step`): where the model allows it, one Heun step spans two samples,
+k1 = f(x, u_j), k2 = f(x + 2h k1, u_j+1), x+ = x + h (k1 + k2) (the trapezoid over the two held
+commands), and the skipped sample's row of `horizon` is interpolated. What limits the step is the
+rear axle's speed: through a gripping tyre's slip stiffness, -d omega'/d omega = R^2 dF_x/dkappa /
+(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (and 500-1800 /s near standstill),
+beyond Heun's stability limit at 2h = 20 ms (|z| <= 2); once the axle spins past its force peak
+(the drift) it is 5-75 /s, and every other mode of the model is slower (the load transfer's
+1/T_lt = 17 /s, the steering's PT2 |lambda| = 17.7 /s, the engine's 1/T = 11 /s; the fastest,
+the steering's rate state while its rate limit binds, 2 zeta omega_n + k_aw = 71.5 /s:
+`actuator_stiffness`). So the stiffness (`wheel_stiffness`, one more rear-axle evaluation) is
+checked at the horizon's start and at its middle, and the step is doubled where 2h x it <=
+STIFF_LIMIT = 1.6; a model whose actuators are too fast for that (the latency sweep's ideal ones:
+the engine's T = 10 ms, 100 /s) keeps the fixed step everywhere. Measured on the figure-eight's recorded drift against
+the fixed step (same inputs, open loop): yaw rate within 0.0023 rad/s, sideslip within 0.0003 rad
+and the wheel speed within 0.09 rad/s (p99), for 20 evaluations of the model and two of its rear
+axle instead of 40; the model's own
+error over the horizon is ~10x that (0.023 rad of sideslip, 0.045 rad/s of yaw rate, see
+LatencyScheduleGains in drift.py).
+
 Command history and dead times
 ------------------------------
 `push_command(delta_cmd, tau_cmd)` after each controller step stores the command in a delay
@@ -151,7 +171,8 @@ __all__ = [
     "P_R", "P_BETA", "P_V", "P_OMEGA", "P_X", "P_Y", "P_PSI", "P_DELTA", "P_TAU", "N_P",
     "P_DELTA_DOT", "P_AX", "P_AY", "N_PI",
     "F_FZ0", "F_FX0", "F_FY0", "F_KAPPA0", "F_ALPHA0", "F_AX", "F_AY", "N_F",
-    "Predictor", "f_dyn", "heun_step", "predict_core", "omega_dot",
+    "Predictor", "f_dyn", "heun_step", "heun_finish", "predict_core", "omega_dot", "wheel_stiffness",
+    "actuator_stiffness", "STIFF_LIMIT",
 ]
 
 # --- predicted state X ----------------------------------------------------------------
@@ -189,6 +210,11 @@ N_F = 22
 M_R, M_BETA, M_V, M_OMEGA, M_X, M_Y, M_PSI, M_DELTA, M_TAU, M_AX, M_AY = range(11)
 N_M = 11
 
+# the adaptive step: two samples (2 h) per Heun step where 2 h x the wheel-speed mode's stiffness
+# (`wheel_stiffness`) is at most this; Heun's method is stable on the negative real axis to 2 (the
+# factor 1 + z + z^2 / 2 at z = -1.6 is 0.68: damped, not oscillating in sign)
+STIFF_LIMIT = 1.6
+
 # --- pre-predictor history row ------------------------------------------------------------
 H_R, H_BETA, H_V, H_DELTA, H_AX, H_AY, H_TAU = range(7)
 N_H = 7
@@ -197,7 +223,8 @@ N_H = 7
 I_HEAD = 0
 I_COUNT = 1
 I_OBS_VALID = 2
-N_I = 3
+I_NFEV = 3  # f_dyn evaluations of the last prediction's horizon
+N_I = 4
 # steering observer floats: previous measured delta, its estimated rate
 O_DELTA = 0
 O_DELTA_DOT = 1
@@ -328,8 +355,15 @@ def f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, dx, f):
 @njit(cache=True)
 def heun_step(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f):
     """One Heun (explicit trapezoidal RK2) step of size h in place on x."""
-    n = x.shape[0]
     f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, k1, f)
+    heun_finish(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
+
+
+@njit(cache=True)
+def heun_finish(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f):
+    """`heun_step` with k1 = f_dyn(x) already evaluated: its second stage (with the commands given)
+    and the update."""
+    n = x.shape[0]
     for i in range(n):
         xt[i] = x[i] + h * k1[i]
     f_dyn(xt, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, k2, f)
@@ -385,13 +419,45 @@ def _correct(horizon, n, past, corr, cmeta, corr_a, corr_gain, corr_scale, out):
 
 
 @njit(cache=True)
+def _command_at(cmd_bank, n_delta, n_tau, j):
+    """(delta_cmd, tau_cmd) in force over horizon sample j (module docstring: the command issued
+    N - j steps before now while there is one, then the newest)."""
+    kd = n_delta - 1 - j
+    kt = n_tau - 1 - j
+    return act.delay_peek(cmd_bank[0], kd if kd > 0 else 0), act.delay_peek(cmd_bank[1], kt if kt > 0 else 0)
+
+
+@njit(cache=True)
+def wheel_stiffness(cp, tp, x, dx, mu, f):
+    """-d omega' / d omega [1/s] at state x (dx = f_dyn(x), f scratch): how stiff the rear axle's
+    speed is through its tyres' longitudinal slip stiffness (R^2 dF_x/dkappa / (I_r |v_x|) for a
+    gripping tyre, near 0 or below once the axle spins past its force peak). A one-sided
+    difference over 0.1 % of omega (at least 1e-3 rad/s), the loads and the other states held."""
+    w = x[P_OMEGA]
+    eps = 1e-3 * max(abs(w), 1.0)
+    w2 = omega_dot(cp, tp, x[P_R], x[P_BETA], x[P_V], w + eps, x[P_DELTA], x[P_AX], x[P_AY], x[P_TAU], mu, f)
+    return -(w2 - dx[P_OMEGA]) / eps
+
+
+def actuator_stiffness(cp: np.ndarray, sp: np.ndarray, ep: np.ndarray) -> float:
+    """The fastest of the model's modes besides the wheel speed's [1/s]: the steering PT2's
+    natural frequency, its rate state's 2 zeta omega_n + k_aw while the rate limit binds and 1 /
+    t_stop at the lock (the numerical anti-windup and end stop, `actuators._pt2_limited`), the
+    engine's 1 / T and the load transfer's 1 / T_lt."""
+    wn, zeta = sp[act.S_WN], sp[act.S_ZETA]
+    return float(max(wn, 2.0 * zeta * wn + sp[act.S_AW], 1.0 / sp[act.S_STOP_T], 1.0 / ep[act.E_T],
+                     1.0 / cp[C_TAU_LT]))
+
+
+@njit(cache=True)
 def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
                  cmd_bank, hist, meta, obs, cp, tp, sp, ep, horizon, xi, k1, k2, xt, f,
-                 past, corr, cmeta, corr_a, corr_gain, corr_scale, out):
+                 past, corr, cmeta, corr_a, corr_gain, corr_scale, out, stiff_limit=0.0):
     """One predictor call. meas: M_* vector (omega = delayed measurement). Writes horizon
     (n_steps+1, N_P), the prediction returned to the controller into out (N_P: the horizon's last
     row, with the prediction-error correction when corr_gain != 0; `_correct`) and returns
-    omega_present. Allocation-free."""
+    omega_present; stiff_limit > 0: the adaptive step (module docstring), the f_dyn evaluations in
+    meta[I_NFEV]. Allocation-free."""
     # 1) record the present state for the omega pre-predictor
     cap = hist.shape[0]
     head = meta[I_HEAD]
@@ -423,6 +489,7 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     obs[O_DELTA_DOT] = delta_dot0
     meta[I_OBS_VALID] = 1
 
+    meta[I_NFEV] = 0
     if not enabled:
         for i in range(N_P):
             horizon[0, i] = meas[i]
@@ -441,14 +508,33 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     xi[P_AY] = meas[M_AY]
     for i in range(N_P):
         horizon[0, i] = xi[i]
-    for j in range(n_steps):
-        kd = n_delta - 1 - j
-        kt = n_tau - 1 - j
-        u_d = act.delay_peek(cmd_bank[0], kd if kd > 0 else 0)
-        u_t = act.delay_peek(cmd_bank[1], kt if kt > 0 else 0)
-        heun_step(xi, u_d, u_t, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
-        for i in range(N_P):
-            horizon[j + 1, i] = xi[i]
+    nfev = 0
+    j = 0
+    check = 0  # the horizon sample at which the wheel-speed mode's stiffness is (next) checked
+    wide = False
+    while j < n_steps:
+        u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j)
+        f_dyn(xi, u_d, u_t, mu, cp, tp, sp, ep, k1, f)
+        nfev += 1
+        if stiff_limit > 0.0 and j >= check:
+            wide = 2.0 * h * wheel_stiffness(cp, tp, xi, k1, mu, f) <= stiff_limit
+            check = j + n_steps // 2 if j == 0 else n_steps
+        if wide and j + 2 <= n_steps:
+            # one Heun step over two samples: the second stage at its end, with the command in force
+            # over the second sample (the trapezoid over both held commands)
+            u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j + 1)
+            heun_finish(xi, u_d, u_t, mu, 2.0 * h, cp, tp, sp, ep, k1, k2, xt, f)
+            for i in range(N_P):
+                horizon[j + 2, i] = xi[i]
+                horizon[j + 1, i] = 0.5 * (horizon[j, i] + xi[i])  # the skipped sample: interpolated
+            j += 2
+        else:
+            heun_finish(xi, u_d, u_t, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
+            for i in range(N_P):
+                horizon[j + 1, i] = xi[i]
+            j += 1
+        nfev += 1
+    meta[I_NFEV] = nfev
     for i in range(N_P):
         out[i] = horizon[n_steps, i]
     _correct(horizon, n_steps, past, corr, cmeta, corr_a, corr_gain, corr_scale, out)
@@ -490,6 +576,7 @@ class Predictor:
         enabled: bool = True,
         correction_s: float = 0.0,
         correction_gain: float = 0.0,
+        adaptive_step: bool = False,
     ):
         if not (math.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be a positive finite number, got {dt!r}")
@@ -505,6 +592,11 @@ class Predictor:
         self.cp = pack_chassis(vp, rolling_resistance=rolling_resistance(self.tp))
         self.sp = act.pack_steering(vp, self.dt)
         self.ep = act.pack_engine(vp)
+        # the adaptive step (module docstring): two samples per Heun step where the wheel-speed mode
+        # allows it, if the actuators' and the load transfer's modes always do; 0: one sample per step
+        self.actuator_stiffness = actuator_stiffness(self.cp, self.sp, self.ep)
+        self.stiff_limit = STIFF_LIMIT if (
+            adaptive_step and 2.0 * self.dt * self.actuator_stiffness <= STIFF_LIMIT) else 0.0
         extra = act.delay_steps_py(extra_latency_s, self.dt)
         self.n_delta = int(act.delay_steps_py(self.sp[act.S_DEAD], self.dt) + extra)
         self.n_tau = int(act.delay_steps_py(self.ep[act.E_DEAD], self.dt) + extra)
@@ -552,6 +644,11 @@ class Predictor:
         self.correction[:] = 0.0
         self._cmeta[:] = 0
 
+    @property
+    def evaluations(self) -> int:
+        """The f_dyn evaluations of the last prediction's horizon (2 n_steps with fixed steps)."""
+        return int(self._meta[I_NFEV])
+
     def push_command(self, delta_cmd: float, tau_cmd: float) -> None:
         """Record the command the controller just issued (once per step, after predict)."""
         _push_pair(self._cmd, float(delta_cmd), float(tau_cmd))
@@ -586,7 +683,7 @@ class Predictor:
             self._cmd, self._hist, self._meta, self._obs, self.cp, self.tp, self.sp, self.ep,
             self.horizon, self._xi, self._k1, self._k2, self._xt, self._f,
             self._past, self.correction, self._cmeta, self.correction_a, self.correction_gain,
-            float(self.correction_scale), out,
+            float(self.correction_scale), out, self.stiff_limit,
         ))
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]

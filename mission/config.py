@@ -53,6 +53,11 @@ class ControllerConfig(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     # at 200 ms, near the mean of the steering's 140 and the engine's 280 ms latency (the paper's rule:
     # the horizon approximates the mean actuator latency); README "What moved" has the grid
     horizon_s: float = 0.20
+    # the predictor's integration (controller/predictor.py "Adaptive step"): "adaptive" spans two
+    # 10 ms samples per Heun step where the rear axle's speed is not stiff (the drift: 20 model
+    # evaluations a step and two of its rear axle instead of 40; a model with the latency sweep's
+    # ideal actuators keeps the fixed step), "fixed" one sample per step everywhere
+    predictor_step: Literal["adaptive", "fixed"] = "adaptive"
     mu_model: float = 1.0  # friction the controller assumes (a prior: the estimate takes over)
     # the friction-adaptive reference (controller/reference_adapt.py): V_ref re-planned from the
     # controller's own friction estimate

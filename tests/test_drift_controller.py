@@ -148,9 +148,27 @@ def test_friction_estimate_as_a_surface_scale_against_the_model_force():
 
 
 @pytest.mark.slow
+def test_predictor_step_setting_reaches_the_predictor(world):
+    """controller.predictor_step: "adaptive" (the default) doubles the predictor's step where the
+    wheel-speed mode allows it, "fixed" keeps every 10 ms step; anything else is refused."""
+    from driftgate.controller import predictor as P
+    from driftgate.controller.drift import DriftController
+
+    sc, w = world
+    assert make_controller(w.mission).predictor.stiff_limit == P.STIFF_LIMIT
+    fixed = build_world(apply_overrides(sc, ["controller.predictor_step=fixed"]))
+    assert make_controller(fixed.mission).predictor.stiff_limit == 0.0
+    with pytest.raises(Exception):
+        apply_overrides(sc, ["controller.predictor_step=coarse"])
+    with pytest.raises(ValueError, match="predictor_step"):
+        DriftController(w.mission.vp_model, w.mission.traj, predictor_step="coarse")
+
+
 def test_figure8_closed_loop_holds_the_figures_reached():
-    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.601 m, Δφ 0.074
-    rad, β 0.645 rad, overshoot 0.045 rad, RMS sideslip error 0.131 rad with the friction estimate
+    """Seed 0 of the default figure-eight, pinned ~10 % above what it reaches (e 0.602 m, Δφ 0.074
+    rad, β 0.645 rad, overshoot 0.045 rad, RMS sideslip error 0.131 rad with the predictor's adaptive
+    step and the slip mapping searched from its previous answer; before them 0.601 m, 0.074, 0.645,
+    0.045, 0.131 with the friction estimate
     learnt downwards through the entry's wheel spin; before it 0.605 m, 0.074, 0.645, 0.045, 0.131
     with the path law's k_e 0.55
     / k_ė 1.5 and the entry's uncorrected prediction below 0.2 rad of sideslip on the merged
@@ -173,9 +191,11 @@ def test_figure8_closed_loop_holds_the_figures_reached():
 @pytest.mark.slow
 def test_figure8_worst_seeds_hold_the_figures_reached():
     """The worst of seeds 0-15 (README Table I: `driftgate sweep --scenario figure8 --seeds 16`),
-    pinned ~10 % above what they reach: seed 6's lateral error (0.771 m), seed 3's course-angle
+    pinned ~10 % above what they reach: seed 11's lateral error (0.801 m), seed 3's course-angle
     error (0.097 rad, at the entry's end), seed 9's (0.090 rad) and seed 10's sideslip overshoot
-    (0.051 rad). Before the friction estimate learnt downwards through the entry's wheel spin
+    (0.052 rad), with the predictor's adaptive step and the slip mapping searched from its previous
+    answer; before them seed 6's 0.771 m (now 0.762 m; seed 11 0.747 m), seed 3's 0.097, seed 9's
+    0.090 and seed 10's 0.051 rad. Before the friction estimate learnt downwards through the entry's wheel spin
     (FrictionEstimatorGains.kappa_min) seed 6's 0.788 m, seed 9's 0.104 rad (the one seed above
     issue 9's 0.1 rad: the entry's end on a wet patch, learnt 0.3 s late) and seed 3's 0.0996 rad;
     learnt both ways through the spin seed 3's 0.104 rad. Before k_e 0.55 / k_ė 1.5 and the entry's uncorrected prediction
@@ -189,8 +209,8 @@ def test_figure8_worst_seeds_hold_the_figures_reached():
     rad/s sideslip-integral clamp 1.672 m, 0.142 rad and 0.107 rad."""
     base = load_scenario("figure8")
     ok = lambda m: m["completed"] and not (m["spun_out"] or m["aborted"] or m["recovered"])  # noqa: E731
-    m6 = run(apply_overrides(base, ["sim.seed=6"])).metrics
-    assert ok(m6) and m6["max_lateral_error_m"] <= 0.85
+    m11 = run(apply_overrides(base, ["sim.seed=11"])).metrics
+    assert ok(m11) and m11["max_lateral_error_m"] <= 0.88
     m3 = run(apply_overrides(base, ["sim.seed=3"])).metrics
     assert ok(m3) and m3["max_heading_error_rad"] <= 0.105
     m9 = run(apply_overrides(base, ["sim.seed=9"])).metrics

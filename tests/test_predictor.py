@@ -535,3 +535,87 @@ def test_correction_arguments_checked(vp):
     with pytest.raises(ValueError):
         P.Predictor(vp, correction_s=0.05, correction_gain=math.nan)
 
+
+
+# ---------------------------------------------------------------------------
+# the adaptive step (module docstring "Adaptive step")
+# ---------------------------------------------------------------------------
+def _straight_grip(vp, tau=100.0) -> dict:
+    """Straight-line driving at 10 m/s, the rear wheels rolling at the ground speed (gripping)."""
+    V = 10.0
+    return dict(r=0.0, beta=0.0, V=V, omega_meas=V / vp.wheels.wheel_radius_m, x=0.0, y=0.0, psi=0.0,
+                delta=0.0, tau=tau, ax=0.0, ay=0.0)
+
+
+def test_wheel_stiffness_of_a_gripping_axle_is_its_slip_stiffness(vp):
+    """-d omega'/d omega of rear tyres at zero slip, by hand: R^2 (Kx,RL + Kx,RR) / (I_r V) (their
+    slip stiffness dF_x/dkappa through kappa = (R omega - v_x)/v_x; the rolling resistance's tanh is
+    flat at omega / 2 rad/s = 14), and far beyond what a doubled step could integrate."""
+    from driftgate.vehicle.tire import mf_slip_stiffness
+
+    pr = P.Predictor(vp)
+    g = _straight_grip(vp)
+    x = np.zeros(P.N_PI)
+    x[P.P_V], x[P.P_OMEGA], x[P.P_TAU] = g["V"], g["omega_meas"], g["tau"]
+    dx, f = np.zeros(P.N_PI), np.zeros(P.N_F)
+    P.f_dyn(x, 0.0, g["tau"], 1.0, pr.cp, pr.tp, pr.sp, pr.ep, dx, f)
+    lam = P.wheel_stiffness(pr.cp, pr.tp, x, dx, 1.0, f)
+    k = mf_slip_stiffness(pr.tp, f[P.F_FZ0 + 2]) + mf_slip_stiffness(pr.tp, f[P.F_FZ0 + 3])
+    R = vp.wheels.wheel_radius_m
+    assert lam == pytest.approx(R * R * k / (vp.wheels.rear_axle_inertia_kgm2 * g["V"]), rel=1e-3)
+    assert 2.0 * DT * lam > 2.0 > P.STIFF_LIMIT  # Heun's stability limit at 2h exceeded
+
+
+def test_adaptive_step_keeps_single_steps_where_the_wheel_grips(vp):
+    """A gripping axle stays stiff over the whole horizon: the adaptive predictor takes every 10 ms
+    step and is the fixed-step predictor bit for bit."""
+    g = _straight_grip(vp)
+    fixed = P.Predictor(vp, horizon_s=0.2)
+    adaptive = P.Predictor(vp, horizon_s=0.2, adaptive_step=True)
+    for p in (fixed, adaptive):
+        p.reset(0.0, g["tau"])
+    assert np.array_equal(fixed.predict(**g), adaptive.predict(**g))
+    assert np.array_equal(fixed.horizon, adaptive.horizon)
+    assert fixed.evaluations == adaptive.evaluations == 40
+
+
+def test_adaptive_step_in_a_drift_halves_the_evaluations_and_follows_the_fixed_step(vp, drift):
+    """In the steady drift (the rear axle spinning past its force peak: 6 /s) every Heun step spans
+    two samples: 20 evaluations instead of 40. With a steering step and a torque step in the
+    horizon (issued 4 and 10 periods ago) the prediction stays within 1e-3 of the fixed step's on
+    r, beta, V, within 0.2 rad/s on omega and 3 Nm on the torque, against moves of 0.07 rad/s of
+    r, 4.6 rad/s of omega and 166 Nm over the horizon; the skipped samples are interpolated."""
+    eq2, xs = drift
+    cmd = (eq2.steer_rad, eq2.engine_torque_nm)
+    fixed = P.Predictor(vp, horizon_s=0.2)
+    adaptive = P.Predictor(vp, horizon_s=0.2, adaptive_step=True)
+    for p in (fixed, adaptive):
+        p.reset(*cmd)
+    for k in range(20):
+        for p in (fixed, adaptive):
+            p.push_command(cmd[0] + (0.04 if k >= 16 else 0.0), cmd[1] + (250.0 if k >= 10 else 0.0))
+    m = measured(xs)
+    xf, xa = fixed.predict(**m), adaptive.predict(**m)
+    assert (fixed.evaluations, adaptive.evaluations) == (40, 20)
+    d = np.abs(xa - xf)
+    assert max(d[P.P_R], d[P.P_BETA], d[P.P_V]) < 1e-3
+    assert d[P.P_OMEGA] < 0.2 and d[P.P_TAU] < 3.0
+    assert max(d[P.P_X], d[P.P_Y], d[P.P_PSI], d[P.P_DELTA]) < 3e-4
+    assert abs(xf[P.P_R] - m["r"]) > 0.05 and abs(xf[P.P_OMEGA] - m["omega_meas"]) > 4.0  # the horizon moves
+    H = adaptive.horizon
+    assert np.array_equal(H[1], 0.5 * (H[0] + H[2])) and np.array_equal(H[-1], xa)
+
+
+def test_adaptive_step_only_where_the_actuator_model_is_slow_enough(vp):
+    """The identified AMG model's fastest mode besides the wheel speed is the steering's rate state
+    while its rate limit binds, 2 zeta omega_n + k_aw = 2 x 0.607 x 17.67 + 0.5 / 10 ms = 71.45 /s:
+    2h x that = 1.43 <= 1.6, the step may double. The latency sweep's ideal actuators (the engine's
+    T = 10 ms, the steering's 60 rad/s at zeta 0.8: 2 x 0.8 x 60 + 50 = 146 /s) keep the fixed step."""
+    from driftgate.controller.base import ideal_actuator_model
+
+    amg = P.Predictor(vp, horizon_s=0.2, adaptive_step=True)
+    assert amg.actuator_stiffness == pytest.approx(2.0 * 0.607 * 17.67 + 50.0, rel=1e-6)
+    assert amg.stiff_limit == P.STIFF_LIMIT
+    ideal = P.Predictor(ideal_actuator_model(vp), horizon_s=0.2, adaptive_step=True)
+    assert ideal.actuator_stiffness == pytest.approx(146.0) and ideal.stiff_limit == 0.0
+    assert P.Predictor(vp, horizon_s=0.2).stiff_limit == 0.0  # the predictor's default: fixed
