@@ -77,7 +77,7 @@ Adaptive step (`Predictor(adaptive_step=True)`, the drift controller's default,
 k1 = f(x, u_j), k2 = f(x + 2h k1, u_j+1), x+ = x + h (k1 + k2) (the trapezoid over the two held
 commands), and the skipped sample's row of `horizon` is interpolated. What limits the step is the
 rear axle's speed: through a gripping tyre's slip stiffness, -d omega'/d omega = R^2 dF_x/dkappa /
-(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (and 500-1800 /s near standstill),
+(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (and 500-1800 /s rolling slowly in grip),
 beyond Heun's stability limit at 2h = 20 ms (|z| <= 2); once the axle spins past its force peak
 (the drift) it is 5-75 /s, and every other mode of the model is slower (the load transfer's
 1/T_lt = 17 /s, the steering's PT2 |lambda| = 17.7 /s, the engine's 1/T = 11 /s; the fastest,

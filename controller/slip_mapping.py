@@ -140,8 +140,8 @@ def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_lo
 
     w_guess, dw > 0: the root is first looked for in [w_guess - dw, w_guess + dw] (within the
     range; the previous period's answer, a drift's wheel speed moves little in 10 ms): where that
-    bracket holds it, the same root to the same tolerance in 2-4 evaluations; where it does not, the
-    whole range as without a guess."""
+    bracket holds it, the same root to the same tolerance in fewer evaluations (the figure-eight's drift:
+    a median 6 a call, 10 from the whole range); where it does not, the whole range as without a guess."""
     lo, hi = omega_range_mf(V, beta, R, t_rear, r, v_low)
     if dw > 0.0 and lo < w_guess < hi:
         a = max(w_guess - dw, lo)

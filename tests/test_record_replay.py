@@ -2,7 +2,7 @@
 and `driftgate replay DIR`.
 
 `tests/data/recording/` is a 2 s `up --sim --record` of the figure-eight (standstill, arming,
-the hand-over and the launch; 808 KB), committed: its MCAP is read with the `mcap` library, its
+the hand-over and the launch; 800 KB), committed: its MCAP is read with the `mcap` library, its
 CAN log with python-can's reader, and it replays through the estimator, controller and gateway
 cores with zero divergence. A changed message is found, named and located. Over the real
 processes: a whole figure-eight recorded and replayed with zero divergence, and a recorder killed
