@@ -77,20 +77,19 @@ Adaptive step (`Predictor(adaptive_step=True)`, the drift controller's default,
 k1 = f(x, u_j), k2 = f(x + 2h k1, u_j+1), x+ = x + h (k1 + k2) (the trapezoid over the two held
 commands), and the skipped sample's row of `horizon` is interpolated. What limits the step is the
 rear axle's speed: through a gripping tyre's slip stiffness, -d omega'/d omega = R^2 dF_x/dkappa /
-(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (and 500-1800 /s rolling slowly in grip),
-beyond Heun's stability limit at 2h = 20 ms (|z| <= 2); once the axle spins past its force peak
-(the drift) it is 5-75 /s, and every other mode of the model is slower (the load transfer's
-1/T_lt = 17 /s, the steering's PT2 |lambda| = 17.7 /s, the engine's 1/T = 11 /s; the fastest,
-the steering's rate state while its rate limit binds, 2 zeta omega_n + k_aw = 71.5 /s:
-`actuator_stiffness`). So the stiffness (`wheel_stiffness`, one more rear-axle evaluation) is
+(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (500-1800 /s rolling slowly in
+grip), beyond Heun's stability limit at 2h = 20 ms (|z| <= 2); once the axle spins past its force
+peak (the drift) it is 5-75 /s. Every other mode of the model is slower: the load transfer's
+1/T_lt = 17 /s, the steering's PT2 |lambda| = 17.7 /s, the engine's 1/T = 11 /s, and the fastest,
+the steering's rate state while its rate limit binds, 2 zeta omega_n + k_aw = 71.5 /s
+(`actuator_stiffness`). So the stiffness (`wheel_stiffness`, one more rear-axle evaluation) is
 checked at the horizon's start and at its middle, and the step is doubled where 2h x it <=
 STIFF_LIMIT = 1.6; a model whose actuators are too fast for that (the latency sweep's ideal ones:
-the engine's T = 10 ms, 100 /s) keeps the fixed step everywhere. Measured on the figure-eight's recorded drift against
-the fixed step (same inputs, open loop): yaw rate within 0.0023 rad/s, sideslip within 0.0003 rad
-and the wheel speed within 0.09 rad/s (p99), for 20 evaluations of the model and two of its rear
-axle instead of 40; the model's own
-error over the horizon is ~10x that (0.023 rad of sideslip, 0.045 rad/s of yaw rate, see
-LatencyScheduleGains in drift.py).
+the engine's T = 10 ms, 100 /s) keeps the fixed step everywhere. Measured on the figure-eight's
+recorded drift against the fixed step (same inputs, open loop): yaw rate within 0.0023 rad/s,
+sideslip within 0.0003 rad and the wheel speed within 0.09 rad/s (p99), for 20 evaluations of the
+model and two of its rear axle instead of 40; the model's own error over the horizon is 20-75x
+that (0.045 rad/s of yaw rate, 0.023 rad of sideslip: LatencyScheduleGains in drift.py).
 
 Command history and dead times
 ------------------------------
