@@ -653,10 +653,9 @@ class Predictor:
         _push_pair(self._cmd, float(delta_cmd), float(tau_cmd))
 
     def command_in_force(self, j: int) -> tuple[float, float]:
-        """(delta_cmd, tau_cmd) the prediction uses over step j (diagnostics, tests)."""
-        kd = max(self.n_delta - 1 - j, 0)
-        kt = max(self.n_tau - 1 - j, 0)
-        return float(act.delay_peek(self._cmd[0], kd)), float(act.delay_peek(self._cmd[1], kt))
+        """(delta_cmd, tau_cmd) the prediction uses over sample j (diagnostics, tests)."""
+        d, t = _command_at(self._cmd, self.n_delta, self.n_tau, int(j))
+        return float(d), float(t)
 
     # -- prediction ------------------------------------------------------------------------
     def predict(self, r, beta, V, omega_meas, x, y, psi, delta, tau, ax, ay, mu=1.0) -> np.ndarray:
