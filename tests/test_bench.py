@@ -57,3 +57,19 @@ def test_machine_interruptions_counts_the_gaps_of_a_busy_loop():
     assert quiet == {"per_s": 0.0, "mean_us": 0.0, "max_us": 0.0, "busy_fraction": 0.0}
     live = machine_interruptions(duration_s=0.02)  # the real clock: numbers, not a timing assertion
     assert live["per_s"] >= 0.0 and 0.0 <= live["busy_fraction"] <= 1.0
+
+
+def test_constant_work_loop_is_calibrated_and_timed_like_a_replay():
+    """The machine's baseline beside the replays: a loop of constant work sized for the target
+    (calibrated on a fake clock here: 2 ms for its 2e6 iterations, 1 ns each), called and timed
+    once per step."""
+    import itertools
+
+    from driftgate.simulator.bench_controller import constant_work_timings
+
+    t = itertools.chain([0, 2_000_000], itertools.count(2_000_001))  # then every reading 1 ns later
+    r = constant_work_timings(30.0, 40, clock=lambda: next(t))
+    assert r["steps"] == 40 and r["iterations"] == 30_000 and r["target_us"] == 30.0
+    assert r["p50_us"] == r["p99_us"] == r["max_us"] == pytest.approx(1e-3)  # the fake clock's 1 ns a call
+    live = constant_work_timings(5.0, 20)  # the real clock: numbers, not a timing assertion
+    assert live["iterations"] >= 1 and 0 < live["p50_us"] <= live["p99_us"] <= live["max_us"]
