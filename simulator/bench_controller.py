@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from numba import njit
 
 from .bench import run_pure_python
 
@@ -111,11 +112,42 @@ def machine_interruptions(duration_s: float = 1.0, threshold_ns: int = GAP_NS, c
     return gap_stats(gaps, max(last - t0, 1))
 
 
+@njit(cache=True)
+def _spin(n, x):
+    """n dependent multiply-adds: constant work, no memory, no branches (`constant_work_timings`)."""
+    for _ in range(n):
+        x = x * 0.999999 + 1e-7
+    return x
+
+
+def constant_work_timings(target_us: float, steps: int, clock=time.perf_counter_ns) -> dict:
+    """What the machine does to a step of a given length: a constant-work numba loop calibrated to
+    `target_us`, called `steps` times from Python and timed as a replay times the controller's
+    step. Its p99 over its p50 is the machine's share of a replay's tail; a step's p99 above the
+    loop's is the step's own spread and what an interruption costs it beyond the loop's refill."""
+    _spin(10, 1.0)  # compiled (or loaded) outside the timing
+    n_cal = 2_000_000
+    t0 = clock()
+    _spin(n_cal, 1.0)
+    per_iter_ns = max((clock() - t0) / n_cal, 1e-3)
+    n = max(int(round(target_us * 1e3 / per_iter_ns)), 1)
+    out = np.empty(max(int(steps), 1))
+    for k in range(out.size):
+        t0 = clock()
+        _spin(n, 1.0)
+        out[k] = clock() - t0
+    res = _stats(out / 1e3)
+    res["target_us"] = float(target_us)
+    res["iterations"] = n
+    return res
+
+
 def bench_controller(baseline_steps: int = 300) -> dict:
     # warm-up: compile (or load the numba cache) outside the timed replay
     replay_timings(max_steps=1200, boundary=True)
     jit = replay_timings(repeats=REPEATS)
     irq = machine_interruptions()
+    loop = constant_work_timings(jit["per_step_min"]["p50_us"], jit["steps"])
     jit_b = replay_timings(boundary=True)
     # the baseline records the approach too (Stanley) and times only the drift steps
     base = run_pure_python("driftgate.simulator.bench_controller", f"replay_timings(max_steps={int(baseline_steps) + 1000})",
@@ -127,6 +159,7 @@ def bench_controller(baseline_steps: int = 300) -> dict:
         "speedup_p50": base["p50_us"] / jit["p50_us"],
         "speedup_p99": base["p99_us"] / jit["p99_us"],
         "interruptions": irq,
+        "constant_work": loop,
     }
     print("driftgate bench controller: one drift-controller step (figure8 replay, drift modes only)")
     print(f"  {'variant':34s} {'steps':>6s} {'p50 [us]':>10s} {'p99 [us]':>10s} {'max [us]':>10s}")
@@ -144,4 +177,9 @@ def bench_controller(baseline_steps: int = 300) -> dict:
           f"{GAP_NS / 1e3:.0f} us, mean {irq['mean_us']:.1f} us, max {irq['max_us']:.1f} us ({100 * irq['busy_fraction']:.1f} % of "
           f"the core): a {mn['p50_us']:.0f} us step is hit in ~{100 * hit:.1f} % of the steps"
           + (", so a replay's p99 is a step plus an interruption" if hit > 0.01 else ""))
+    p99s = sorted(r["p99_us"] for r in runs)
+    print(f"  a constant-work numba loop of the step's own p50 ({loop['target_us']:.0f} us), timed the same way after the "
+          f"replays: p50 {loop['p50_us']:.1f}, p99 {loop['p99_us']:.1f}, max {loop['max_us']:.1f} us (the machine's share); "
+          f"the replays' median p99 is {p99s[len(p99s) // 2] - loop['p99_us']:+.1f} us from the loop's (the step's own "
+          f"spread, p99 - p50 = {mn['p99_us'] - mn['p50_us']:.1f} us, and what an interruption costs it beyond the loop)")
     return out
