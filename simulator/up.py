@@ -476,7 +476,11 @@ def main(args, probe=None) -> int:
         _log.error_line(f"up: {exc}")
         rc = 1
     finally:
-        codes = children.stop(skip=("router", "recorder"))
+        # the gateway first, then the other services: it times their commands out, and stopped with
+        # them it outlived a controller that exited 39 ms sooner and latched a SAFE_STOP that was the
+        # shutdown's, after the drive (a wall-clock run, tests/test_services_up.py)
+        codes = children.stop(skip=tuple(n for n in children.procs if n != "gateway"))
+        codes.update(children.stop(skip=("router", "recorder")))
         if codes:
             _say(f"services stopped: {codes}")
         if shell is not None:
