@@ -120,20 +120,15 @@ def delta_offset(ctx):
 @njit(cache=True)
 def front_force(ctx, tp, delta):
     """Front-axle lateral force F_yf(delta) [N] (wheel frame, both wheels)."""
-    return _front_force(ctx, tp, delta, delta_offset(ctx))
-
-
-@njit(cache=True)
-def _front_force(ctx, tp, delta, theta):
-    """`front_force` with the context's zero-slip steering angle theta = delta_offset(ctx) given (a
-    solve evaluates the force at many angles on one state: its atan2 once)."""
-    alpha = delta - theta
+    alpha = delta - delta_offset(ctx)
     return mf_fy_pure(tp, ctx[N_FZFL], alpha, 0.0, ctx[N_MUF]) + mf_fy_pure(tp, ctx[N_FZFR], alpha, 0.0, ctx[N_MUF])
 
 
 @njit(cache=True)
 def _front_force_c(ctx, tp, delta, theta):
-    """`_front_force` from the front tyres' coefficients nmi_solve stored in ctx (bit for bit)."""
+    """`front_force` from the front tyres' coefficients nmi_solve stored in ctx (bit for bit), with
+    the context's zero-slip steering angle theta = delta_offset(ctx) given (a solve evaluates the
+    force at many angles on one state: its atan2 once)."""
     alpha = delta - theta
     return fy_pure_at(tp, ctx, N_FC0, alpha) + fy_pure_at(tp, ctx, N_FC0 + N_FYC, alpha)
 

@@ -170,7 +170,7 @@ __all__ = [
     "P_R", "P_BETA", "P_V", "P_OMEGA", "P_X", "P_Y", "P_PSI", "P_DELTA", "P_TAU", "N_P",
     "P_DELTA_DOT", "P_AX", "P_AY", "N_PI",
     "F_FZ0", "F_FX0", "F_FY0", "F_KAPPA0", "F_ALPHA0", "F_AX", "F_AY", "N_F",
-    "Predictor", "f_dyn", "heun_step", "heun_finish", "predict_core", "omega_dot", "wheel_stiffness",
+    "Predictor", "f_dyn", "heun_finish", "predict_core", "omega_dot", "wheel_stiffness",
     "actuator_stiffness", "STIFF_LIMIT",
 ]
 
@@ -352,16 +352,10 @@ def f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, dx, f):
 
 
 @njit(cache=True)
-def heun_step(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f):
-    """One Heun (explicit trapezoidal RK2) step of size h in place on x."""
-    f_dyn(x, delta_cmd, tau_cmd, mu, cp, tp, sp, ep, k1, f)
-    heun_finish(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
-
-
-@njit(cache=True)
 def heun_finish(x, delta_cmd, tau_cmd, mu, h, cp, tp, sp, ep, k1, k2, xt, f):
-    """`heun_step` with k1 = f_dyn(x) already evaluated: its second stage (with the commands given)
-    and the update."""
+    """A Heun (explicit trapezoidal RK2) step of size h in place on x with its first stage
+    k1 = f_dyn(x) already evaluated (the caller reads it first: the adaptive step's stiffness
+    check): the second stage, with the commands given, and the update."""
     n = x.shape[0]
     for i in range(n):
         xt[i] = x[i] + h * k1[i]

@@ -521,6 +521,13 @@ def _fx0(tp, fz, dfz, kappa, gamma_f, mu):
 
 
 @njit(cache=True, fastmath=False)
+def _ey_at(tp, dfz, gy, sgn):
+    """E_y of the pure lateral force at sgn = sign of the shifted slip angle (at most 1)."""
+    ey = (tp[T_PEY1] + tp[T_PEY2] * dfz) * (1.0 - (tp[T_PEY3] + tp[T_PEY4] * gy) * sgn) * tp[T_LEY]
+    return 1.0 if ey > 1.0 else ey
+
+
+@njit(cache=True, fastmath=False)
 def _fy0(tp, fz, dfz, alpha_f, gamma_f, mu):
     """Pure lateral force Fy0 in the FILE sign, and mu_y. alpha_f already mapped + clamped."""
     gy = gamma_f * tp[T_LGAY]
@@ -532,9 +539,7 @@ def _fy0(tp, fz, dfz, alpha_f, gamma_f, mu):
     if dy < _D_MIN:
         return svy, muy
     cy = tp[T_PCY1] * tp[T_LCY]
-    ey = (tp[T_PEY1] + tp[T_PEY2] * dfz) * (1.0 - (tp[T_PEY3] + tp[T_PEY4] * gy) * _sgn(ay)) * tp[T_LEY]
-    if ey > 1.0:
-        ey = 1.0
+    ey = _ey_at(tp, dfz, gy, _sgn(ay))
     by = _kya_file(tp, fz, gamma_f) / (cy * dy)
     return _mf(by, cy, dy, ey, ay) + svy, muy
 
@@ -714,12 +719,6 @@ FYC_EY_POS = 7  # E_y for a shifted slip angle > 0, < 0 and = 0
 FYC_EY_NEG = 8
 FYC_EY_ZERO = 9
 N_FYC = 10
-
-
-@njit(cache=True, fastmath=False)
-def _ey_at(tp, dfz, gy, sgn):
-    ey = (tp[T_PEY1] + tp[T_PEY2] * dfz) * (1.0 - (tp[T_PEY3] + tp[T_PEY4] * gy) * sgn) * tp[T_LEY]
-    return 1.0 if ey > 1.0 else ey
 
 
 @njit(cache=True, fastmath=False)
