@@ -10,6 +10,9 @@ brake torque counted negative; driftgate commands positive brake torque.
 from __future__ import annotations
 
 import msgspec
+from numba import njit
+
+from .pyops import pmin
 
 BRAKE_SATURATION_NM = 2000.0
 
@@ -19,7 +22,8 @@ class BrakeGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     saturation_nm: float = BRAKE_SATURATION_NM
 
 
+@njit(cache=True)
 def brake_command(V: float, V_eq: float, k_brk: float, saturation_nm: float = BRAKE_SATURATION_NM) -> float:
     if not V > V_eq:
         return 0.0
-    return min(k_brk * (V - V_eq), saturation_nm)
+    return pmin(k_brk * (V - V_eq), saturation_nm)

@@ -38,9 +38,11 @@ from driftgate.vehicle.tire import T_VXLOW, load_tire
 
 from . import nmi
 from .brake_control import BrakeGains, brake_command
+from .pyops import pmax, pmin
 from .error_dynamics import IedGains, imposed_error_dynamics, sideslip_integral
-from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator
-from .friction_probe import DONE as PROBE_DONE, IDLE as PROBE_IDLE, FrictionProbe, FrictionProbeGains, longitudinal_force, probe_mu
+from .friction_estimator import FrictionEstimatorGains, RearFrictionEstimator, friction_update
+from .friction_probe import (DONE as PROBE_DONE, IDLE as PROBE_IDLE, FrictionProbe, FrictionProbeGains,
+                             longitudinal_force, probe_mu, wheel_slip)
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
@@ -71,7 +73,10 @@ T_REAR_MF, T_USE_MF, T_DW, T_OMEGA_DOT_FF, T_OMEGA_DOT_MAX, T_OMEGA_DOT_FILTER =
 T_IR, T_ETA, T_GEAR, T_K_OMEGA, T_TQ_MIN, T_TQ_MAX, T_POWER_MAX, T_IDLE, T_MARGIN = range(15, 24)
 T_ENTRY_FF = 24  # set per step: the entry's force feed-forward (DriftGains.entry_ff; 0 off)
 T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi; 0: the paper's YSPP)
-N_TAIL = 26
+# drift_step's own (DriftGains: entry_ff, entry_ff_beta_rad, collapsed_closest, entry_edge_fraction,
+# brake; the brake control on or off)
+T_ENTRY_FF_GAIN, T_ENTRY_FF_BETA, T_COLLAPSED, T_EDGE, T_K_BRK, T_BRK_SAT, T_BRAKE_ON = range(26, 33)
+N_TAIL = 33
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
 S_PREV_OK, S_PREV, S_DOT = range(3)
 OMEGA_DES_BRACKET = 1.0  # [rad/s] half-width of the slip mapping's first bracket around the previous omega_des
@@ -79,20 +84,10 @@ _DRIFTING = frozenset((Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT))  # the drift mo
 
 
 @njit(cache=True)
-def _pmin(a, b):  # Python's min(a, b)
-    return b if b < a else a
-
-
-@njit(cache=True)
-def _pmax(a, b):  # Python's max(a, b)
-    return b if b > a else a
-
-
-@njit(cache=True)
 def _intersect_nb(lo1, hi1, lo2, hi2):
     """Intersection of two intervals; if empty, the point of the second nearest the first (the
     later constraint wins). Python's min/max semantics (bit-identical to the code it replaced)."""
-    lo, hi = _pmax(lo1, lo2), _pmin(hi1, hi2)
+    lo, hi = pmax(lo1, lo2), pmin(hi1, hi2)
     if hi >= lo:
         return lo, hi
     p = hi2 if hi2 < lo1 else lo2
@@ -205,7 +200,7 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
         omega_des_dot = 0.0
     else:
         raw = (omega_des - st[S_PREV]) / dt
-        raw = _pmax(_pmin(raw, pp[T_OMEGA_DOT_MAX]), -pp[T_OMEGA_DOT_MAX])
+        raw = pmax(pmin(raw, pp[T_OMEGA_DOT_MAX]), -pp[T_OMEGA_DOT_MAX])
         filt = pp[T_OMEGA_DOT_FILTER]
         a = dt / (dt + filt) if filt > 0.0 else 1.0
         omega_des_dot = st[S_DOT] + a * (raw - st[S_DOT])
@@ -219,12 +214,65 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
         # surface), not the saturated axle's F_xr,des: the torque that breaks the rear loose
         fx_w, _, _ = _rear_axle_forces(omega_des, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
         sc = mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0
-        f_ff = _pmax(fxr, pp[T_ENTRY_FF] * sc * fx_w)
+        f_ff = pmax(fxr, pp[T_ENTRY_FF] * sc * fx_w)
     tau = wheel_speed_torque(
         omega_des, omega_des_dot, omega, f_ff, R, pp[T_IR], pp[T_ETA], pp[T_GEAR], pp[T_K_OMEGA],
         pp[T_TQ_MIN], pp[T_TQ_MAX], pp[T_POWER_MAX], pp[T_IDLE],
     )
     return delta, tau, gamma, fxr, omega_des, status
+
+
+# the drift step's values for the trackside view (written by drift_step, read through DriftDebug)
+D_RDOT_DES, D_PHIDOT_DES, D_RDOT, D_PHIDOT, D_STATUS, D_GAMMA, D_OMEGA_DES, D_FXR = range(8)
+D_R_SYN, D_BETA_REF, D_E, D_DPHI, D_V_EQ = range(8, 13)
+N_DEBUG = 13
+
+
+@njit(cache=True)
+def drift_step(cp, tp, fz, ss, dr_ds, hp, pp, hs, ctx, sol, st, fq, fst, dbg,
+               ax, ay, speed_meas, beta_meas, r_meas, steer_meas, brake_meas, omega_present,
+               s, dbeta_ds, e, dphi, kappa, beta_ref, V_ref, r, beta, V, omega, k_ref, mu_front, entry, last_delta):
+    """One step of a drift mode from the predicted state (r, beta, V, omega) and the path match (s,
+    e, dphi and the reference at s) on, in one call: drift_head; the friction estimate from the
+    measured state (friction_update, the estimator's state in fst); the front tyre on the planned
+    surface (mu_front), the entry's force feed-forward while the predicted rear axle still grips
+    (sideslip below entry_ff_beta_rad, longitudinal slip below kappa_min; once it slides the NMI's
+    force is the axle's again) and the collapsed thrust-angle range's closest yaw acceleration once
+    the drift is established (entry: True in DRIFT_ENTRY, whose flick keeps the paper's edge
+    steering; DriftGains.collapsed_closest); drift_tail; the brake velocity control on the speed
+    the friction-adaptive reference asks for (k_ref V_ref). The trackside values into dbg (D_*).
+    Returns (delta, tau, brake)."""
+    phidot_des, rdot_des, r_syn, f_model, mz_model, fzr = drift_head(
+        cp, tp, fz, ss, dr_ds, hp, pp, hs, ax, ay, s, dbeta_ds, e, dphi, beta, r, V, kappa, beta_ref,
+        omega_present, speed_meas, beta_meas, r_meas, k_ref)
+    R = pp[T_R]
+    kappa_r = wheel_slip(omega_present, speed_meas * math.cos(beta_meas), R)
+    mu_r = friction_update(fq, fst, r_meas, ax, ay, speed_meas, beta_meas, steer_meas, fzr, f_model, brake_meas,
+                           mz_model, kappa_r)
+    ctx[nmi.N_MUF] = mu_front
+    vx = V * math.cos(beta)
+    gripping = entry and abs(beta) < pp[T_ENTRY_FF_BETA] and (omega * R < vx * (1.0 + pp[T_KAPPA_MIN]))
+    pp[T_ENTRY_FF] = pp[T_ENTRY_FF_GAIN] if gripping else 0.0
+    ctx[nmi.N_DEGEN] = 1.0 if pp[T_COLLAPSED] != 0.0 and not entry else 0.0
+    ctx[nmi.N_EDGE] = pp[T_EDGE]
+    delta, tau, gamma, fxr, omega_des, status = drift_tail(
+        ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kappa, rdot_des, phidot_des, last_delta)
+    V_eq = k_ref * V_ref
+    brake = brake_command(V, V_eq, pp[T_K_BRK], pp[T_BRK_SAT]) if pp[T_BRAKE_ON] != 0.0 else 0.0
+    dbg[D_RDOT_DES] = rdot_des
+    dbg[D_PHIDOT_DES] = phidot_des
+    dbg[D_RDOT] = sol[nmi.O_RDOT]
+    dbg[D_PHIDOT] = sol[nmi.O_PHIDOT]
+    dbg[D_STATUS] = status
+    dbg[D_GAMMA] = gamma
+    dbg[D_OMEGA_DES] = omega_des
+    dbg[D_FXR] = fxr
+    dbg[D_R_SYN] = r_syn
+    dbg[D_BETA_REF] = beta_ref
+    dbg[D_E] = e
+    dbg[D_DPHI] = dphi
+    dbg[D_V_EQ] = V_eq
+    return delta, tau, brake
 
 
 class LatencyScheduleGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -352,22 +400,32 @@ class DriftGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
     entry_correction_beta_rad: float = 0.2
 
 
-class DriftDebug(msgspec.Struct):
-    """What the trackside view draws, refreshed every step (arrays reused)."""
+def _debug_field(i: int, kind=float) -> property:
+    return property(lambda self: kind(self.values[i]))
 
-    demand: np.ndarray  # (r_dot_des, phi_dot_des)
-    projected: np.ndarray  # achieved (r_dot, phi_dot)
-    boundary: np.ndarray  # (4*n, 2) closed polyline
-    fold: np.ndarray  # (n, 2), nan outside the box
-    status: int = nmi.STATUS_INSIDE
-    gamma_des: float = 0.0
-    omega_des: float = 0.0
-    fxr_des: float = 0.0
-    r_syn: float = 0.0
-    beta_ref: float = 0.0
-    e: float = 0.0
-    dphi: float = 0.0
-    V_eq: float = 0.0
+
+class DriftDebug:
+    """What the trackside view draws, refreshed every drift step: the values drift_step writes
+    (`values`, D_*; demand and projected are views of it) and the tangent space's boundary and fold
+    (DriftController.tangent_space)."""
+
+    status = _debug_field(D_STATUS, int)
+    gamma_des = _debug_field(D_GAMMA)
+    omega_des = _debug_field(D_OMEGA_DES)
+    fxr_des = _debug_field(D_FXR)
+    r_syn = _debug_field(D_R_SYN)
+    beta_ref = _debug_field(D_BETA_REF)
+    e = _debug_field(D_E)
+    dphi = _debug_field(D_DPHI)
+    V_eq = _debug_field(D_V_EQ)
+
+    def __init__(self, n_boundary: int):
+        self.values = np.zeros(N_DEBUG)
+        self.values[D_STATUS] = nmi.STATUS_INSIDE
+        self.demand = self.values[D_RDOT_DES:D_PHIDOT_DES + 1]  # (r_dot_des, phi_dot_des)
+        self.projected = self.values[D_RDOT:D_PHIDOT + 1]  # achieved (r_dot, phi_dot)
+        self.boundary = np.zeros((4 * n_boundary, 2))  # closed polyline
+        self.fold = np.zeros((n_boundary, 2))  # nan outside the box
 
 
 class DriftController:
@@ -476,9 +534,7 @@ class DriftController:
         self._beta_ref_max = float(np.max(np.abs(traj.beta_ref)))  # the recovery's bounds (recovery.py)
         self._r_ref_max = float(np.max(np.abs(traj.r_ref)))
         n = self.g.n_boundary
-        self.debug = DriftDebug(
-            demand=np.zeros(2), projected=np.zeros(2), boundary=np.zeros((4 * n, 2)), fold=np.zeros((n, 2))
-        )
+        self.debug = DriftDebug(n)
         self.mode = Mode.STANDSTILL
         self.seq = 0
         self._t_prev: float | None = None
@@ -522,6 +578,13 @@ class DriftController:
         pp[T_IDLE] = dt_.engine_idle_speed_radps
         pp[T_MARGIN] = g.rear_force_margin
         pp[T_W_PHI] = g.projection_w_phi
+        pp[T_ENTRY_FF_GAIN] = g.entry_ff
+        pp[T_ENTRY_FF_BETA] = g.entry_ff_beta_rad
+        pp[T_COLLAPSED] = 1.0 if g.collapsed_closest else 0.0
+        pp[T_EDGE] = g.entry_edge_fraction
+        pp[T_K_BRK] = g.brake.k_brk
+        pp[T_BRK_SAT] = g.brake.saturation_nm
+        pp[T_BRAKE_ON] = 1.0 if self.use_brake else 0.0
         return pp
 
     # -- ControllerCore ------------------------------------------------------------
@@ -710,18 +773,6 @@ class DriftController:
 
     # -- drift controller --------------------------------------------------------------
     def _drift_step(self, ins: InsState, fb: VehicleFeedback, m, r: float, beta: float, V: float, omega: float):
-        g = self.g
-        k_ref = self.ref_adapt.k  # the friction-adaptive reference: V_ref and r_ref scaled by k
-        phidot_des, rdot_des, r_syn, f_model, mz_model, fzr = drift_head(
-            self.cp, self.tp, self.fz, self._ss, self._dr_ds, self._head, self._tail, self._head_state,
-            ins.ax_mps2, ins.ay_mps2, m.s, m.dbeta_ref_ds, m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref,
-            self.predictor.omega_present, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, k_ref)
-        kappa_r = FrictionProbe.kappa_of(self.predictor.omega_present, ins.speed_mps * math.cos(ins.beta_rad),
-                                         self.vp.wheels.wheel_radius_m)
-        mu_r = self.mu_est.update(
-            ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, fb.steer_angle_rad, fzr,
-            f_model, fb.brake_torque_nm, mz_model, kappa_r,
-        )
         # the saturated rear force magnitude the NMI inverts with (g.rear_force == "mf": the
         # controller's MF rear axle at the predicted state (its slip, its loads) times the estimated
         # surface scale mu_r_hat / mu_r,nominal; the slip mapping (tsm="mf") inverts the same tyre;
@@ -730,39 +781,15 @@ class DriftController:
         # must not slow towards free rolling, where the rear tyre regains lateral grip and the
         # drift snaps back); the drift direction from the reference, not from the measured
         # sideslip (which has the wrong sign while a drift is being initiated from grip cornering);
-        # then the NMI, the slip mapping and the wheel-speed loop: drift_tail, one numba call
-        self.ctx[nmi.N_MUF] = self.ref_adapt.mu_models  # the front tyre on the planned surface
-        # (the predicted rear axle not yet sliding: sideslip below entry_ff_beta_rad, longitudinal slip
-        # below kappa_min; once it slides the NMI's force is the axle's again)
-        vx = V * math.cos(beta)
-        gripping = self.mode == Mode.DRIFT_ENTRY and abs(beta) < g.entry_ff_beta_rad and (
-            omega * self.vp.wheels.wheel_radius_m < vx * (1.0 + g.kappa_min))
-        self._tail[T_ENTRY_FF] = g.entry_ff if gripping else 0.0
-        # a collapsed thrust-angle range (nmi._fill_degenerate): the closest yaw acceleration once the
-        # drift is established; in the entry the paper's edge steering (see DriftGains.collapsed_closest)
-        self.ctx[nmi.N_DEGEN] = 1.0 if g.collapsed_closest and self.mode != Mode.DRIFT_ENTRY else 0.0
-        self.ctx[nmi.N_EDGE] = g.entry_edge_fraction
-        delta, tau, gamma, fxr, omega_des, status = drift_tail(
-            self.ctx, self.tp, self.fz, self.sol, self._tail, self._tail_state, mu_r, V, beta, r, omega,
-            m.beta_ref, m.kappa, rdot_des, phidot_des, self._last_delta)
-        sol = self.sol
-        V_eq = k_ref * m.V_ref
-        brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if self.use_brake else 0.0
-        d = self.debug
-        d.demand[0] = rdot_des
-        d.demand[1] = phidot_des
-        d.projected[0] = sol[nmi.O_RDOT]
-        d.projected[1] = sol[nmi.O_PHIDOT]
-        d.status = int(status)
-        d.gamma_des = gamma
-        d.omega_des = omega_des
-        d.fxr_des = fxr
-        d.r_syn = r_syn
-        d.beta_ref = m.beta_ref
-        d.e = m.e
-        d.dphi = m.dphi
-        d.V_eq = V_eq
-        return delta, tau, brake
+        # then the NMI, the slip mapping and the wheel-speed loop: drift_step, one numba call
+        ra = self.ref_adapt
+        me = self.mu_est
+        return drift_step(
+            self.cp, self.tp, self.fz, self._ss, self._dr_ds, self._head, self._tail, self._head_state, self.ctx,
+            self.sol, self._tail_state, me.params, me.state, self.debug.values,
+            ins.ax_mps2, ins.ay_mps2, ins.speed_mps, ins.beta_rad, ins.yaw_rate_radps, fb.steer_angle_rad,
+            fb.brake_torque_nm, self.predictor.omega_present, m.s, m.dbeta_ref_ds, m.e, m.dphi, m.kappa, m.beta_ref,
+            m.V_ref, r, beta, V, omega, ra.k, ra.mu_models, self.mode == Mode.DRIFT_ENTRY, self._last_delta)
 
     def tangent_space(self) -> tuple[np.ndarray, np.ndarray]:
         """Boundary and fold of the tangent space at the last drift step (for the trackside view)."""

@@ -59,6 +59,10 @@ from __future__ import annotations
 import math
 
 import msgspec
+import numpy as np
+from numba import njit
+
+from .pyops import hypot, pmax, pmin
 
 
 class FrictionEstimatorGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -72,29 +76,114 @@ class FrictionEstimatorGains(msgspec.Struct, forbid_unknown_fields=True, frozen=
     kappa_min: float = 0.15  # or a spinning one: |kappa_r| at least this (0: sideslip only)
 
 
+# the estimator's constants (`RearFrictionEstimator.params`) and state (`.state`): the arrays the
+# compiled drift step (drift.drift_step) updates in place through `friction_update`
+Q_M, Q_IZ, Q_A, Q_B, Q_DRAG, Q_RW, Q_MU_NOM, Q_DT, Q_ENABLED, Q_SCALE_MODE = range(10)
+Q_TAU, Q_RDOT_FILTER, Q_MIN_SCALE, Q_MAX_SCALE, Q_BETA_MIN, Q_KAPPA_MIN = range(10, 16)
+N_Q = 16
+F_MU, F_MU_MEAS, F_SCALE, F_ACTIVE, F_R_OK, F_R_PREV, F_RDOT = range(7)
+N_F = 7
+
+
+@njit(cache=True)
+def friction_update(q, st, r, ax, ay, V, beta, delta, fz_rear, f_model, brake_nm, mz_model, kappa):
+    """One period of the estimate (the module docstring; `RearFrictionEstimator.update` has the
+    arguments). Updates st in place and returns the filtered mu_r."""
+    dt = q[Q_DT]
+    if st[F_R_OK] != 0.0:
+        raw = (r - st[F_R_PREV]) / dt
+        st[F_RDOT] += dt / (dt + q[Q_RDOT_FILTER]) * (raw - st[F_RDOT])
+    st[F_R_PREV] = r
+    st[F_R_OK] = 1.0
+    st[F_ACTIVE] = 0.0
+    sliding = abs(beta) >= q[Q_BETA_MIN]
+    spinning = q[Q_KAPPA_MIN] > 0.0 and abs(kappa) >= q[Q_KAPPA_MIN]
+    if q[Q_ENABLED] == 0.0 or fz_rear <= 0.0 or not (sliding or spinning):
+        return st[F_MU]
+    st[F_ACTIVE] = 1.0
+    m = q[Q_M]
+    a = q[Q_A]
+    mu_nominal = q[Q_MU_NOM]
+    mu = st[F_MU]
+    L = a + q[Q_B]
+    mz = mz_model * (mu / mu_nominal if mu_nominal > 0.0 else 1.0)
+    fyr = (a * m * ay + mz - q[Q_IZ] * st[F_RDOT]) / L
+    fb = pmax(brake_nm, 0.0) / q[Q_RW] if q[Q_RW] > 0.0 else 0.0
+    sd = math.sin(delta)
+    cd = math.cos(delta)
+    yf = m * ay - fyr
+    fyf = (yf + fb * sd) / pmax(cd, 0.2)
+    fxr = m * ax + fb * cd + fyf * sd + q[Q_DRAG] * V * V
+    f_meas = hypot(fxr, fyr)
+    st[F_MU_MEAS] = f_meas / fz_rear
+    if q[Q_SCALE_MODE] != 0.0 and f_model > 0.0:
+        st[F_SCALE] = f_meas / f_model
+        meas = st[F_SCALE] * mu_nominal
+    else:
+        meas = st[F_MU_MEAS]
+    target = pmin(pmax(meas, q[Q_MIN_SCALE] * mu_nominal), q[Q_MAX_SCALE] * mu_nominal)
+    if not sliding:  # active through the wheel's spin only (an entry): downwards only
+        target = pmin(target, mu)
+    st[F_MU] = mu + dt / (dt + q[Q_TAU]) * (target - mu)
+    return st[F_MU]
+
+
+def _state_field(i: int, doc: str, kind=float) -> property:
+    def get(self):
+        return kind(self.state[i])
+
+    def set_(self, value) -> None:
+        self.state[i] = float(value)
+
+    return property(get, set_, doc=doc)
+
+
 class RearFrictionEstimator:
+    """The estimate's state lives in `state` (the compiled drift step updates it in place); the
+    attributes below read and write it."""
+
+    mu = _state_field(F_MU, "the filtered estimate of mu_r")
+    mu_meas = _state_field(F_MU_MEAS, "the last measured rear force magnitude over F_zr")
+    scale = _state_field(F_SCALE, "the last measured surface scale (mode scale)")
+    active = _state_field(F_ACTIVE, "the last update measured (rear axle saturated)", bool)
+
     def __init__(self, mass_kg: float, yaw_inertia_kgm2: float, a_m: float, b_m: float,
                  drag_coeff: float, mu_nominal: float, gains: FrictionEstimatorGains | None = None,
                  dt: float = 0.01, wheel_radius_m: float = 0.0):
-        self.m = mass_kg
-        self.iz = yaw_inertia_kgm2
-        self.a = a_m
-        self.b = b_m
-        self.drag = drag_coeff
-        self.rw = wheel_radius_m  # 0: no brake force term
-        self.mu_nominal = mu_nominal
-        self.g = gains or FrictionEstimatorGains()
-        self.dt = dt
+        g = gains or FrictionEstimatorGains()
+        if g.mode not in ("scale", "force"):
+            raise ValueError(f"FrictionEstimatorGains.mode={g.mode!r}: expected 'scale' or 'force'")
+        self.g = g
+        q = np.zeros(N_Q)
+        q[Q_M], q[Q_IZ], q[Q_A], q[Q_B], q[Q_DRAG] = mass_kg, yaw_inertia_kgm2, a_m, b_m, drag_coeff
+        q[Q_RW] = wheel_radius_m  # 0: no brake force term
+        q[Q_MU_NOM] = mu_nominal
+        q[Q_DT] = dt
+        q[Q_ENABLED] = 1.0 if g.enabled else 0.0
+        q[Q_SCALE_MODE] = 1.0 if g.mode == "scale" else 0.0
+        q[Q_TAU], q[Q_RDOT_FILTER] = g.time_constant_s, g.rdot_filter_s
+        q[Q_MIN_SCALE], q[Q_MAX_SCALE] = g.min_scale, g.max_scale
+        q[Q_BETA_MIN], q[Q_KAPPA_MIN] = g.beta_min_rad, g.kappa_min
+        q.flags.writeable = False
+        self.params = q
+        self.state = np.zeros(N_F)
         self.initial_scale = 1.0  # where a reset starts the estimate (an unknown surface: below 1)
         self.reset()
 
     def reset(self) -> None:
-        self.mu = self.initial_scale * self.mu_nominal
-        self.mu_meas = self.mu
-        self.scale = self.initial_scale
-        self.active = False  # the last update measured (rear axle sliding)
-        self._r_prev: float | None = None
-        self._rdot = 0.0
+        s = self.state
+        s[:] = 0.0  # no previous yaw rate, r_dot 0, not active
+        s[F_MU] = s[F_MU_MEAS] = self.initial_scale * self.mu_nominal
+        s[F_SCALE] = self.initial_scale
+
+    @property
+    def mu_nominal(self) -> float:
+        """The prior's mu_r, the estimate's unit."""
+        return float(self.params[Q_MU_NOM])
+
+    @property
+    def dt(self) -> float:
+        return float(self.params[Q_DT])
 
     @property
     def surface_scale(self) -> float:
@@ -108,38 +197,6 @@ class RearFrictionEstimator:
         model's yaw moment of the rear longitudinal forces [Nm] at the measured state (scaled here by
         the current surface scale); kappa: the rear wheel's longitudinal slip (the second gate,
         `kappa_min`: below beta_min the estimate then only goes down)."""
-        g = self.g
-        dt = self.dt
-        if self._r_prev is not None:
-            raw = (r - self._r_prev) / dt
-            self._rdot += dt / (dt + g.rdot_filter_s) * (raw - self._rdot)
-        self._r_prev = r
-        self.active = False
-        sliding = abs(beta) >= g.beta_min_rad
-        spinning = g.kappa_min > 0.0 and abs(kappa) >= g.kappa_min
-        if not g.enabled or fz_rear <= 0.0 or not (sliding or spinning):
-            return self.mu
-        self.active = True
-        L = self.a + self.b
-        mz = mz_model * (self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0)
-        fyr = (self.a * self.m * ay + mz - self.iz * self._rdot) / L
-        fb = max(brake_nm, 0.0) / self.rw if self.rw > 0.0 else 0.0
-        sd = math.sin(delta)
-        cd = math.cos(delta)
-        yf = self.m * ay - fyr
-        fyf = (yf + fb * sd) / max(cd, 0.2)
-        fxr = self.m * ax + fb * cd + fyf * sd + self.drag * V * V
-        f_meas = math.hypot(fxr, fyr)
-        self.mu_meas = f_meas / fz_rear
-        if g.mode == "scale" and f_model > 0.0:
-            self.scale = f_meas / f_model
-            meas = self.scale * self.mu_nominal
-        else:
-            meas = self.mu_meas
-        lo = g.min_scale * self.mu_nominal
-        hi = g.max_scale * self.mu_nominal
-        target = min(max(meas, lo), hi)
-        if not sliding:  # active through the wheel's spin only (an entry): downwards only
-            target = min(target, self.mu)
-        self.mu += dt / (dt + g.time_constant_s) * (target - self.mu)
-        return self.mu
+        return float(friction_update(self.params, self.state, float(r), float(ax), float(ay), float(V), float(beta),
+                                     float(delta), float(fz_rear), float(f_model), float(brake_nm), float(mz_model),
+                                     float(kappa)))

@@ -34,7 +34,15 @@ import math
 import msgspec
 from numba import njit
 
+from .pyops import pmax
 from .slip_mapping import rear_force_angle
+
+
+@njit(cache=True)
+def wheel_slip(omega: float, V: float, R: float) -> float:
+    """The rear wheel's longitudinal slip at wheel speed omega over the ground speed V along it
+    (the probe's straight: the speed; the friction estimator's drift entry: v_x = V cos beta)."""
+    return (R * omega - V) / pmax(V, 1.0)
 
 
 class FrictionProbeGains(msgspec.Struct, forbid_unknown_fields=True, frozen=True):
@@ -153,11 +161,7 @@ class FrictionProbe:
             self.mu = 0.5 * (xs[(n - 1) // 2] + xs[n // 2])  # the median (robust to a stray sample)
         return float("nan")
 
-    @staticmethod
-    def kappa_of(omega: float, V: float, R: float) -> float:
-        """The rear wheel's longitudinal slip at wheel speed omega over the ground speed V along it
-        (the probe's straight: the speed; the friction estimator's drift entry: v_x = V cos beta)."""
-        return (R * omega - V) / max(V, 1.0)
+    kappa_of = staticmethod(wheel_slip)
 
 
 def longitudinal_force(m: float, ax: float, drag: float, V: float, f_rr: float, fz_front: float) -> float:

@@ -118,20 +118,40 @@ def _nearest_vertex(ss, xs, ys, lo, hi, x, y):
     return ss[j], math.copysign(math.sqrt(best), cross), min(j, ss.shape[0] - 2)
 
 
+PRUNE_MARGIN_M = 1e-3  # [m] what a skipped segment's chord must lie beyond the best projection (rounding: ~1e-12)
+
+
 @njit(cache=True)
-def _search(ss, xs, ys, nrm, lo, hi, x, y):
+def _search(ss, xs, ys, nrm, lo, hi, x, y, seed, prune):
+    """The best projection over segments lo..hi: the smallest e^2, the first on a tie.
+
+    prune: a segment whose chord lies farther from the point than the best projection so far (or
+    the seed segment's, seed >= 0) is not projected: |e| is the distance to a point of the chord,
+    at least |P - p_i| - |p_{i+1} - p_i|, so it cannot win (the result is the same bit for bit; a
+    test checks it). The path's end segments, extended as lines, are always projected."""
     n = ss.shape[0]
     best_d2 = np.inf
     best_s = ss[lo]
     best_e = 0.0
     best_i = -1
+    reach = np.inf
+    if prune and seed >= 0:
+        ok, _, _, d2 = _project(ss, xs, ys, nrm, seed, x, y, seed == 0, seed == n - 2)
+        if ok:
+            reach = math.sqrt(d2) + PRUNE_MARGIN_M
     for i in range(lo, hi + 1):
+        if reach < np.inf and i != seed and i != 0 and i != n - 2:
+            lim = reach + abs(xs[i + 1] - xs[i]) + abs(ys[i + 1] - ys[i])
+            if (x - xs[i]) ** 2 + (y - ys[i]) ** 2 > lim * lim:
+                continue
         ok, s, e, d2 = _project(ss, xs, ys, nrm, i, x, y, i == 0, i == n - 2)
         if ok and d2 < best_d2:
             best_d2 = d2
             best_s = s
             best_e = e
             best_i = i
+            if prune:
+                reach = min(reach, math.sqrt(d2) + PRUNE_MARGIN_M)
     if best_i < 0:  # far outside every segment's normal fan: nearest vertex
         return _nearest_vertex(ss, xs, ys, lo, min(hi + 1, n - 1), x, y)
     return best_s, best_e, best_i
@@ -146,7 +166,7 @@ def match(ss, xs, ys, psis, x, y, s_prev, window_m):
 
 
 @njit(cache=True)
-def _match(ss, xs, ys, nrm, x, y, s_prev, window_m):
+def _match(ss, xs, ys, nrm, x, y, s_prev, window_m, prune=True):
     n = ss.shape[0]
     lo = np.searchsorted(ss, s_prev - window_m, side="right") - 1
     hi = np.searchsorted(ss, s_prev + window_m, side="left")
@@ -156,7 +176,9 @@ def _match(ss, xs, ys, nrm, x, y, s_prev, window_m):
         hi = n - 2
     if lo > hi:
         lo = hi
-    return _search(ss, xs, ys, nrm, lo, hi, x, y)
+    # seeded with the segment the previous match lay on
+    seed = min(max(np.searchsorted(ss, s_prev, side="right") - 1, lo), hi)
+    return _search(ss, xs, ys, nrm, lo, hi, x, y, seed, prune)
 
 
 def match_global(ss, xs, ys, psis, x, y, heading, tol_m):
@@ -192,7 +214,7 @@ def _match_global(ss, xs, ys, psis, nrm, x, y, heading, tol_m):
                 hi = i
                 while hi < n - 2 and hi < i + 64:
                     hi += 1
-                return _search(ss, xs, ys, nrm, i, hi, x, y)
+                return _search(ss, xs, ys, nrm, i, hi, x, y, -1, True)
     return _nearest_vertex(ss, xs, ys, 0, n - 1, x, y)
 
 
@@ -322,11 +344,9 @@ class PathMatcher:
         if s >= self.s_end - self.done_tol_m:
             self.done = True
         r = o.tolist()
+        # (positional, in the fields' order: s, e, dphi, kappa, beta_ref, r_ref, V_ref, psi_ref, idx,
+        # segment_id, in_drift, progress_done, a_ref, dbeta_ref_ds, lap)
         return MatchResult(
-            s=float(s), e=float(e), dphi=float(dphi),
-            kappa=r[REF_KAPPA], beta_ref=r[REF_BETA], r_ref=r[REF_R],
-            V_ref=r[REF_V], psi_ref=float(psi_ref), idx=int(idx),
-            segment_id=int(r[REF_SEG]), in_drift=r[REF_DRIFT] > 0.5,
-            progress_done=self.done, a_ref=r[REF_A], dbeta_ref_ds=r[REF_DBETA],
-            lap=int(r[REF_LAP]),
+            float(s), float(e), float(dphi), r[REF_KAPPA], r[REF_BETA], r[REF_R], r[REF_V], float(psi_ref), int(idx),
+            int(r[REF_SEG]), r[REF_DRIFT] > 0.5, self.done, r[REF_A], r[REF_DBETA], int(r[REF_LAP]),
         )

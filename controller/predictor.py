@@ -223,11 +223,25 @@ I_HEAD = 0
 I_COUNT = 1
 I_OBS_VALID = 2
 I_NFEV = 3  # f_dyn evaluations of the last prediction's horizon
-N_I = 4
+I_CMETA = 4  # predictions stored since the reset (the prediction-error correction)
+N_I = 5
 # steering observer floats: previous measured delta, its estimated rate
 O_DELTA = 0
 O_DELTA_DOT = 1
 N_O = 2
+
+# --- predict_core's fixed-size float arrays, one buffer (one argument instead of eight: numba
+# unboxes every array argument on each call): the measurement, the steering observer, the
+# integrator's state and stages, f_dyn's force outputs, the correction's filtered error
+B_MEAS = 0
+B_OBS = B_MEAS + N_M
+B_XI = B_OBS + N_O
+B_K1 = B_XI + N_PI
+B_K2 = B_K1 + N_PI
+B_XT = B_K2 + N_PI
+B_F = B_XT + N_PI
+B_CORR = B_F + N_F
+N_B = B_CORR + N_P
 
 
 @njit(cache=True)
@@ -443,14 +457,23 @@ def actuator_stiffness(cp: np.ndarray, sp: np.ndarray, ep: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
-                 cmd_bank, hist, meta, obs, cp, tp, sp, ep, horizon, xi, k1, k2, xt, f,
-                 past, corr, cmeta, corr_a, corr_gain, corr_scale, out, stiff_limit=0.0):
-    """One predictor call. meas: M_* vector (omega = delayed measurement). Writes horizon
-    (n_steps+1, N_P), the prediction returned to the controller into out (N_P: the horizon's last
-    row, with the prediction-error correction when corr_gain != 0; `_correct`) and returns
-    omega_present; stiff_limit > 0: the adaptive step (module docstring), the f_dyn evaluations in
-    meta[I_NFEV]. Allocation-free."""
+def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
+                 cmd_bank, hist, cp, tp, sp, ep, horizon, past, corr_a, corr_gain, corr_scale, out,
+                 stiff_limit=0.0):
+    """One predictor call. buf (N_B, B_*): the M_* measurement vector (omega = delayed
+    measurement) at B_MEAS and the call's state and scratch. Writes horizon (n_steps+1, N_P), the
+    prediction returned to the controller into out (N_P: the horizon's last row, with the
+    prediction-error correction when corr_gain != 0; `_correct`) and returns omega_present;
+    stiff_limit > 0: the adaptive step (module docstring), the f_dyn evaluations in meta[I_NFEV].
+    Allocation-free."""
+    meas = buf[B_MEAS:B_MEAS + N_M]
+    obs = buf[B_OBS:B_OBS + N_O]
+    xi = buf[B_XI:B_XI + N_PI]
+    k1 = buf[B_K1:B_K1 + N_PI]
+    k2 = buf[B_K2:B_K2 + N_PI]
+    xt = buf[B_XT:B_XT + N_PI]
+    f = buf[B_F:B_F + N_F]
+    corr = buf[B_CORR:B_CORR + N_P]
     # 1) record the present state for the omega pre-predictor
     cap = hist.shape[0]
     head = meta[I_HEAD]
@@ -530,7 +553,7 @@ def predict_core(meas, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     meta[I_NFEV] = nfev
     for i in range(N_P):
         out[i] = horizon[n_steps, i]
-    _correct(horizon, n_steps, past, corr, cmeta, corr_a, corr_gain, corr_scale, out)
+    _correct(horizon, n_steps, past, corr, meta[I_CMETA:I_CMETA + 1], corr_a, corr_gain, corr_scale, out)
     return omega_present
 
 
@@ -597,13 +620,9 @@ class Predictor:
         self._cmd = act.delay_bank_init_py(2, n_max, 0.0)
         self._hist = np.zeros((self.n_omega + 1, N_H))
         self._meta = np.zeros(N_I, dtype=np.int64)
-        self._obs = np.zeros(N_O)
-        self._meas = np.zeros(N_M)
-        self._xi = np.zeros(N_PI)
-        self._k1 = np.zeros(N_PI)
-        self._k2 = np.zeros(N_PI)
-        self._xt = np.zeros(N_PI)
-        self._f = np.zeros(N_F)
+        self._buf = np.zeros(N_B)
+        self._obs = self._buf[B_OBS:B_OBS + N_O]
+        self._meas = self._buf[B_MEAS:B_MEAS + N_M]
         self.horizon = np.zeros((self.n_steps + 1, N_P))
         self.omega_present = 0.0
         # the prediction-error correction (a filtered Smith predictor's): the present measurement
@@ -617,8 +636,7 @@ class Predictor:
         self.correction_scale = 1.0
         self.correction_a = self.dt / (self.dt + correction_s) if correction_s > 0.0 else 1.0
         self._past = np.zeros((max(self.n_steps, 1), N_P))
-        self.correction = np.zeros(N_P)
-        self._cmeta = np.zeros(1, dtype=np.int64)  # predictions stored since the reset
+        self.correction = self._buf[B_CORR:B_CORR + N_P]  # (a view: predict_core updates it)
         self.reset()
 
     # -- history -------------------------------------------------------------------------
@@ -635,7 +653,6 @@ class Predictor:
         self.omega_present = 0.0
         self._past[:] = 0.0
         self.correction[:] = 0.0
-        self._cmeta[:] = 0
 
     @property
     def evaluations(self) -> int:
@@ -671,11 +688,9 @@ class Predictor:
         n = self.n_steps if self.enabled else 0
         out = np.empty(N_P)
         self.omega_present = float(predict_core(
-            m, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
-            self._cmd, self._hist, self._meta, self._obs, self.cp, self.tp, self.sp, self.ep,
-            self.horizon, self._xi, self._k1, self._k2, self._xt, self._f,
-            self._past, self.correction, self._cmeta, self.correction_a, self.correction_gain,
-            float(self.correction_scale), out, self.stiff_limit,
+            self._buf, self._meta, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
+            self._cmd, self._hist, self.cp, self.tp, self.sp, self.ep, self.horizon, self._past,
+            self.correction_a, self.correction_gain, float(self.correction_scale), out, self.stiff_limit,
         ))
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]

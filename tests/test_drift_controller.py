@@ -301,3 +301,65 @@ def test_an_abort_in_the_shadow_run_clears_and_one_in_control_latches(world):
     assert node.on_ins(_ins(0.21, x0, y0, psi0))[0].mode == Mode.ABORT
     node.on_feedback(VehicleFeedback(drift_mode=bm.MODE_SAFE_STOP))  # the gateway's safe stop
     assert node.on_ins(_ins(0.22, x0, y0, psi0))[0].mode == Mode.ABORT and node.shadow_aborts == 1
+
+
+def _drift_step_by_parts(c, a, ins, fb, m, r, beta, V, omega):
+    """The drift step as the Python it was before it became one compiled call (drift.drift_step):
+    drift_head, the estimator, the entry's switches, drift_tail and the brake, on the copies a."""
+    from driftgate.controller import drift as D, nmi
+    from driftgate.controller.brake_control import brake_command
+    from driftgate.controller.friction_estimator import friction_update
+
+    g, ra = c.g, c.ref_adapt
+    om = c.predictor.omega_present
+    phidot_des, rdot_des, r_syn, f_model, mz_model, fzr = D.drift_head(
+        c.cp, c.tp, a["fz"], c._ss, c._dr_ds, c._head, a["tail"], a["head_state"], ins.ax_mps2, ins.ay_mps2, m.s,
+        m.dbeta_ref_ds, m.e, m.dphi, beta, r, V, m.kappa, m.beta_ref, om, ins.speed_mps, ins.beta_rad,
+        ins.yaw_rate_radps, ra.k)
+    R = c.vp.wheels.wheel_radius_m
+    vx_meas = ins.speed_mps * math.cos(ins.beta_rad)
+    kappa_r = (R * om - vx_meas) / max(vx_meas, 1.0)
+    mu_r = friction_update(c.mu_est.params, a["fe"], ins.yaw_rate_radps, ins.ax_mps2, ins.ay_mps2, ins.speed_mps,
+                           ins.beta_rad, fb.steer_angle_rad, fzr, f_model, fb.brake_torque_nm, mz_model, kappa_r)
+    a["ctx"][nmi.N_MUF] = ra.mu_models
+    entry = c.mode == Mode.DRIFT_ENTRY
+    gripping = entry and abs(beta) < g.entry_ff_beta_rad and omega * R < V * math.cos(beta) * (1.0 + g.kappa_min)
+    a["tail"][D.T_ENTRY_FF] = g.entry_ff if gripping else 0.0
+    a["ctx"][nmi.N_DEGEN] = 1.0 if g.collapsed_closest and not entry else 0.0
+    a["ctx"][nmi.N_EDGE] = g.entry_edge_fraction
+    delta, tau, gamma, fxr, omega_des, status = D.drift_tail(
+        a["ctx"], c.tp, a["fz"], a["sol"], a["tail"], a["tail_state"], mu_r, V, beta, r, omega, m.beta_ref, m.kappa,
+        rdot_des, phidot_des, c._last_delta)
+    V_eq = ra.k * m.V_ref
+    brake = brake_command(V, V_eq, g.brake.k_brk, g.brake.saturation_nm) if c.use_brake else 0.0
+    debug = [rdot_des, phidot_des, a["sol"][nmi.O_RDOT], a["sol"][nmi.O_PHIDOT], status, gamma, omega_des, fxr,
+             r_syn, m.beta_ref, m.e, m.dphi, V_eq]
+    return (delta, tau, brake), debug
+
+
+def test_the_compiled_drift_step_is_its_parts(world):
+    """drift.drift_step (one numba call) against its parts called one by one from Python, at every
+    drift step of the figure-eight (entry, circles, transitions, exit; the friction estimate
+    learning): the command, the debug values and every state array it updates, bit for bit."""
+    sc, w = world
+    c = make_controller(w.mission)
+    arrays = {"fz": c.fz, "head_state": c._head_state, "tail": c._tail, "ctx": c.ctx, "sol": c.sol,
+              "tail_state": c._tail_state, "fe": c.mu_est.state}
+    orig = c._drift_step
+    seen = set()
+
+    def checked(ins, fb, m, r, beta, V, omega):
+        a = {k: v.copy() for k, v in arrays.items()}
+        want, want_debug = _drift_step_by_parts(c, a, ins, fb, m, r, beta, V, omega)
+        got = orig(ins, fb, m, r, beta, V, omega)
+        assert got == want
+        assert c.debug.values.tolist() == want_debug
+        for k, v in arrays.items():
+            assert v.tobytes() == a[k].tobytes(), k
+        seen.add(int(c.mode))
+        return got
+
+    c._drift_step = checked
+    res = run(sc, controller=c, world=w)
+    assert res.metrics["completed"] and seen == {Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT}
+    assert isinstance(c.mu_est.active, bool) and isinstance(c.debug.status, int)

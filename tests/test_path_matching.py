@@ -6,10 +6,12 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from driftgate.mission import trajectory as T
 from driftgate.controller.path_matching import (
-    MatchResult, PathMatcher, interp_column, match, match_global, wrap_angle,
+    MatchResult, PathMatcher, _match, _match_global, _search, interp_column, match, match_global, normals, wrap_angle,
 )
 
 
@@ -130,6 +132,67 @@ def test_continuity_through_self_crossing(f8):
         assert np.all(seg[k] == T.SEG_TRANSITION)
     near = np.hypot(np.interp(s_true, f8.s, f8.x) - mid[0], np.interp(s_true, f8.s, f8.y) - mid[1]) < 1.0
     assert near.sum() > 3 * 10  # we did drive through M three times
+
+
+_F8 = T.figure_eight()
+_F8_NRM = normals(_F8.psi_path)
+
+
+@settings(max_examples=400, deadline=None)
+@given(s0=st.floats(-20.0, 600.0), lateral=st.floats(-30.0, 30.0), along=st.floats(-3.0, 3.0),
+       lag=st.floats(-12.0, 12.0), window=st.floats(0.1, 40.0))
+def test_pruned_search_is_the_full_search(s0, lateral, along, lag, window):
+    """The windowed match skips segments whose chord lies beyond the best projection (the
+    pruning): the same (s, e, idx) bit for bit as projecting onto every segment, for points on,
+    beside and far off the figure-eight (its crossing, its ends, outside every normal fan) and any
+    previous s and window."""
+    tr = _F8
+    x = float(np.interp(s0, tr.s, tr.x)) + along * math.cos(float(np.interp(s0, tr.s, tr.psi_path)))
+    y = float(np.interp(s0, tr.s, tr.y)) + lateral
+    s_prev = s0 + lag
+    pruned = _match(tr.s, tr.x, tr.y, _F8_NRM, x, y, s_prev, window, True)
+    full = _match(tr.s, tr.x, tr.y, _F8_NRM, x, y, s_prev, window, False)
+    assert pruned == full
+    # the global match (its refinement pruned) against a brute-force minimum over the whole path
+    sg, eg, ig = _match_global(tr.s, tr.x, tr.y, tr.psi_path, _F8_NRM, x, y, math.nan, 0.05)
+    sf, ef, _ = _match(tr.s, tr.x, tr.y, _F8_NRM, x, y, 0.5 * tr.s[-1], tr.s[-1], False)
+    assert abs(eg) <= abs(ef) + 0.05 + 1e-9
+
+
+def _serpentine():
+    """Straights 0.4 m apart joined by half circles: a point between them lies in the normal fans
+    of several segments (one per straight), so the search has several candidates to choose from."""
+    pts, heads = [], []
+    for lane in range(6):
+        xs = np.arange(0.0, 20.0, 0.25)
+        d = 1.0 if lane % 2 == 0 else -1.0
+        y = 0.4 * lane
+        pts += [((x if d > 0 else 20.0 - x), y) for x in xs]
+        heads += [0.0 if d > 0 else math.pi] * len(xs)
+        th = np.linspace(0.0, math.pi, 8, endpoint=False)[1:]
+        cx = 20.0 if d > 0 else 0.0
+        pts += [(cx + d * 0.2 * math.sin(t), y + 0.2 - 0.2 * math.cos(t)) for t in th]
+        heads += [(t if d > 0 else math.pi + t) for t in th]
+    xy = np.array(pts)
+    ss = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    psis = np.unwrap(np.array(heads))
+    return ss, np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1]), normals(psis)
+
+
+_SERP = _serpentine()
+
+
+@settings(max_examples=400, deadline=None)
+@given(px=st.floats(-3.0, 23.0), py=st.floats(-3.0, 5.0), a=st.integers(0, 10_000), b=st.integers(0, 10_000),
+       seed=st.integers(-1, 10_000))
+def test_pruning_never_changes_the_best_segment(px, py, a, b, seed):
+    """_search with pruning against without, over any range of segments and any seed, on a path
+    with several candidate segments at every point (a wrong bound there changes the winner)."""
+    ss, xs, ys, nrm = _SERP
+    n = ss.shape[0] - 1
+    lo, hi = sorted((a % n, b % n))
+    seed = -1 if seed < 0 else lo + seed % (hi - lo + 1)
+    assert _search(ss, xs, ys, nrm, lo, hi, px, py, seed, True) == _search(ss, xs, ys, nrm, lo, hi, px, py, seed, False)
 
 
 def test_crossing_point_is_ambiguous_but_window_keeps_branch(f8):

@@ -196,8 +196,8 @@ def test_the_mission_tabulates_the_drift_equilibrium_over_friction():
 # --- no plant value reaches the controller ------------------------------------------------------------
 def _fingerprint(ctrl) -> bytes:
     ra, fe = ctrl.ref_adapt, ctrl.mu_est
-    parts = [ctrl.ctx, ctrl.cp, ctrl.tp, ctrl.traj.V_ref, ctrl.traj.x, ctrl.traj.r_ref,
-             np.array([ctrl.mu_model, ctrl.mu_r, ctrl.grip_mu, fe.mu, fe.mu_nominal, fe.initial_scale, fe.m, fe.iz,
+    parts = [ctrl.ctx, ctrl.cp, ctrl.tp, ctrl.traj.V_ref, ctrl.traj.x, ctrl.traj.r_ref, fe.params,
+             np.array([ctrl.mu_model, ctrl.mu_r, ctrl.grip_mu, fe.mu, fe.mu_nominal, fe.initial_scale,
                        ra.mu_prior, ra.mu_start, ra.mu_plan, ra.k, ra.v_prior, *ra.mu_grid, *ra.v_grid])]
     return b"".join(np.ascontiguousarray(p, dtype=np.float64).tobytes() for p in parts) + msgspec.json.encode(ctrl.g)
 
