@@ -46,7 +46,7 @@ from .friction_probe import (DONE as PROBE_DONE, IDLE as PROBE_IDLE, FrictionPro
 from .modes import Mode
 from .recovery import RecoveryGains, recovery_command, should_recover
 from .path_matching import PathMatcher, interp_column
-from .predictor import P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
+from .predictor import N_P, P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
 from .reference_adapt import ReferenceAdapter, ReferenceAdaptGains, ScaledReference
 from .slip_mapping import (
     gamma_for_omega_tsm,
@@ -545,7 +545,7 @@ class DriftController:
         self._in_grip = False  # RECOVERY: the sideslip was caught, the stop phase
         self.recovery_reason = ""  # why the last RECOVERY began
         self.last_match = None
-        self.x_pred = np.zeros(9)
+        self.x_pred = np.zeros(N_P)  # the prediction of the last step
 
     def _pack_tail(self) -> np.ndarray:
         """The constants of `drift_tail` (from the vehicle, the gains and the switches)."""
@@ -630,9 +630,8 @@ class DriftController:
         xp = self.predictor.predict(
             ins.yaw_rate_radps, ins.beta_rad, ins.speed_mps, fb.wheel_speed_rear_radps,
             ins.x_m, ins.y_m, ins.psi_rad, fb.steer_angle_rad, fb.engine_torque_nm,
-            ins.ax_mps2, ins.ay_mps2, self.ref_adapt.mu_predictor,
+            ins.ax_mps2, ins.ay_mps2, self.ref_adapt.mu_predictor, self.x_pred,
         )
-        self.x_pred[:] = xp
         xs = xp.tolist()
         r, beta, V, omega, psi = xs[P_R], xs[P_BETA], xs[P_V], xs[P_OMEGA], xs[P_PSI]
         moving = ins.speed_mps > 0.5

@@ -166,6 +166,7 @@ class RearFrictionEstimator:
         q[Q_BETA_MIN], q[Q_KAPPA_MIN] = g.beta_min_rad, g.kappa_min
         q.flags.writeable = False
         self.params = q
+        self._mu_nominal = float(q[Q_MU_NOM])
         self.state = np.zeros(N_F)
         self.initial_scale = 1.0  # where a reset starts the estimate (an unknown surface: below 1)
         self.reset()
@@ -179,7 +180,7 @@ class RearFrictionEstimator:
     @property
     def mu_nominal(self) -> float:
         """The prior's mu_r, the estimate's unit."""
-        return float(self.params[Q_MU_NOM])
+        return self._mu_nominal
 
     @property
     def dt(self) -> float:
@@ -188,7 +189,8 @@ class RearFrictionEstimator:
     @property
     def surface_scale(self) -> float:
         """The filtered estimate as a scale of the nominal (times the prior: the surface's mu)."""
-        return self.mu / self.mu_nominal if self.mu_nominal > 0.0 else 1.0
+        mu_n = self._mu_nominal
+        return float(self.state[F_MU]) / mu_n if mu_n > 0.0 else 1.0
 
     def update(self, r: float, ax: float, ay: float, V: float, beta: float, delta: float, fz_rear: float,
                f_model: float = 0.0, brake_nm: float = 0.0, mz_model: float = 0.0, kappa: float = 0.0) -> float:

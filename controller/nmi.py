@@ -494,8 +494,11 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi):
         pf = fyf * math.cos(d - beta)
         for jg in range(n):
             rd = (af - ctx[N_WR0 + jg]) / iz
+            jr = (rd - rdot_des) ** 2
+            if jr >= j_best:  # J = jr + a square >= jr: it cannot improve (the same result, skipped)
+                continue
             pd = (pf + ctx[N_WP0 + jg]) / mV
-            J = (rd - rdot_des) ** 2 + (w_phi * (pd - phidot_des)) ** 2
+            J = jr + (w_phi * (pd - phidot_des)) ** 2
             if J < j_best:
                 j_best = J
                 r_b = rd

@@ -669,10 +669,11 @@ class Predictor:
         return float(d), float(t)
 
     # -- prediction ------------------------------------------------------------------------
-    def predict(self, r, beta, V, omega_meas, x, y, psi, delta, tau, ax, ay, mu=1.0) -> np.ndarray:
+    def predict(self, r, beta, V, omega_meas, x, y, psi, delta, tau, ax, ay, mu=1.0, out=None) -> np.ndarray:
         """Predicted state X_P (N_P values) at t + horizon_s from the present measurements
         (omega_meas is the delayed rear wheel speed, tau the actual engine torque feedback,
-        ax/ay the body accelerations, mu the friction the model assumes)."""
+        ax/ay the body accelerations, mu the friction the model assumes); into out (N_P float64)
+        if given, else a new array."""
         m = self._meas
         m[M_R] = r
         m[M_BETA] = beta
@@ -686,7 +687,8 @@ class Predictor:
         m[M_AX] = ax
         m[M_AY] = ay
         n = self.n_steps if self.enabled else 0
-        out = np.empty(N_P)
+        if out is None:
+            out = np.empty(N_P)
         self.omega_present = float(predict_core(
             self._buf, self._meta, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
             self._cmd, self._hist, self.cp, self.tp, self.sp, self.ep, self.horizon, self._past,

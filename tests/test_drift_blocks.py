@@ -429,10 +429,10 @@ def test_mf_rear_force_magnitude_at_the_equilibrium_is_the_friction_circle(world
 
 
 def test_weighted_projection_searches_the_grid_it_states(world):
-    """nmi_solve_weighted's search, its thrust-angle terms computed once per grid angle and the
-    second solve reusing the first's front forces, against the plain evaluation at every point of
-    the N_GRID x N_GRID box grid: the same image point, to the last bit, and the same solution as a
-    fresh solve for it."""
+    """nmi_solve_weighted's search (its thrust-angle terms computed once per grid angle, the points
+    whose r_dot term alone cannot improve skipped, the second solve reusing the first's front
+    forces) against the plain evaluation at every point of the N_GRID x N_GRID box grid: the same
+    image point, to the last bit, and the same solution as a fresh solve for it."""
     vp, cp, tp, eq = world
     w = 3.0
     found = 0
