@@ -469,8 +469,6 @@ class DriftController:
             raise ValueError(f"DriftGains.tsm={self.g.tsm!r}: expected 'mf' or 'paper'")
         if self.g.rear_force not in ("mf", "constant"):
             raise ValueError(f"DriftGains.rear_force={self.g.rear_force!r}: expected 'mf' or 'constant'")
-        if self.g.friction.mode not in ("scale", "force"):
-            raise ValueError(f"FrictionEstimatorGains.mode={self.g.friction.mode!r}: expected 'scale' or 'force'")
         self.matcher = PathMatcher(traj)
         self.stanley = StanleyController(vp)
         self.latency_schedule = latency_schedule(self.g.latency, extra_latency_s, self.g.prediction_correction)

@@ -343,3 +343,8 @@ def test_friction_estimator_counts_the_yaw_moment_of_the_rear_longitudinal_force
     fe.update(0.5, 0.0, 5.0, 10.0, -0.6, 0.0, 10_000.0, 0.0, 0.0, -900.0)
     fyr = (1.4 * 2000.0 * 5.0 + 0.8 * -900.0) / 3.0
     assert fe.mu_meas == pytest.approx(math.hypot(0.0, fyr) / 10_000.0, rel=1e-12)
+
+
+def test_an_unknown_estimator_mode_is_refused():
+    with pytest.raises(ValueError, match="expected 'scale' or 'force'"):
+        RearFrictionEstimator(2000.0, 3000.0, 1.4, 1.6, 0.0, 0.8, FrictionEstimatorGains(mode="scaled"))
