@@ -57,6 +57,10 @@ def normals(psis: np.ndarray) -> np.ndarray:
     return out
 
 
+FOOT_SIN2 = 1e-18  # a foot point's normal within 1e-9 rad of the point's direction (Newton: ~1e-16)
+FOOT_ABS2 = 1.0  # [m^2] ... or within 1e-9 m of the point (a point on the path has no direction)
+
+
 @njit(cache=True)
 def _project(ss, xs, ys, nrm, i, x, y, ext_lo, ext_hi):
     """Project (x, y) onto segment i along the linearly interpolated exact path normals.
@@ -66,7 +70,8 @@ def _project(ss, xs, ys, nrm, i, x, y, ext_lo, ext_hi):
     vertices for points off the path (a plain chord projection stalls on the convex side and
     jumps on the concave side), and s(P) does not depend on the lateral offset.
     Returns (ok, s, e, e^2): ok is False when the foot point lies outside the segment (unless the
-    segment is a path end and ext_lo / ext_hi allows extending it as a straight line)."""
+    segment is a path end and ext_lo / ext_hi allows extending it as a straight line) or Newton
+    found none (FOOT_SIN2): then |e| is the distance to a point of the chord."""
     x0 = xs[i]
     y0 = ys[i]
     dx = xs[i + 1] - x0
@@ -98,7 +103,16 @@ def _project(ss, xs, ys, nrm, i, x, y, ext_lo, ext_hi):
     nx = n0x + t * dnx
     ny = n0y + t * dny
     nn = math.sqrt(nx * nx + ny * ny)
-    e = ((wx - t * dx) * nx + (wy - t * dy) * ny) / nn
+    qx = wx - t * dx
+    qy = wy - t * dy
+    # the foot point's normal passes through the point, (P - p(t)) x n(t) = 0, to rounding; where
+    # Newton did not get there (a point far outside a tight curve's fan) there is no foot point,
+    # and e (the offset's component along a normal that misses the point) would be smaller than
+    # the distance: such a segment is not a candidate (what lets _search prune on the distance)
+    cr = qx * ny - qy * nx
+    if cr * cr > FOOT_SIN2 * (qx * qx + qy * qy + FOOT_ABS2) * (nn * nn):
+        return False, ss[i], 0.0, np.inf
+    e = (qx * nx + qy * ny) / nn
     tc = min(max(t, 0.0), 1.0)
     return True, ss[i] + tc * (ss[i + 1] - ss[i]), e, e * e
 

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from driftgate.mission import trajectory as T
@@ -185,9 +185,13 @@ _SERP = _serpentine()
 @settings(max_examples=400, deadline=None)
 @given(px=st.floats(-3.0, 23.0), py=st.floats(-3.0, 5.0), a=st.integers(0, 10_000), b=st.integers(0, 10_000),
        seed=st.integers(-1, 10_000))
+# outside the first half circle's fan, where Newton does not find the foot point of the far lane's
+# segment 169 and its e (0.08 m, of a point 0.9 m away) beat the true 0.34 m until _project refused it
+@example(px=-0.36328125, py=-0.34375, a=0, b=169, seed=0)
 def test_pruning_never_changes_the_best_segment(px, py, a, b, seed):
     """_search with pruning against without, over any range of segments and any seed, on a path
-    with several candidate segments at every point (a wrong bound there changes the winner)."""
+    with several candidate segments at every point (a wrong bound there changes the winner) and
+    curves tight enough (0.2 m radius, 26 deg a segment) for the projection's Newton to miss."""
     ss, xs, ys, nrm = _SERP
     n = ss.shape[0] - 1
     lo, hi = sorted((a % n, b % n))
