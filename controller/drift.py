@@ -745,7 +745,7 @@ class DriftController:
         f_meas = longitudinal_force(c.mass_kg, ins.ax_mps2, 0.5 * c.air_density_kgpm3 * c.drag_area_m2, V,
                                     pg.rolling_resistance, fz[0] + fz[1]) + f_brake
         omega_m = self.predictor.omega_present
-        kappa = p.kappa_of(omega_m, V, R)
+        kappa = wheel_slip(omega_m, V, R)
         sample = float("nan")
         if kappa >= pg.kappa_meas_min:
             sample = float(probe_mu(f_meas, omega_m, V, ins.beta_rad, ins.yaw_rate_radps, c.cg_to_rear_axle_m,

@@ -161,8 +161,6 @@ class FrictionProbe:
             self.mu = 0.5 * (xs[(n - 1) // 2] + xs[n // 2])  # the median (robust to a stray sample)
         return float("nan")
 
-    kappa_of = staticmethod(wheel_slip)
-
 
 def longitudinal_force(m: float, ax: float, drag: float, V: float, f_rr: float, fz_front: float) -> float:
     """The rear axle's longitudinal force from the longitudinal balance (front rolling free)."""
