@@ -91,20 +91,14 @@ def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, acti
         say(f"error: --secrets: {exc}")
         return 2
     view = GatewayView(say)
-    deadline = time.monotonic() + connect_timeout_s
-    session = None
-    while session is None:
-        try:
-            session = zs.open_session("client", connect=endpoint, allow_non_loopback=allow_non_loopback,
-                                      lowlatency=False, **security)
-        except Exception as exc:  # the router is not there (yet)
-            if time.monotonic() > deadline or stop.is_set():
-                first = str(exc).split("!")[0].split(" at /")[0]
-                hint = ("it refused the operator's credentials, or is not running" if secrets else
-                        "not running, or a secure router that wants credentials (--secrets)")
-                say(f"could not join the Zenoh router at {endpoint} within {connect_timeout_s:.0f} s: {hint} ({first})")
-                return 1
-            time.sleep(0.2)
+    try:
+        session = zs.join_router(endpoint, wait_s=connect_timeout_s, stop=stop, allow_non_loopback=allow_non_loopback,
+                                 lowlatency=False, **security)
+    except zs.JoinError as exc:  # the router is not there (yet), or it refused the credentials
+        hint = ("it refused the operator's credentials, or is not running" if secrets else
+                "not running, or a secure router that wants credentials (--secrets)")
+        say(f"{exc}: {hint}")
+        return 1
     try:
         session.declare_subscriber(keys.key(vehicle, "gateway/status"), view.on_sample)
         pub = session.declare_publisher(keys.key(vehicle, "operator/arm"))

@@ -214,7 +214,9 @@ def write_config(cfg: msgspec.Struct, path: str | Path) -> Path:
 def service_main(config_path: str, typ: type[C], check: Callable[[C, str], None], run: Callable[[C], int]) -> int:
     """What `driftgate <service> --config FILE` runs: load and check the config strictly (one line
     `driftgate: error: ...` on standard error and exit status 2 on any problem: the units'
-    RestartPreventExitStatus=2, a broken config is not restarted in a loop), then `run(cfg)`."""
+    RestartPreventExitStatus=2, a broken config is not restarted in a loop), then `run(cfg)`. A
+    client that never joins its router (`session.join_router`) says so in one line and exits 1,
+    which systemd restarts; stopped while it waited, it exits 0."""
     try:
         cfg = load_config(config_path, typ)
         check(cfg, f"config {config_path}")
@@ -225,7 +227,13 @@ def service_main(config_path: str, typ: type[C], check: Callable[[C, str], None]
     except ConfigFileError as exc:
         _log.error_line(str(exc))
         return 2
-    return run(cfg)
+    try:
+        return run(cfg)
+    except zs.JoinError as exc:  # a client that never reached its router: one line, not a traceback
+        if exc.stopped:
+            return 0
+        _log.error_line(str(exc))
+        return 1
 
 
 MAX_SCHED_PRIORITY = 49
@@ -377,9 +385,12 @@ class Shell:
                 said = apply_realtime(cfg.realtime)
                 (self.log.warning if realtime_refused(said) else self.log.info)("%s", said)
         z = cfg.zenoh
-        self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None,
-                                       allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency,
-                                       **zenoh_security(z, cfg.vehicle))
+        zkw = dict(allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency, **zenoh_security(z, cfg.vehicle))
+        if z.mode == "client":  # a router's client tries again until it joins (bus/session.py: join_router)
+            self._join_t0 = time.monotonic()
+            self.session = zs.join_router(z.connect or None, stop=self.stop, on_retry=self._join_retry, **zkw)
+        else:  # a peer links up in the background
+            self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None, **zkw)
         self._entities: list[Any] = []
         self.heartbeat = HeartbeatPublisher(self.session, cfg.vehicle, name)
         self._hb_next = 0
@@ -520,6 +531,11 @@ class Shell:
         master only needs the final counts)."""
         self.counts.reads(key)
         return _Input(self, key, more)
+
+    def _join_retry(self, attempt: int, exc: BaseException) -> None:
+        if attempt == 1 or attempt % 25 == 0:  # the first failure, then every ~5 s
+            self.log.warning("no session with the Zenoh router yet (attempt %d, %.0f s of %g: %s); trying again",
+                             attempt, time.monotonic() - self._join_t0, zs.JOIN_WAIT_S, zs.zenoh_reason(exc))
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
         self.stop.set()

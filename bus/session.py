@@ -12,7 +12,9 @@ import ipaddress
 import json
 import re
 import socket
-from collections.abc import Iterable
+import threading
+import time
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -191,6 +193,63 @@ def open_session(
 ) -> zenoh.Session:
     """zenoh.open(make_config(...)). The caller closes it (`session.close()`)."""
     return zenoh.open(make_config(mode, listen, connect, **kwargs))
+
+
+JOIN_WAIT_S = 30.0  # how long a client keeps trying to join the router before it gives up
+JOIN_RETRY_S = 0.2
+
+
+class JoinError(Exception):
+    """A client never joined the router: every attempt failed until the deadline, or it was
+    stopped (`stopped`) while it waited."""
+
+    def __init__(self, text: str, stopped: bool = False):
+        super().__init__(text)
+        self.stopped = stopped
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """A Zenoh error without its Rust source location (`... at /root/.cargo/...rs:447.`)."""
+    return str(exc).split(" at /")[0].rstrip("!. ")
+
+
+def join_router(
+    connect: str | Iterable[str] | None = None,
+    *,
+    wait_s: float = JOIN_WAIT_S,
+    stop: threading.Event | None = None,
+    on_retry: Callable[[int, BaseException], None] | None = None,
+    **kwargs: Any,
+) -> zenoh.Session:
+    """A client session of the router at `connect`, tried again every JOIN_RETRY_S until it opens,
+    `wait_s` have passed or `stop` is set (then JoinError, with Zenoh's reason).
+
+    Zenoh's client tries once (its `connect/timeout_ms` is 0 for clients) and fails if that one
+    attempt fails: a router not up yet, or a handshake that failed once. The second happened in
+    CI: a monitor started beside `up --sim` failed to join a router that was listening (its cause
+    not found; 214 single tries during an `up --sim` drive here all joined, the slowest in 34 ms).
+    `on_retry(attempt, exc)` hears every failed attempt but the last. A ConfigError is raised at
+    once (trying again cannot mend it)."""
+    deadline = time.monotonic() + float(wait_s)
+    attempt = 0
+    while True:
+        attempt += 1
+        try:
+            return open_session("client", connect=connect, **kwargs)
+        except zenoh.ZError as exc:
+            stopped = stop is not None and stop.is_set()
+            if stopped or time.monotonic() + JOIN_RETRY_S > deadline:
+                where = ", ".join(endpoint_list(connect)) or DEFAULT_ENDPOINT
+                what = f"stopped before it joined the Zenoh router at {where}" if stopped else \
+                    f"could not join the Zenoh router at {where} within {wait_s:g} s"
+                raise JoinError(f"{what} ({attempt} attempt{'s' * (attempt > 1)}; the last: {zenoh_reason(exc)})",
+                                stopped=stopped) from None
+            if on_retry is not None:
+                on_retry(attempt, exc)
+            if stop is not None:
+                stop.wait(JOIN_RETRY_S)
+            else:
+                time.sleep(JOIN_RETRY_S)
 
 
 def free_tcp_port(host: str = DEFAULT_HOST) -> int:

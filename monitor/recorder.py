@@ -268,16 +268,11 @@ def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets
     except acl.SecretsError as exc:
         say(f"error: --secrets: {exc}")
         return 2
-    session = None
-    deadline = time.monotonic() + 30.0
-    while session is None:
-        try:
-            session = zs.open_session("client", connect=endpoint, allow_non_loopback=allow_non_loopback, **security)
-        except Exception as exc:
-            if time.monotonic() > deadline or stop.is_set():
-                say(f"could not join the Zenoh router at {endpoint}: {str(exc).split('!')[0]}")
-                return 1
-            time.sleep(0.2)
+    try:
+        session = zs.join_router(endpoint, stop=stop, allow_non_loopback=allow_non_loopback, **security)
+    except zs.JoinError as exc:
+        say(str(exc))
+        return 1
     # Zenoh's receive thread must get the GIL at once from the writer thread (Python's default
     # switch interval, 5 ms, held it long enough for the router to drop samples to this client)
     import sys

@@ -180,7 +180,10 @@ def run(cfg: MonitorServiceConfig, shell: Shell | None = None) -> int:
         while not shell.stop.is_set():
             wake.wait(cfg.flush_period_s)
             wake.clear()
-            while queue:
+            # drain for one flush period at most: a monitor that falls behind (the queue drops the
+            # oldest) still flushes, beats and keeps systemd's watchdog fed
+            t_drain = now_ns() + period_ns
+            while queue and now_ns() < t_drain:
                 name, msg = queue.popleft()
                 try:
                     core.on_message(name, msg)

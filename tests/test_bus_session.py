@@ -208,3 +208,63 @@ def test_the_relay_queue_count_bound_holds_for_small_samples():
     finally:
         router.gate.set()
         relay.close()
+
+
+def test_join_router_tries_again_until_a_late_router_is_up():
+    """Zenoh's client tries once: a router that comes up 1.5 s later (or one whose handshake ran
+    out of time once, as in CI beside `up --sim`) would have ended it. join_router keeps trying."""
+    import threading
+
+    port = zs.free_tcp_port()
+    ep = zs.loopback_endpoint(port)
+    retries: list[int] = []
+    router: list = []
+
+    def late():
+        time.sleep(1.5)
+        router.append(zs.open_session("router", listen=ep))
+
+    t = threading.Thread(target=late)
+    t0 = time.monotonic()
+    t.start()
+    try:
+        s = zs.join_router(ep, wait_s=60.0, on_retry=lambda n, exc: retries.append(n))
+        took = time.monotonic() - t0
+        try:
+            assert not s.is_closed() and took >= 1.5
+        finally:
+            s.close()
+    finally:
+        t.join()
+        for r in router:
+            r.close()
+    assert retries and retries == list(range(1, len(retries) + 1))  # every failed attempt heard, in order
+
+
+def test_join_router_gives_up_with_zenohs_reason_and_stops_when_told():
+    import threading
+
+    port = zs.free_tcp_port()
+    heard: list[int] = []
+    t0 = time.monotonic()
+    with pytest.raises(zs.JoinError) as e:
+        zs.join_router(zs.loopback_endpoint(port), wait_s=0.7, on_retry=lambda n, exc: heard.append(n))
+    took = time.monotonic() - t0
+    text = str(e.value)
+    assert not e.value.stopped and 0.5 <= took < 30.0
+    assert text.startswith(f"could not join the Zenoh router at tcp/127.0.0.1:{port} within 0.7 s (")
+    assert f"({len(heard) + 1} attempts; the last: " in text and len(heard) >= 2
+    assert ".rs:" not in text and "/root/" not in text  # no Rust source location in what a user reads
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(zs.JoinError) as e:
+        zs.join_router(zs.loopback_endpoint(port), wait_s=600.0, stop=stop)
+    assert e.value.stopped and str(e.value).startswith("stopped before it joined the Zenoh router")
+    with pytest.raises(zs.ConfigError):  # a refused endpoint is not tried again
+        zs.join_router("tcp/192.168.1.10:7447", wait_s=600.0)
+
+
+def test_zenoh_reason_drops_the_rust_location():
+    exc = Exception("Unable to connect to any of [Single(tcp/127.0.0.1:42131)]!  at /root/.cargo/git/checkouts/"
+                    "zenoh-9c599d5ef3e0480e/cc83980/zenoh/src/net/runtime/orchestrator.rs:447.")
+    assert zs.zenoh_reason(exc) == "Unable to connect to any of [Single(tcp/127.0.0.1:42131)]"

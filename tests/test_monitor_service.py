@@ -114,6 +114,90 @@ def test_bridge_draws_gateway_status_and_feedback(tmp_path):
 
 
 @pytest.mark.integration
+class _SlowBridge:
+    """A RerunBridge that takes 2 ms a message (a monitor on a loaded machine)."""
+
+    grpc_uri = "slow"
+
+    def __init__(self, *a, **kw):  # noqa: ARG002
+        self.drawn = 0
+
+    def __getattr__(self, name):
+        if not name.startswith("log_"):
+            raise AttributeError(name)
+
+        def draw(*a):  # noqa: ARG001
+            time.sleep(0.002)
+            self.drawn += 1
+        return draw
+
+    def flush_scalars(self):
+        pass
+
+    def set_monitor_counts(self, received, dropped):
+        pass
+
+    def close(self, timeout_s=0.0):  # noqa: ARG002
+        pass
+
+
+class _FakeShell:
+    def __init__(self):
+        self.stop = threading.Event()
+        self.errors = type("E", (), {"count": lambda self, what: None})()
+        self.cbs: dict = {}
+        self.beats: list[tuple[float, str]] = []
+
+    def subscribe(self, name, cb):
+        self.cbs[name] = cb
+
+    def ready(self, text=""):
+        pass
+
+    def beat(self, t_ns, status=0, note=""):  # noqa: ARG002
+        self.beats.append((time.monotonic(), note))
+
+    def keepalive_tick(self):
+        pass
+
+
+def test_a_monitor_that_falls_behind_keeps_beating_and_drops_the_oldest(monkeypatch):
+    """Messages arrive faster than the bridge draws them: the queue drops the oldest, and the loop
+    still beats (and feeds systemd's watchdog) every flush period instead of draining forever."""
+    from driftgate.monitor import rerun_bridge, service
+
+    monkeypatch.setattr(rerun_bridge, "RerunBridge", _SlowBridge)
+    shell = _FakeShell()
+    cfg = MonitorServiceConfig(grpc_addr="", rrd_path="", mission="", queue_size=200, flush_period_s=0.1)
+    rc: list[int] = []
+    loop = threading.Thread(target=lambda: rc.append(service.run(cfg, shell)))
+    loop.start()
+    try:
+        deadline = time.monotonic() + 30.0
+        while "ins/state" not in shell.cbs:
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        cb = shell.cbs["ins/state"]
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 2.0:  # ~10x what a 2 ms bridge can draw
+            for _ in range(50):
+                cb(m.InsState(t_ns=k, seq=k), 0)
+                k += 1
+            time.sleep(0.01)
+        flood = [(t, note) for t, note in shell.beats if t0 + 0.3 <= t <= t0 + 2.0]
+    finally:
+        shell.stop.set()
+        loop.join(30.0)
+    assert rc == [0]
+    assert len(flood) >= 8, shell.beats  # every ~0.1 s through the flood (none without the bound)
+    gaps = [b[0] - a[0] for a, b in zip(flood, flood[1:])]
+    assert max(gaps) < 0.5, gaps
+    last = flood[-1][1]
+    received, dropped = (int(last.split(f"{w}=")[1].split()[0]) for w in ("received", "dropped"))
+    assert received > 0 and dropped > 0 and received + dropped <= k, last
+
+
 def test_monitor_process_streams_to_rrd_and_survives_garbage(tmp_path):
     """A peer session stands in for the system: it publishes a second of live traffic plus malformed
     payloads; the monitor process (a Zenoh client of it) records them and stops on SIGTERM."""
@@ -176,6 +260,54 @@ def test_monitor_process_streams_to_rrd_and_survives_garbage(tmp_path):
     assert "[-0.45]" in printed and "[390.0]" in printed
 
 
+def test_a_monitor_started_before_its_router_waits_for_it_and_stops_cleanly_while_waiting(tmp_path):
+    """Zenoh's client tries once; the monitor (any client-mode service) tries again until the router
+    is there, saying so, and a SIGTERM while it waits ends it with status 0 and no traceback."""
+    ep = zs.loopback_endpoint(zs.free_tcp_port())
+    cfg = MonitorServiceConfig(zenoh=ZenohSection(mode="client", connect=[ep]), grpc_addr="",
+                               rrd_path=str(tmp_path / "live.rrd"))
+    cfg_path = write_config(cfg, tmp_path / "monitor.toml")
+    log_path = tmp_path / "monitor.log"
+    text = lambda: log_path.read_text(errors="replace")  # noqa: E731
+
+    def start():
+        with open(log_path, "wb") as log:
+            return subprocess.Popen([DRIFTGATE, "monitor", "--config", str(cfg_path)], stdout=log,
+                                    stderr=subprocess.STDOUT)
+
+    def wait_for(proc, pattern):
+        deadline = time.monotonic() + 120.0
+        while pattern not in text():
+            assert proc.poll() is None and time.monotonic() < deadline, text()
+            time.sleep(0.05)
+
+    proc = start()
+    sess = None
+    try:
+        wait_for(proc, "no session with the Zenoh router yet")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, text()
+        assert "Traceback" not in text() and "streaming" not in text(), text()
+        proc = start()
+        wait_for(proc, "no session with the Zenoh router yet")
+        time.sleep(1.0)  # a few more failed attempts
+        sess = zs.open_session("peer", listen=[ep])  # the router comes up
+        got_beat = threading.Event()
+        hb_sub = sess.declare_subscriber(keys.health_key("amg", "monitor"), lambda _s: got_beat.set())
+        assert got_beat.wait(60.0), text()
+        hb_sub.undeclare()
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0, text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        if sess is not None:
+            sess.close()
+    assert "monitor: streaming" in text() and "Traceback" not in text(), text()
+
+
 @pytest.mark.slow
 def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(tmp_path):
     """A real Rerun gRPC server process on 127.0.0.1 (`rerun --serve-grpc`, saving what it receives);
@@ -189,7 +321,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
 
     from _procs import stop_all, terminate
     from driftgate.bus.service import write_config
-    from test_services_up import assert_same_log
+    from test_services_up import _stock_client, assert_same_log
     from test_monitor import RERUN, _rrd
 
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
@@ -210,7 +342,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
                              f"tcp/127.0.0.1:{port}"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     log.close()
     text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
-    monitor = None
+    monitor = watch = None
     try:
         deadline = time.monotonic() + 600
         while "Zenoh router on" not in text():
@@ -223,15 +355,34 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
         monitor = subprocess.Popen([sys.executable, "-m", "driftgate", "monitor", "--config",
                                     str(tmp_path / "monitor.toml")], stdout=mlog, stderr=subprocess.STDOUT)
         mlog.close()
+        # what the monitor has drawn, from its heartbeat (through the router, as a trackside tool)
+        watch = _stock_client(port)
+        drawn = [0]
+
+        def on_beat(sample):
+            note = m.decode(sample.payload.to_bytes(), m.Heartbeat).note
+            drawn[0] = int(note.split("received=")[1].split()[0]) if "received=" in note else drawn[0]
+
+        watch.declare_subscriber(keys.health_key("amg", "monitor"), on_beat)
         while "controller mode DRIFT\n" not in text():
             assert proc.poll() is None and time.monotonic() < deadline, text()
             time.sleep(0.1)
-        time.sleep(3.0)  # mid-drift
+        # mid-drift: kill it once it has drawn ~4 s of the drift (~450 messages a simulated second).
+        # Counted, not timed: the monitor runs at normal priority beside the services' SCHED_FIFO,
+        # and on a loaded machine it drew 4 tangent spaces in 3 s of wall time, where more than 5
+        # are asked for below
+        start = drawn[0]
+        while drawn[0] < start + 2000:
+            assert proc.poll() is None and time.monotonic() < deadline, (drawn, text())
+            assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
+            time.sleep(0.05)
         assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
         monitor.send_signal(signal.SIGKILL)
         monitor.wait(timeout=30)
         rc = proc.wait(timeout=900)
     finally:
+        if watch is not None:
+            watch.close()
         stop_all(proc, [int(p) for p in re.findall(r"pid (\d+)", text())])
         if monitor is not None:
             terminate(monitor)
