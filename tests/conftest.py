@@ -1,0 +1,18 @@
+"""What the whole suite shares.
+
+Hypothesis: under CI (`CI` set to true, as `.ci/run` runs) every property test draws the same
+examples on every run — a gate gives the same answer for the same code, and a failure it reports
+is one anybody reproduces by running the suite with CI=true. Elsewhere (a developer's run) each run
+draws new examples and keeps the failing ones in .hypothesis/, so the search goes on between runs;
+what it finds is pinned with @example.
+"""
+
+from __future__ import annotations
+
+import os
+
+from hypothesis import settings
+
+settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
+if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+    settings.load_profile("ci")
