@@ -10,9 +10,24 @@ what it finds is pinned with @example.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
+from pathlib import Path
 
+import pytest
 from hypothesis import settings
 
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
 if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
     settings.load_profile("ci")
+
+
+@pytest.fixture(scope="session")
+def lockstep_ref(tmp_path_factory) -> Path:
+    """`driftgate sim --out DIR` of the default figure-eight, run once per test session: the log
+    every default `up --sim` drive must equal to the last bit (`assert_same_log`). Read only."""
+    ref = tmp_path_factory.mktemp("lockstep")
+    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    return ref

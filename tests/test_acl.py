@@ -150,7 +150,7 @@ def secure_router(tmp_path):
 
 
 def _client(sec, ep, identity):
-    return zs.open_session("client", connect=[ep], auth=acl.auth_section(sec, identity, None))
+    return zs.join_router([ep], auth=acl.auth_section(sec, identity, None))
 
 
 def _mesh_member(sec, mesh_ep, identity):
@@ -174,7 +174,7 @@ class _Inbox:
             return [k for k, _ in self.got]
 
 
-def _until(cond, timeout_s=5.0):
+def _until(cond, timeout_s=30.0):  # generous: it only waits that long when the test fails
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and not cond():
         time.sleep(0.02)

@@ -248,11 +248,11 @@ def test_join_router_gives_up_with_zenohs_reason_and_stops_when_told():
     heard: list[int] = []
     t0 = time.monotonic()
     with pytest.raises(zs.JoinError) as e:
-        zs.join_router(zs.loopback_endpoint(port), wait_s=0.7, on_retry=lambda n, exc: heard.append(n))
+        zs.join_router(zs.loopback_endpoint(port), wait_s=3.0, on_retry=lambda n, exc: heard.append(n))
     took = time.monotonic() - t0
     text = str(e.value)
-    assert not e.value.stopped and 0.5 <= took < 30.0
-    assert text.startswith(f"could not join the Zenoh router at tcp/127.0.0.1:{port} within 0.7 s (")
+    assert not e.value.stopped and 2.8 <= took < 60.0
+    assert text.startswith(f"could not join the Zenoh router at tcp/127.0.0.1:{port} within 3 s (")
     assert f"({len(heard) + 1} attempts; the last: " in text and len(heard) >= 2
     assert ".rs:" not in text and "/root/" not in text  # no Rust source location in what a user reads
     stop = threading.Event()

@@ -55,7 +55,11 @@ def test_ncom_from_another_sender_than_the_ins_is_dropped_and_counted(tmp_path):
                 states.append(m.decode(sample.payload.to_bytes(), m.InsState))
 
         session.declare_subscriber(keys.key(keys.DEFAULT_VEHICLE, "ins/state"), on_state)
-        time.sleep(1.0)
+        # linked, with the subscription above declared (in order, on the same link): a heartbeat
+        # came back (a fixed sleep could lose them on a loaded machine)
+        beat = threading.Event()
+        session.declare_subscriber(keys.health_key(keys.DEFAULT_VEHICLE, "estimator"), lambda _s: beat.set())
+        assert beat.wait(60.0), (tmp_path / "estimator.log").read_text()
         em = NcomEmulator(GeodeticOrigin(48.1351, 11.582, 520.0))
         for k in range(30):  # the intruder first: valid packets, at the right port
             intruder.sendto(em.packet(k * 10_000_000, 1000.0, 1000.0, 0.0, 5.0, 0.0, 0.0), ("127.0.0.1", ncom_port))

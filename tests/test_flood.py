@@ -121,7 +121,7 @@ class _Flood:
         self.udp_pool = _garbage_pool(self.rng, real)
         self.zenoh_pool = [self.rng.randbytes(self.rng.randint(0, 120)) for _ in range(500)]
         self.ncom = ("127.0.0.1", ncom_port)
-        self.router = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        self.router = zs.join_router([f"tcp/127.0.0.1:{port}"])
         self.mesh = zs.open_session("peer", connect=mesh_endpoints, lowlatency=True)
         self.threads = [threading.Thread(target=self._udp, daemon=True),
                         threading.Thread(target=self._zenoh, args=(self.router, "router"), daemon=True),
@@ -210,7 +210,7 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
         mesh = []
         for name in ("gateway", "controller"):
             mesh += tomllib.loads((out / f"{name}.toml").read_text())["zenoh"]["listen"]
-        observer = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        observer = zs.join_router([f"tcp/127.0.0.1:{port}"])
         dec_ins, dec_hb = msgspec.msgpack.Decoder(m.InsState), msgspec.msgpack.Decoder(m.Heartbeat)
 
         def on_ins(s):  # the flood's own garbage reaches this router client too: skipped

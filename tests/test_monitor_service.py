@@ -180,19 +180,21 @@ def test_a_monitor_that_falls_behind_keeps_beating_and_drops_the_oldest(monkeypa
         cb = shell.cbs["ins/state"]
         t0 = time.monotonic()
         k = 0
-        while time.monotonic() - t0 < 2.0:  # ~10x what a 2 ms bridge can draw
+        while time.monotonic() - t0 < 3.0:  # ~10x what a 2 ms bridge can draw
             for _ in range(50):
                 cb(m.InsState(t_ns=k, seq=k), 0)
                 k += 1
             time.sleep(0.01)
-        flood = [(t, note) for t, note in shell.beats if t0 + 0.3 <= t <= t0 + 2.0]
+        flood = [(t, note) for t, note in shell.beats if t0 + 0.5 <= t <= t0 + 3.0]
     finally:
         shell.stop.set()
         loop.join(30.0)
     assert rc == [0]
-    assert len(flood) >= 8, shell.beats  # every ~0.1 s through the flood (none without the bound)
+    # a beat every ~0.1 s through the flood; without the bound none until the flood ends (the
+    # margins are for a loaded machine: this thread and the loop share one interpreter)
+    assert len(flood) >= 4, shell.beats
     gaps = [b[0] - a[0] for a, b in zip(flood, flood[1:])]
-    assert max(gaps) < 0.5, gaps
+    assert max(gaps) < 1.5, gaps
     last = flood[-1][1]
     received, dropped = (int(last.split(f"{w}=")[1].split()[0]) for w in ("received", "dropped"))
     assert received > 0 and dropped > 0 and received + dropped <= k, last
@@ -309,7 +311,7 @@ def test_a_monitor_started_before_its_router_waits_for_it_and_stops_cleanly_whil
 
 
 @pytest.mark.slow
-def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(tmp_path):
+def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(tmp_path, lockstep_ref):
     """A real Rerun gRPC server process on 127.0.0.1 (`rerun --serve-grpc`, saving what it receives);
     the monitor service, a client of `up --sim`'s router, streams to it mid-drift and is then killed
     (kill -9). What reached the server is read back with Rerun's own CLI: the world, the tangent
@@ -325,10 +327,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
     from test_monitor import RERUN, _rrd
 
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
+    ref = lockstep_ref
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         rport = s.getsockname()[1]

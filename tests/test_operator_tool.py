@@ -170,7 +170,7 @@ def test_a_restarted_controller_never_re_arms_and_a_deliberate_re_arm_does(tmp_p
             return p
 
         ins = zs.open_session("peer", connect=[ctl_ep], lowlatency=True)
-        watch = zs.open_session("client", connect=[f"tcp/127.0.0.1:{port}"])
+        watch = zs.join_router([f"tcp/127.0.0.1:{port}"])
         states: list[tuple[float, int]] = []
         cmds: list[int] = []
         watch.declare_subscriber("drift/amg/gateway/status",

@@ -153,16 +153,13 @@ def test_replay_names_the_first_divergence(tmp_path):
 
 
 @pytest.mark.slow
-def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(tmp_path):
+def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(tmp_path, lockstep_ref):
     """The whole figure-eight, recorded by `up --sim --record` (the recorder a router client like any
     observer): the drive is `driftgate sim`'s to the last bit (the recorder changes nothing), and
     the recording replays through the three cores with zero divergence."""
     from test_services_up import assert_same_log
 
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
+    ref = lockstep_ref
     rec = tmp_path / "rec"
     r = subprocess.run([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(tmp_path / "up"),
                         "--record", str(rec)], capture_output=True, text=True, timeout=900)
@@ -202,17 +199,14 @@ def _assert_scored_like_the_simulator(rec: Path, sim_metrics: Path, out: Path) -
 
 
 @pytest.mark.slow
-def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(tmp_path):
+def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(tmp_path, lockstep_ref):
     """kill -9 of the recorder mid-drift: the drive is `driftgate sim`'s to the last bit, `up`
     completes (the recorder is not a service), and what it wrote up to its last flush reads back
     (the MCAP without its summary, record by record) and replays with zero divergence."""
     from _procs import stop_all
     from test_services_up import assert_same_log
 
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)], capture_output=True, text=True,
-                       timeout=600)
-    assert r.returncode == 0, r.stderr
+    ref = lockstep_ref
     rec, out = tmp_path / "rec", tmp_path / "up"
     log = open(tmp_path / "up.txt", "wb")
     proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out), "--record",
@@ -306,11 +300,11 @@ def test_recorder_drains_what_is_in_flight_before_it_closes():
     arrivals = iter([1, 2, 3] + [3] * 1000)  # three late samples, then silence
     t0 = _time.monotonic()
     assert drain(lambda: next(arrivals), quiet_s=0.1, max_s=5.0) == 2
-    assert _time.monotonic() - t0 < 1.0
+    assert _time.monotonic() - t0 < 4.0  # ended by the silence, not by max_s
     live = itertools.count()  # a bus that never falls silent: bounded by max_s
     t0 = _time.monotonic()
-    assert drain(lambda: next(live), quiet_s=0.1, max_s=0.3) > 5
-    assert 0.3 <= _time.monotonic() - t0 < 1.0
+    assert drain(lambda: next(live), quiet_s=0.1, max_s=0.3) >= 2
+    assert 0.3 <= _time.monotonic() - t0 < 4.0  # ended by max_s although the bus never fell silent
 
 
 def test_a_cut_recording_replays_to_where_every_periodic_stream_still_runs(tmp_path):

@@ -231,7 +231,8 @@ def test_router_gateway_and_estimator_processes_speak_sd_notify(tmp_path):
     """A router, a gateway (Zenoh-backed CAN bus) and an estimator, each with its own notify socket
     and WATCHDOG_USEC: READY=1 is the first notification and comes once the service is ready (the
     estimator takes a datagram sent right after it: its socket was bound), WATCHDOG=1 keeps
-    arriving from each service loop, and SIGTERM brings STOPPING=1 and an exit (status 0) within 1 s."""
+    arriving from each service loop, and SIGTERM brings STOPPING=1 and an exit (status 0) before
+    systemd's TimeoutStopSec (5 s in the units) would SIGKILL it."""
     from driftgate.estimator.frames import GeodeticOrigin
     from driftgate.estimator.service import EstimatorServiceConfig
     from driftgate.gateway.service import GatewayServiceConfig
@@ -288,7 +289,7 @@ def test_router_gateway_and_estimator_processes_speak_sd_notify(tmp_path):
         for n in ("estimator", "gateway", "router"):
             rc, took, stopping = _stop_within(procs[n], sds[n], 1.0)
             assert rc == 0 and stopping["STOPPING"] == "1" and "stopping (SIGTERM)" in stopping["STATUS"], (n, rc)
-            assert took < 1.0, (n, took)
+            assert took < 5.0, (n, took)  # TimeoutStopSec=5 (deploy/systemd)
     finally:
         if session is not None:
             session.close()

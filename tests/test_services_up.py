@@ -145,16 +145,13 @@ def _run_with_observers(tmp_path, join_after: str, extra: tuple[str, ...] = (), 
 
 
 @pytest.mark.slow
-def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(tmp_path):
+def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(tmp_path, lockstep_ref):
     """The process replay (issue 8): on the simulated clock `up --sim` and `driftgate sim` produce the
     same log.parquet, every column within 1e-9, and the same metrics, for the whole figure-eight.
     Meanwhile a client of the router with Zenoh's default configuration, joined before the services
     started, and another joined mid-drift, receive every message. The run ends without a safe stop
     and everything it started is gone afterwards."""
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    ref = lockstep_ref
     rc, pids, out, port = _run_with_observers(tmp_path, "controller mode DRIFT")
     text = _text(tmp_path)
     assert rc == 0, text
@@ -408,7 +405,7 @@ def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
 
 
 @pytest.mark.slow
-def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockstep(tmp_path):
+def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockstep(tmp_path, lockstep_ref):
     """`up --sim --secure` (issue 10, access control): for the whole figure-eight an outside
     session with the trackside's valid credentials publishes, at 100 Hz each, the controller's key
     (0.5 rad, 900 Nm, sequence numbers ahead of the controller's), an e-stop on the operator's key
@@ -424,10 +421,7 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
     from driftgate.bus import acl
     from driftgate.bus import messages as m
 
-    ref = tmp_path / "lockstep"
-    r = subprocess.run([sys.executable, "-m", "driftgate", "sim", "--out", str(ref)],
-                       capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    ref = lockstep_ref
     proc, port, out = _start(tmp_path, "--secure")
     endpoint = f"tcp/127.0.0.1:{port}"
     pids: list[int] = []
@@ -437,7 +431,7 @@ def test_up_sim_secure_refuses_the_trackside_and_strangers_and_drives_as_lockste
 
     def attack() -> None:
         sec = acl.Secrets(out / "secrets")
-        s = zs.open_session("client", connect=[endpoint], auth=acl.auth_section(sec, "trackside", None))
+        s = zs.join_router([endpoint], auth=acl.auth_section(sec, "trackside", None))
         try:
             seq = 10_000
             while not stop.is_set():
