@@ -35,6 +35,16 @@ from driftgate.monitor.rerun_bridge import (  # noqa: E402
 RERUN = str(Path(sys.executable).with_name("rerun"))
 
 
+def rerun_binary() -> str:
+    """The Rerun executable itself, for a process the test must be able to stop by its id: the
+    `rerun` on PATH is rerun_cli's Python wrapper, which runs the binary as its child, so a signal
+    to the wrapper left the server running (found: nine `--serve-grpc` servers of earlier runs)."""
+    import rerun_cli
+
+    exe = Path(rerun_cli.__file__).with_name("rerun")
+    return str(exe) if exe.exists() else RERUN
+
+
 def _rrd(*args: str) -> str:
     res = subprocess.run([RERUN, "rrd", *args], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr

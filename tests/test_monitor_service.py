@@ -324,7 +324,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
     from _procs import stop_all, terminate
     from driftgate.bus.service import write_config
     from test_services_up import _stock_client, assert_same_log
-    from test_monitor import RERUN, _rrd
+    from test_monitor import RERUN, _rrd, rerun_binary
 
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
     ref = lockstep_ref
@@ -332,7 +332,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
         s.bind(("127.0.0.1", 0))
         rport = s.getsockname()[1]
     saved = tmp_path / "server.rrd"
-    server = subprocess.Popen([RERUN, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(rport), "--save",
+    server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(rport), "--save",
                                str(saved)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     port = zs.free_tcp_port()
     out = tmp_path / "up"
