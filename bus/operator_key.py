@@ -14,8 +14,9 @@ released): the car is armed only while the operator holds it.
   an ARM request while ACTIVE is a step back, i.e. a safe stop.
 - `disarm` sends OFF for `--hold` seconds (default 0.5): SAFE_STOP -> OFF, ACTIVE -> SAFE_STOP,
   and it clears a latch (e-stop, the driver's take-over).
-- `estop` sends the e-stop (request SAFE_STOP) for `--hold` seconds (default 0.5): ACTIVE ->
-  SAFE_STOP, OFF / ARMED -> OFF, latched until a disarm and a new arm.
+- `estop` sends the e-stop (request SAFE_STOP) for `--hold` seconds (default 0.5), and on until
+  the gateway reports it (SAFE_STOP or OFF), for up to CONFIRM_S more: ACTIVE -> SAFE_STOP,
+  OFF / ARMED -> OFF, latched until a disarm and a new arm.
 
 Its messages carry t_ns 0: a tool off the car has none of the car's clocks (the gateway stamps
 what it receives with its own; on the simulated clock a wall-clock stamp would read as a jump of
@@ -44,6 +45,7 @@ from driftgate.bus import session as zs
 PERIOD_S = 1.0 / keys.spec("operator/arm").rate_hz  # the key table's rate
 ACTIONS = ("arm", "disarm", "estop")
 _GOAL = {"arm": (m.MODE_ARMED, m.MODE_ACTIVE), "disarm": (m.MODE_OFF,), "estop": (m.MODE_SAFE_STOP, m.MODE_OFF)}
+CONFIRM_S = 5.0  # an e-stop is sent on after its hold until the gateway reports it, this long at most
 
 
 class GatewayView:
@@ -106,7 +108,16 @@ def run(action: str, endpoint: str, vehicle: str = keys.DEFAULT_VEHICLE, *, acti
         t_end = None if hold is None else time.monotonic() + hold
         say(f"{action} on {endpoint} ({'held until Ctrl-C' if hold is None else f'for {hold:.1f} s'})")
         engaged = False  # the gateway was ARMED / ACTIVE on this press of the key
-        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+
+        def pressed() -> bool:
+            now = time.monotonic()
+            if t_end is None or now < t_end:
+                return True
+            # an e-stop is repeated until the gateway reports it (the status may come late
+            # through a busy router; the request is latched, so repeating it changes nothing)
+            return action == "estop" and now < t_end + CONFIRM_S and view.state() not in _GOAL["estop"]
+
+        while not stop.is_set() and pressed():
             state = view.state()
             if action == "arm":
                 if state in (m.MODE_ARMED, m.MODE_ACTIVE):
@@ -153,7 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="the key prefix's vehicle name")
     p.add_argument("--activate", action="store_true", help="arm: then request ACTIVE once the gateway is ARMED")
     p.add_argument("--hold", type=float, default=None, metavar="S",
-                   help="seconds to hold the key (arm: until Ctrl-C; disarm, estop: 0.5)")
+                   help="seconds to hold the key (arm: until Ctrl-C; disarm, estop: 0.5; an e-stop goes on "
+                        f"until the gateway reports it, {CONFIRM_S:g} s more at most)")
     p.add_argument("--name", default="operator", help="who holds the key (gateway/status armed_by)")
     p.add_argument("--allow-non-loopback", action="store_true", help="permit a router off 127.0.0.1 (the car)")
     p.add_argument("--secrets", default="", metavar="DIR",

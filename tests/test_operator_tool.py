@@ -236,3 +236,54 @@ def tomllib_load(path):
     import tomllib
 
     return tomllib.loads(path.read_text())
+
+
+def _estop_against(status_after_s: float | None, monkeypatch, confirm_s: float = 5.0):
+    """`operator estop` (in this process) against a router whose fake gateway says nothing for
+    `status_after_s` after the first request, then SAFE_STOP (None: never): (exit status, what it
+    said, [(time, request)] received)."""
+    import threading
+
+    from driftgate.bus import messages as m
+    from driftgate.bus import operator_key
+
+    monkeypatch.setattr(operator_key, "CONFIRM_S", confirm_s)
+    ep = zs.loopback_endpoint(zs.free_tcp_port())
+    router = zs.open_session("router", listen=[ep])
+    requests: list[tuple[float, int]] = []
+    done = threading.Event()
+    pub = router.declare_publisher("drift/amg/gateway/status")
+    router.declare_subscriber("drift/amg/operator/arm", lambda s: requests.append(
+        (time.monotonic(), m.decode(s.payload.to_bytes(), m.OperatorArm).request)))
+
+    def gateway():  # a status route that comes up late (a busy router), then the e-stop's state
+        while not done.wait(0.1):
+            if status_after_s is not None and requests and time.monotonic() - requests[0][0] >= status_after_s:
+                pub.put(m.encode(m.GatewayStatus(t_ns=0, state=m.MODE_SAFE_STOP, safe_stop_reason="operator_estop")))
+
+    t = threading.Thread(target=gateway)
+    t.start()
+    said: list[str] = []
+    try:
+        rc = operator_key.run("estop", ep, say=said.append)
+    finally:
+        done.set()
+        t.join()
+        router.close()
+    return rc, said, requests
+
+
+def test_an_estop_is_repeated_until_the_gateway_reports_it(monkeypatch):
+    """The status came 2 s after the first request (a 0.5 s press): the e-stop was sent on until
+    then, and the tool reports it done; without a status at all it gives up after CONFIRM_S."""
+    from driftgate.bus import messages as m
+
+    rc, said, reqs = _estop_against(2.0, monkeypatch)
+    assert rc == 0 and any("done (estop)" in line for line in said), said
+    assert {r for _, r in reqs} == {m.MODE_SAFE_STOP}
+    assert 1.8 <= reqs[-1][0] - reqs[0][0] < 4.5, reqs[-1][0] - reqs[0][0]  # on until the status, not 0.5 s
+    t0 = time.monotonic()
+    rc, said, reqs = _estop_against(None, monkeypatch, confirm_s=1.0)
+    took = time.monotonic() - t0
+    assert rc == 1 and any("no gateway/status heard" in line for line in said), said
+    assert 1.4 <= reqs[-1][0] - reqs[0][0] < 1.5 + 3.0 and took < 30.0  # the 0.5 s press plus CONFIRM_S
