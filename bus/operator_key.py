@@ -15,7 +15,7 @@ released): the car is armed only while the operator holds it.
 - `disarm` sends OFF for `--hold` seconds (default 0.5): SAFE_STOP -> OFF, ACTIVE -> SAFE_STOP,
   and it clears a latch (e-stop, the driver's take-over).
 - `estop` sends the e-stop (request SAFE_STOP) for `--hold` seconds (default 0.5), and on until
-  the gateway reports it (SAFE_STOP or OFF), for up to CONFIRM_S more: ACTIVE -> SAFE_STOP,
+  the gateway reports it (SAFE_STOP or OFF), for up to 5 s more (CONFIRM_S): ACTIVE -> SAFE_STOP,
   OFF / ARMED -> OFF, latched until a disarm and a new arm.
 
 Its messages carry t_ns 0: a tool off the car has none of the car's clocks (the gateway stamps
