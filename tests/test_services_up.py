@@ -371,7 +371,9 @@ def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
     from driftgate.simulator.stallprobe import StallProbes, coincides
 
     probes = StallProbes(tmp_path / "probe").start()
-    proc, port, out = _start(tmp_path, "--clock", "wall", "--duration", "12")
+    # 30 s of the plant's time from its start: the start-up and the arming come out of it (12 s
+    # ran out before ACTIVE once in CI, on a host that ran the suite in 21 min instead of 13)
+    proc, port, out = _start(tmp_path, "--clock", "wall", "--duration", "30")
     pids: list[int] = []
     try:
         rc = proc.wait(timeout=400)
@@ -396,7 +398,7 @@ def test_wall_clock_smoke_run_completes_or_its_safe_stop_is_handled(tmp_path):
     first = int(np.argmax(gm == m.MODE_SAFE_STOP))
     assert gm[first] == m.MODE_SAFE_STOP and np.all(gm[first:] == m.MODE_SAFE_STOP)
     run = json.loads((out / "run.json").read_text())
-    if "at rest" in run["reason"]:  # else the 12 s ended first, the car still braking
+    if "at rest" in run["reason"]:  # else the 30 s ended first, the car still braking
         assert "SAFE_STOP" in run["reason"] and abs(log["V"][-1]) < 0.1, (run, log["V"][-5:])
     elif log["t"][-1] - log["t"][first] > 0.5:  # braking (its dead time and ramp) for a while
         assert log["V"][-1] < log["V"][first], (run, log["V"][first], log["V"][-1])
