@@ -114,6 +114,11 @@ def test_bridge_draws_gateway_status_and_feedback(tmp_path):
 
 
 @pytest.mark.integration
+def _note_count(note: str, word: str) -> int | None:
+    """A count the monitor's heartbeat note carries (`received=N dropped=M`); None without it."""
+    return int(note.split(f"{word}=")[1].split()[0]) if f"{word}=" in note else None
+
+
 class _SlowBridge:
     """A RerunBridge that takes 2 ms a message (a monitor on a loaded machine)."""
 
@@ -196,7 +201,7 @@ def test_a_monitor_that_falls_behind_keeps_beating_and_drops_the_oldest(monkeypa
     gaps = [b[0] - a[0] for a, b in zip(flood, flood[1:])]
     assert max(gaps) < 1.5, gaps
     last = flood[-1][1]
-    received, dropped = (int(last.split(f"{w}=")[1].split()[0]) for w in ("received", "dropped"))
+    received, dropped = _note_count(last, "received"), _note_count(last, "dropped")
     assert received > 0 and dropped > 0 and received + dropped <= k, last
 
 
@@ -237,8 +242,7 @@ def test_monitor_process_streams_to_rrd_and_survives_garbage(tmp_path):
             time.sleep(0.01)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline and not (beats and beats[-1].decode_errors >= 2
-                                                   and "received=" in beats[-1].note
-                                                   and int(beats[-1].note.split("received=")[1].split()[0]) >= 300):
+                                                   and (_note_count(beats[-1].note, "received") or 0) >= 300):
             time.sleep(0.1)
         assert beats[-1].decode_errors >= 2, beats[-1]
         assert proc.poll() is None, "the monitor died on garbage"
@@ -360,7 +364,8 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
 
         def on_beat(sample):
             note = m.decode(sample.payload.to_bytes(), m.Heartbeat).note
-            drawn[0] = int(note.split("received=")[1].split()[0]) if "received=" in note else drawn[0]
+            n = _note_count(note, "received")
+            drawn[0] = drawn[0] if n is None else n
 
         watch.declare_subscriber(keys.health_key("amg", "monitor"), on_beat)
         while "controller mode DRIFT\n" not in text():
