@@ -387,8 +387,14 @@ class Shell:
         z = cfg.zenoh
         zkw = dict(allow_non_loopback=z.allow_non_loopback, lowlatency=z.lowlatency, **zenoh_security(z, cfg.vehicle))
         if z.mode == "client":  # a router's client tries again until it joins (bus/session.py: join_router)
-            self._join_t0 = time.monotonic()
-            self.session = zs.join_router(z.connect or None, stop=self.stop, on_retry=self._join_retry, **zkw)
+            t0 = time.monotonic()
+
+            def waiting(attempt: int, exc: BaseException) -> None:
+                if attempt == 1 or attempt % 25 == 0:  # the first failure, then every ~5 s
+                    self.log.warning("no session with the Zenoh router yet (attempt %d, %.0f s of %g: %s); trying "
+                                     "again", attempt, time.monotonic() - t0, zs.JOIN_WAIT_S, zs.zenoh_reason(exc))
+
+            self.session = zs.join_router(z.connect or None, stop=self.stop, on_retry=waiting, **zkw)
         else:  # a peer links up in the background
             self.session = zs.open_session(z.mode, listen=z.listen, connect=z.connect or None, **zkw)
         self._entities: list[Any] = []
@@ -531,11 +537,6 @@ class Shell:
         master only needs the final counts)."""
         self.counts.reads(key)
         return _Input(self, key, more)
-
-    def _join_retry(self, attempt: int, exc: BaseException) -> None:
-        if attempt == 1 or attempt % 25 == 0:  # the first failure, then every ~5 s
-            self.log.warning("no session with the Zenoh router yet (attempt %d, %.0f s of %g: %s); trying again",
-                             attempt, time.monotonic() - self._join_t0, zs.JOIN_WAIT_S, zs.zenoh_reason(exc))
 
     def _on_signal(self, signum, frame) -> None:  # noqa: ARG002
         self.stop.set()
