@@ -20,6 +20,7 @@ from driftgate.bus import session as zs  # noqa: E402
 from driftgate.bus.service import ConfigFileError, ZenohSection, load_config, write_config  # noqa: E402
 from driftgate.bus.messages import ControllerMode as Mode  # noqa: E402
 from driftgate.monitor.service import MonitorCore, MonitorServiceConfig, check_monitor_config  # noqa: E402
+from _killed_clients import note_count as _note_count  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIFTGATE = str(Path(sys.executable).with_name("driftgate"))
@@ -114,11 +115,6 @@ def test_bridge_draws_gateway_status_and_feedback(tmp_path):
 
 
 @pytest.mark.integration
-def _note_count(note: str, word: str) -> int | None:
-    """A count the monitor's heartbeat note carries (`received=N dropped=M`); None without it."""
-    return int(note.split(f"{word}=")[1].split()[0]) if f"{word}=" in note else None
-
-
 class _SlowBridge:
     """A RerunBridge that takes 2 ms a message (a monitor on a loaded machine)."""
 
@@ -315,92 +311,28 @@ def test_a_monitor_started_before_its_router_waits_for_it_and_stops_cleanly_whil
 
 
 @pytest.mark.slow
-def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(tmp_path, lockstep_ref):
+def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_nothing(killed_clients_drive,
+                                                                                       lockstep_ref):
     """A real Rerun gRPC server process on 127.0.0.1 (`rerun --serve-grpc`, saving what it receives);
     the monitor service, a client of `up --sim`'s router, streams to it mid-drift and is then killed
-    (kill -9). What reached the server is read back with Rerun's own CLI: the world, the tangent
-    space, the plots and the text panels; and the drive is `driftgate sim`'s to the last bit."""
+    (kill -9) once its heartbeat reports 2000 messages drawn in the drift. What reached the server
+    is read back with Rerun's own CLI: the world, the tangent space, the plots and the text panels;
+    and the drive is `driftgate sim`'s to the last bit. (The suite's shared drive,
+    tests/_killed_clients.py: its recorder is killed too.)"""
     import re
-    import signal
-    import socket
-    import time
 
-    from _procs import stop_all, terminate
-    from driftgate.bus.service import write_config
-    from test_services_up import _stock_client, assert_same_log
-    from test_monitor import RERUN, _rrd, rerun_binary
+    from test_services_up import assert_same_log
+    from test_monitor import _rrd
 
-    subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
-    ref = lockstep_ref
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        rport = s.getsockname()[1]
-    saved = tmp_path / "server.rrd"
-    server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(rport), "--save",
-                               str(saved)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    port = zs.free_tcp_port()
-    out = tmp_path / "up"
-    log = open(tmp_path / "up.txt", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out), "--endpoint",
-                             f"tcp/127.0.0.1:{port}"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    log.close()
-    text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
-    monitor = watch = None
-    try:
-        deadline = time.monotonic() + 600
-        while "Zenoh router on" not in text():
-            assert proc.poll() is None and time.monotonic() < deadline, text()
-            time.sleep(0.1)
-        cfg = MonitorServiceConfig(zenoh=ZenohSection(mode="client", connect=[f"tcp/127.0.0.1:{port}"]),
-                                   grpc_addr=f"rerun+http://127.0.0.1:{rport}/proxy")
-        write_config(cfg, tmp_path / "monitor.toml")
-        mlog = open(tmp_path / "monitor.log", "wb")
-        monitor = subprocess.Popen([sys.executable, "-m", "driftgate", "monitor", "--config",
-                                    str(tmp_path / "monitor.toml")], stdout=mlog, stderr=subprocess.STDOUT)
-        mlog.close()
-        # what the monitor has drawn, from its heartbeat (through the router, as a trackside tool)
-        watch = _stock_client(port)
-        drawn = [0]
-
-        def on_beat(sample):
-            note = m.decode(sample.payload.to_bytes(), m.Heartbeat).note
-            n = _note_count(note, "received")
-            drawn[0] = drawn[0] if n is None else n
-
-        watch.declare_subscriber(keys.health_key("amg", "monitor"), on_beat)
-        while "controller mode DRIFT\n" not in text():
-            assert proc.poll() is None and time.monotonic() < deadline, text()
-            time.sleep(0.1)
-        # mid-drift: kill it once it has drawn ~4 s of the drift (~450 messages a simulated second).
-        # Counted, not timed: the monitor runs at normal priority beside the services' SCHED_FIFO,
-        # and on a loaded machine it drew 4 tangent spaces in 3 s of wall time, where more than 5
-        # are asked for below
-        start = drawn[0]
-        while drawn[0] < start + 2000:
-            assert proc.poll() is None and time.monotonic() < deadline, (drawn, text())
-            assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
-            time.sleep(0.05)
-        assert monitor.poll() is None, (tmp_path / "monitor.log").read_text()
-        monitor.send_signal(signal.SIGKILL)
-        monitor.wait(timeout=30)
-        rc = proc.wait(timeout=900)
-    finally:
-        if watch is not None:
-            watch.close()
-        stop_all(proc, [int(p) for p in re.findall(r"pid (\d+)", text())])
-        if monitor is not None:
-            terminate(monitor)
-        server.send_signal(signal.SIGINT)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait(timeout=10)
-    assert rc == 0, text()
-    assert_same_log(ref, out)
+    d = killed_clients_drive
+    assert d.rc == 0, d.text
+    log = d.monitor_log.read_text(errors="replace")
+    assert d.notes["monitor_rc"] == -signal.SIGKILL, (d.notes, log)  # alive until killed mid-drift
+    assert "Traceback" not in log, log
+    assert_same_log(lockstep_ref, d.out)
     # the server's stream file has no footer (it was stopped, not finished): read its chunks with
     # `rerun rrd stats` (entity path: chunks), not `verify`
-    chunks = {p: int(n) for p, n in re.findall(r"^(/[^\s:]+): (\d+)$", _rrd("stats", str(saved)), flags=re.M)}
+    chunks = {p: int(n) for p, n in re.findall(r"^(/[^\s:]+): (\d+)$", _rrd("stats", str(d.rerun_saved)), flags=re.M)}
     for p in ("/world/track", "/world/car", "/world/prediction", "/tangent_space/boundary", "/tangent_space/demand",
               "/plots/sideslip/beta", "/plots/wheel_speed/omega_des", "/status/gateway", "/status/events",
               "/status/health"):

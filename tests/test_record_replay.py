@@ -11,12 +11,9 @@ mid-drift changes nothing in the drive and leaves a recording readable to its la
 from __future__ import annotations
 
 import json
-import re
 import shutil
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import msgspec
@@ -199,37 +196,18 @@ def _assert_scored_like_the_simulator(rec: Path, sim_metrics: Path, out: Path) -
 
 
 @pytest.mark.slow
-def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(tmp_path, lockstep_ref):
-    """kill -9 of the recorder mid-drift: the drive is `driftgate sim`'s to the last bit, `up`
-    completes (the recorder is not a service), and what it wrote up to its last flush reads back
-    (the MCAP without its summary, record by record) and replays with zero divergence."""
-    from _procs import stop_all
+def test_a_recorder_killed_mid_drift_changes_nothing_and_keeps_its_recording(killed_clients_drive, lockstep_ref):
+    """kill -9 of up's recorder 2 s into the drift: the drive is `driftgate sim`'s to the last bit,
+    `up` completes (the recorder is not a service), and what it wrote up to its last flush reads
+    back (the MCAP without its summary, record by record) and replays with zero divergence. (The
+    suite's shared drive, tests/_killed_clients.py: its monitor is killed too.)"""
     from test_services_up import assert_same_log
 
-    ref = lockstep_ref
-    rec, out = tmp_path / "rec", tmp_path / "up"
-    log = open(tmp_path / "up.txt", "wb")
-    proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(out), "--record",
-                             str(rec)], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-    log.close()
-    text = lambda: (tmp_path / "up.txt").read_text(errors="replace")  # noqa: E731
-    pids: list[int] = []
-    try:
-        deadline = time.monotonic() + 600
-        while "controller mode DRIFT\n" not in text():
-            assert proc.poll() is None and time.monotonic() < deadline, text()
-            time.sleep(0.1)
-        time.sleep(2.0)
-        pid = int(re.search(r"started recorder pid (\d+)", text()).group(1))
-        import os
-
-        os.kill(pid, signal.SIGKILL)
-        rc = proc.wait(timeout=900)
-        pids = [int(p) for p in re.findall(r"pid (\d+)", text())]
-    finally:
-        stop_all(proc, pids)
-    assert rc == 0, text()
-    assert_same_log(ref, out)
+    d = killed_clients_drive
+    assert d.rc == 0, d.text
+    assert "recorder_killed_after_s" in d.notes, d.notes
+    assert_same_log(lockstep_ref, d.out)
+    rec = d.rec
     assert not (rec / "recording.json").exists()  # it never got to write its summary
     n = sum(1 for t, *_ in read_mcap(rec / "drive.mcap") if t.endswith("ins/state"))
     assert n > 500, n
