@@ -33,6 +33,11 @@ the instant it arrives, as an outside human's would be; it never stalls simulate
 A participant that died (its liveliness token is gone) is no longer waited for; one that stays
 silent longer than the wall-clock grace is reported and waited for no more until it has caught
 up, so a hung service still lets simulated time run (and the others' watchdogs trip on it).
+A participant may have a grace of its own (`Conductor.grace_of`): `up --sim`'s supervisor, the
+one participant on the normal scheduler beside the SCHED_FIFO services, is starved for longer
+than 250 ms by outside router clients drawing and recording everything (measured: two stock
+observers and a recorder beside one drive), and a clock moving on without it let its arm key
+lapse: the gateway's safe stop, a drive the outside clients had changed.
 
 One clock message per instant: participants set their clock and run their due timers. A counted
 input stamped with a later time than a participant's clock (every message carries its sender's
@@ -169,9 +174,12 @@ class Conductor:
     participants: tuple[str, ...]
     name: str = "simulator"
     grace_s: float = 0.25
+    grace_by_participant: dict[str, float] = field(default_factory=dict)  # a participant's own grace
     own: Counts = field(default_factory=Counts)
     peers: dict[str, _PeerState] = field(default_factory=dict)
     grace_expiries: int = 0
+    longest_wait_s: float = 0.0  # the longest wait that ended with every participant's answer
+    longest_wait_for: str = ""  # and whom it waited for last
     log: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -274,27 +282,39 @@ class Conductor:
 
         return self._wait(step, pending, stop)
 
+    def grace_of(self, who: str) -> float:
+        """How long [s, wall clock] the master waits for `who` before it moves on without it."""
+        return self.grace_by_participant.get(who, self.grace_s)
+
     def _wait(self, step: int, pending, stop: threading.Event | None) -> bool:
-        """Wait (on the acks' condition) until `pending()` names nobody; after the grace, mark the
-        named participants lagging, log it and return False."""
-        deadline = time.monotonic() + self.grace_s
+        """Wait (on the acks' condition) until `pending()` names nobody; a named participant whose
+        grace has passed is marked lagging and logged, and once only such ones were named, False."""
+        t0 = time.monotonic()
+        last: list[str] = []
         with self.cv:
             while True:
                 late, what = pending()
                 if not late:
+                    waited = time.monotonic() - t0
+                    if waited > self.longest_wait_s:
+                        self.longest_wait_s, self.longest_wait_for = waited, ",".join(last)
                     return True
+                last = late
                 if stop is not None and stop.is_set():
                     return False
-                left = deadline - time.monotonic()
-                if left <= 0:
+                waited = time.monotonic() - t0
+                expired = [who for who in late if waited >= self.grace_of(who)]
+                if expired:
                     self.grace_expiries += 1
-                    self.log.append(f"step {step}: {', '.join(late)}: {what} within {self.grace_s * 1e3:.0f} ms; "
-                                    "moving on without waiting for them")
-                    for who in late:
+                    self.log.append(f"step {step}: {', '.join(expired)}: {what} within "
+                                    f"{self.grace_of(expired[0]) * 1e3:.0f} ms; moving on without waiting for them")
+                    for who in expired:
                         if who in self.peers:
                             self.peers[who].lagging = True
-                    return False
-                self.cv.wait(min(left, 0.05))
+                    if len(expired) == len(late):
+                        return False
+                    continue  # the others' grace goes on
+                self.cv.wait(min(min(self.grace_of(who) for who in late) - waited, 0.05))
 
     def _recover_lagging(self, step: int) -> None:
         for p, st in self.peers.items():

@@ -72,6 +72,9 @@ class SimulatorConfig(ServiceConfig, forbid_unknown_fields=True, frozen=True, kw
     nice: int = 0
     participants: list[str] = msgspec.field(default_factory=lambda: list(DEFAULT_PARTICIPANTS))  # sim clock
     grace_s: float = 0.25  # sim clock: wall-clock wait for a silent participant
+    # sim clock: a participant's own grace. up's supervisor (the operator, its arm key) is the one
+    # participant on the normal scheduler: outside router clients starved it past 250 ms (bus/clock.py)
+    grace_by_participant: dict[str, float] = msgspec.field(default_factory=lambda: {"operator": 5.0})
     startup_timeout_s: float = 180.0  # sim clock: every participant linked within this
     origin_lat_deg: float = DEFAULT_ORIGIN_LAT_DEG
     origin_lon_deg: float = DEFAULT_ORIGIN_LON_DEG
@@ -103,6 +106,13 @@ def check_simulator_config(cfg: SimulatorConfig, where: str = "config") -> None:
             keys.health_key(cfg.vehicle, p)
         except ValueError as exc:
             raise ConfigFileError(f"{where}: participants: {exc}") from None
+    for p, g in cfg.grace_by_participant.items():
+        try:
+            keys.health_key(cfg.vehicle, p)
+        except ValueError as exc:
+            raise ConfigFileError(f"{where}: grace_by_participant: {exc}") from None
+        if not 0.01 <= g <= 60.0:
+            raise ConfigFileError(f"{where}: grace_by_participant.{p}={g}: expected 0.01..60")
     try:
         sc = apply_overrides(load_scenario(cfg.scenario), list(cfg.overrides))
     except ScenarioError as exc:
@@ -324,8 +334,8 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
         else:
             bus = can.Bus(interface=cfg.can_interface, channel=cfg.can_channel)
         truth_pub = shell.publisher("sim/truth")
-        cond = Conductor(tuple(cfg.participants), name=SERVICE, grace_s=cfg.grace_s, own=shell.counts) \
-            if simulated else None
+        cond = Conductor(tuple(cfg.participants), name=SERVICE, grace_s=cfg.grace_s,
+                         grace_by_participant=dict(cfg.grace_by_participant), own=shell.counts) if simulated else None
         can_in = shell.input(can_key)
 
         def can_rx() -> None:
@@ -402,7 +412,8 @@ def run(cfg: SimulatorConfig, shell: Shell | None = None) -> int:
 def _note(port, car, cond) -> str:
     t = port.t_last * 1e-9
     extra = (f" grace_expiries={cond.grace_expiries} dead={cond.dead()} waits={port.waits} "
-             f"wait_ms_per_wait={port.wait_ns / max(port.waits, 1) * 1e-6:.2f}") if cond is not None else \
+             f"wait_ms_per_wait={port.wait_ns / max(port.waits, 1) * 1e-6:.2f} "
+             f"longest_wait_ms={cond.longest_wait_s * 1e3:.1f}({cond.longest_wait_for or '-'})") if cond is not None else \
         f" overruns={getattr(port, 'overruns', 0)}"
     return (f"t={t:.2f}s ecu={m.MODE_NAMES[car.ecu.mode]} rejected={car.ecu.frames_rejected} "
             f"send_errors={port.send_errors}{extra}")

@@ -122,6 +122,24 @@ def test_bad_mission_override_is_a_config_error():
         check_simulator_config(SimulatorConfig(ncom_host="10.1.2.3"))
 
 
+def test_a_participants_own_grace_is_checked_and_read(tmp_path):
+    """The simulator's `grace_by_participant` (bus/clock.py's Conductor.grace_of): the operator's
+    5 s by default, a value out of 0.01..60 s or not a number refused with the key named."""
+    assert SimulatorConfig().grace_by_participant == {"operator": 5.0}
+    check_simulator_config(SimulatorConfig(grace_by_participant={"operator": 2.0, "gateway": 0.1}))
+    for bad in (0.0, -1.0, 61.0, float("nan")):
+        with pytest.raises(ConfigFileError, match="grace_by_participant.operator"):
+            check_simulator_config(SimulatorConfig(grace_by_participant={"operator": bad}))
+    with pytest.raises(ConfigFileError, match="grace_by_participant"):
+        check_simulator_config(SimulatorConfig(grace_by_participant={"op/erator": 1.0}))
+    p = tmp_path / "s.toml"
+    p.write_text('[grace_by_participant]\noperator = "long"\n')
+    with pytest.raises(ConfigFileError, match="grace_by_participant"):
+        load_config(p, SimulatorConfig)
+    p.write_text("[grace_by_participant]\noperator = 3.5\n")
+    assert load_config(p, SimulatorConfig).grace_by_participant == {"operator": 3.5}
+
+
 def test_bad_vehicle_name(tmp_path):
     p = tmp_path / "g.toml"
     p.write_text('vehicle = "a/b"\n')
