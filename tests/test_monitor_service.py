@@ -20,7 +20,7 @@ from driftgate.bus import session as zs  # noqa: E402
 from driftgate.bus.service import ConfigFileError, ZenohSection, load_config, write_config  # noqa: E402
 from driftgate.bus.messages import ControllerMode as Mode  # noqa: E402
 from driftgate.monitor.service import MonitorCore, MonitorServiceConfig, check_monitor_config  # noqa: E402
-from _killed_clients import note_count as _note_count  # noqa: E402
+from _shared_drives import note_count as _note_count  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DRIFTGATE = str(Path(sys.executable).with_name("driftgate"))
@@ -318,7 +318,7 @@ def test_up_sim_streams_live_to_a_rerun_server_and_a_killed_monitor_changes_noth
     (kill -9) once its heartbeat reports 2000 messages drawn in the drift. What reached the server
     is read back with Rerun's own CLI: the world, the tangent space, the plots and the text panels;
     and the drive is `driftgate sim`'s to the last bit. (The suite's shared drive,
-    tests/_killed_clients.py: its recorder is killed too.)"""
+    tests/_shared_drives.py: its recorder is killed too.)"""
     import re
 
     from test_services_up import assert_same_log
