@@ -1,22 +1,25 @@
-"""Two `up --sim --record` drives of the default figure-eight with the outside clients a trackside
-has, each read by two tests (`conftest.observed_drive`, `conftest.killed_clients_drive`), instead
-of four drives of the same scenario (each ~45 s of the suite's wall time on this machine's two
-cores). On the simulated clock nothing an outside client does reaches the drive, so one drive
-carries several of them, and each test asserts its part:
+"""One `up --sim --record` drive of the default figure-eight whose outside clients are killed
+mid-drift, read by two tests (`conftest.killed_clients_drive`) instead of two drives of the same
+scenario (each ~45 s of the suite's wall time on this machine's two cores):
 
-- observed: two stock Zenoh observers (tests/observer_client.py), one started before the router
-  listens, one once the drift has begun (tests/test_services_up.py), and up's own recorder, which
-  records the whole drive (tests/test_record_replay.py);
-- killed: up's own recorder, killed (kill -9) 2 s into the drift once its MCAP holds 2 MB
-  (tests/test_record_replay.py), and the monitor service, a router client streaming to a real
-  Rerun gRPC server process (`rerun --serve-grpc --save`), killed (kill -9) once its heartbeat
-  reports 2000 messages drawn since the drift began (tests/test_monitor_service.py).
+- up's own recorder, killed (kill -9) 2 s into the drift once its MCAP holds 2 MB (tests/
+  test_record_replay.py);
+- the monitor service, a router client streaming to a real Rerun gRPC server process
+  (`rerun --serve-grpc --save`), killed (kill -9) once its heartbeat reports 2000 messages drawn
+  since the drift began (tests/test_monitor_service.py).
 
-Not all four clients in one drive: on this machine's two cores, the observers, two recorders and
-the monitor beside one drive missed ~8 % of the messages through the router (every client about
-the same ~400 of 5191 states; the relay's own queue dropped none), where the observers must see
-99.9 %. (That drive was also the one whose supervisor's answer to the clock came later than
-250 ms: the reason for its grace of its own, bus/clock.py.)
+On the simulated clock nothing an outside client does reaches the drive, so one drive carries
+both, and each test asserts its part.
+
+The drives whose outside clients must see every message stay drives of their own. On this
+machine's two cores, the router does not deliver every message in time to that many clients:
+- two stock observers, two recorders and the monitor beside one drive each missed about the same
+  ~400 of 5191 states (~8 %), though the relay's own queue dropped none; the observers must see
+  99.9 %. That drive was also the one in which the supervisor answered the clock later than
+  250 ms: the reason for its grace of its own (bus/clock.py);
+- two observers and up's recorder: the observers saw everything in 4 drives, and so did the
+  recorder in 3; in the fourth (in the full suite) it missed 990 of ~5190 commands, where a whole
+  recording must miss none.
 
 Every process is started here and stopped here, by its id, before any test reads the result.
 """
@@ -41,51 +44,6 @@ from driftgate.bus import session as zs
 MONITOR_DRAWN = 2000  # messages the monitor draws in the drift before it is killed (~4 s of it)
 RECORDER_KILL_S = 2.0  # wall seconds into the drift before up's recorder is killed, and
 RECORDER_KILL_BYTES = 2_000_000  # what its MCAP holds by then (~690 periods of ~2.9 kB, > 500 states)
-
-
-@dataclass
-class ObservedDrive:
-    rc: int
-    text: str  # up's output
-    out: Path  # up's --out
-    port: int  # the router's
-    pids: list[int]  # what up started (router, recorder, services)
-    rec: Path  # up's recording of the whole drive
-    early: Path  # the observers' counts (JSON)
-    late: Path
-
-
-def run_observed_drive(tmp: Path) -> ObservedDrive:
-    from test_services_up import _observer
-
-    port = zs.free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    d = ObservedDrive(rc=-1, text="", out=tmp / "up", port=port, pids=[], rec=tmp / "rec", early=tmp / "early.json",
-                      late=tmp / "late.json")
-    log_path = tmp / "up.txt"
-    text = lambda: log_path.read_text(errors="replace") if log_path.exists() else ""  # noqa: E731
-    early = _observer(endpoint, d.early)  # before the router even listens
-    late = proc = None
-    try:
-        with open(log_path, "wb") as log:
-            proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(d.out),
-                                     "--endpoint", endpoint, "--record", str(d.rec)],
-                                    stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        deadline = time.monotonic() + 600
-        while "controller mode DRIFT\n" not in text():
-            assert proc.poll() is None and time.monotonic() < deadline, text()
-            time.sleep(0.1)
-        late = _observer(endpoint, d.late)
-        d.rc = proc.wait(timeout=900)
-        return d
-    finally:
-        if proc is not None:
-            d.pids = pids_in(text())
-            stop_all(proc, d.pids)
-        terminate(early)
-        if late is not None:
-            terminate(late)
-        d.text = text()
 
 
 @dataclass

@@ -34,16 +34,6 @@ def lockstep_ref(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def observed_drive(tmp_path_factory, lockstep_ref):
-    """One `up --sim --record` drive of the default figure-eight with two stock observers
-    (tests/_shared_drives.py), run once per test session for the two tests that read it (every
-    process it started stopped before it returns). Read only."""
-    from _shared_drives import run_observed_drive
-
-    return run_observed_drive(tmp_path_factory.mktemp("observed"))
-
-
-@pytest.fixture(scope="session")
 def killed_clients_drive(tmp_path_factory, lockstep_ref):
     """One `up --sim --record` drive of the default figure-eight whose recorder and monitor are
     killed mid-drift (tests/_shared_drives.py), run once per test session for the two tests that

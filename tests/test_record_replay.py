@@ -150,23 +150,25 @@ def test_replay_names_the_first_divergence(tmp_path):
 
 
 @pytest.mark.slow
-def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(observed_drive, lockstep_ref, tmp_path):
+def test_up_sim_records_a_figure_eight_that_replays_with_zero_divergence(tmp_path, lockstep_ref):
     """The whole figure-eight, recorded by `up --sim --record` (the recorder a router client like any
     observer): the drive is `driftgate sim`'s to the last bit (the recorder changes nothing), and
-    the recording replays through the three cores with zero divergence. (The suite's shared drive,
-    tests/_shared_drives.py: two stock observers watch it too.)"""
+    the recording replays through the three cores with zero divergence."""
     from test_services_up import assert_same_log
 
-    d = observed_drive
-    assert d.rc == 0, d.text
-    assert_same_log(lockstep_ref, d.out)
-    s = _summary(d.rec)
+    ref = lockstep_ref
+    rec = tmp_path / "rec"
+    r = subprocess.run([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(tmp_path / "up"),
+                        "--record", str(rec)], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert_same_log(ref, tmp_path / "up")
+    s = _summary(rec)
     assert s["dropped"] == 0 and not s["refused"] and not s["missed"] and s["messages"]["ins/state"] > 5000
-    results = replay(d.rec)
+    results = replay(rec)
     text, ok = report(results)
     assert ok, text
     assert {r.core: r.compared for r in results}["controller"]["control/command"] > 5000
-    _assert_scored_like_the_simulator(d.rec, d.out / "metrics.json", tmp_path / "score")
+    _assert_scored_like_the_simulator(rec, tmp_path / "up" / "metrics.json", tmp_path / "score")
 
 
 # The INS's noise (simulator/scenario.py defaults: position 0.02 m, velocity 0.014 m/s, heading

@@ -19,10 +19,9 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from _procs import START_RE, alive, pids_in, stop_all, terminate  # tests/_procs.py
+from _procs import alive, pids_in, stop_all, terminate  # tests/_procs.py
 from driftgate.bus import session as zs
 from driftgate.simulator.metrics import METRIC_KEYS
-from driftgate.simulator.up import SERVICES
 
 pytestmark = pytest.mark.integration
 HERE = Path(__file__).resolve().parent
@@ -146,18 +145,18 @@ def _run_with_observers(tmp_path, join_after: str, extra: tuple[str, ...] = (), 
 
 
 @pytest.mark.slow
-def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(observed_drive, lockstep_ref):
+def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everything(tmp_path, lockstep_ref):
     """The process replay (issue 8): on the simulated clock `up --sim` and `driftgate sim` produce the
     same log.parquet, every column within 1e-9, and the same metrics, for the whole figure-eight.
     Meanwhile a client of the router with Zenoh's default configuration, joined before the services
     started, and another joined mid-drift, receive every message. The run ends without a safe stop
-    and everything it started is gone afterwards. (The suite's shared drive, tests/_shared_drives.py:
-    up's recorder records it too.)"""
-    d = observed_drive
-    ref, out, text = lockstep_ref, d.out, d.text
-    assert d.rc == 0, text
+    and everything it started is gone afterwards."""
+    ref = lockstep_ref
+    rc, pids, out, port = _run_with_observers(tmp_path, "controller mode DRIFT")
+    text = _text(tmp_path)
+    assert rc == 0, text
     assert "SAFE_STOP" not in text and "grace" not in (out / "simulator.log").read_text(), text
-    assert [n for n, _ in START_RE.findall(text) if n != "recorder"] == ["router", *SERVICES], text
+    assert len(pids) == 5, text  # router + 4 services
     assert_same_log(ref, out)
     ma, mb = json.loads((ref / "metrics.json").read_text()), json.loads((out / "metrics.json").read_text())
     assert set(METRIC_KEYS) <= set(mb)
@@ -165,11 +164,14 @@ def test_up_sim_writes_the_same_log_as_driftgate_sim_and_observers_see_everythin
         if k != "wall_time_s":
             assert ma[k] == pytest.approx(mb[k], abs=1e-9), k
     assert mb["completed"] and not mb["spun_out"]
-    _assert_saw_everything(_observer_result(d.early), True, "joined before the services")
-    _assert_saw_everything(_observer_result(d.late), False, "joined mid-drift")
+    _assert_saw_everything(_observer_result(tmp_path / "early.json"), True, "joined before the services")
+    _assert_saw_everything(_observer_result(tmp_path / "late.json"), False, "joined mid-drift")
     # nothing left behind: every process gone, the router's port no longer listening
-    assert not [p for p in d.pids if alive(p)]
-    assert _port_free(d.port)
+    deadline = time.monotonic() + 20
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in pids if alive(p)]
+    assert _port_free(port)
 
 
 def test_up_sim_sigterm_stops_everything(tmp_path):
