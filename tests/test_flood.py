@@ -13,7 +13,8 @@
 
 What must hold: the estimator keeps publishing valid states (every one valid, no sequence number
 missing), the controller's deadline misses stay below 1 % of its steps, the services' memory
-stays flat, and the run writes the same log as `driftgate sim` (the garbage changed nothing).
+stays flat, and the run writes the same log as `driftgate sim` (the garbage changed nothing): up
+is stopped a second after the flood, and its log up to there is the lockstep's first rows.
 
 "Flat" is a leak's test: the RSS of each process is sampled every 0.5 s, and in at least one of
 the flood's two halves (14 s each) it grows by less than 4 MiB — a leak of 290 kB/s (50 B per
@@ -26,6 +27,7 @@ from __future__ import annotations
 import json
 import random
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -248,7 +250,9 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
         flood = None
         time.sleep(1.0)
         hb_flood_end = dict(beats)
-        rc = proc.wait(timeout=900)
+        # the drive's rest (~100 s of wall time) adds nothing: up is stopped, and writes the log so far
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=120)
     finally:
         if sampler is not None:
             sampler.close()
@@ -257,7 +261,8 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
         stop_all(proc, list(pids.values()) or [])
         if observer is not None:
             observer.close()
-    assert rc == 0, text()
+    assert rc == 143, text()  # stopped by the SIGTERM above, nothing else
+    assert "SAFE_STOP" not in text() and "stopping: SIGTERM" in text(), text()
     # ten times the normal rates, for the whole window
     secs = window[1] - window[0]
     assert secs >= FLOOD_S and flood_sent["udp"] >= 900 * secs and flood_sent["router"] >= 2800 * secs, flood_sent
@@ -281,8 +286,10 @@ def test_garbage_at_ten_times_the_rates_for_30_s_while_drifting(tmp_path):
     for n, (a, mid, b) in rss.items():
         why = (n, a, mid, b, sampler.series(n, window[0]))
         assert min(mid - a, b - mid) < HALF_GROWTH_KIB and b - a < WINDOW_GROWTH_KIB, why
-    # and nothing of it changed the drive: the log is `driftgate sim`'s
-    assert_same_log(ref, out)
+    # and nothing of it changed the drive: the log up to the stop is `driftgate sim`'s (its first
+    # 1500 rows at least: the launch, the entry and the drift under the flood; the stop's own last
+    # second aside: measured, its last row's steering command was the stop's)
+    assert_same_log(ref, out, min_rows=1500, stopped_tail_s=1.0)
     summary = {"flood_s": round(secs, 1), "sent": flood_sent, "states_during": len(during),
                "controller_deadline_misses": misses, "estimator_foreign": foreign,
                "decode_errors": {n: hb_flood_end[n].decode_errors for n in ("gateway", "controller", "estimator")},

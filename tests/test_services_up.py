@@ -107,13 +107,23 @@ def _assert_saw_everything(res: dict, from_start: bool, what: str) -> None:
         assert r["received"] >= 0.999 * (r["received"] + r["missed"]), (what, fid, r)
 
 
-def assert_same_log(ref: Path, out: Path, min_rows: int = 4000) -> None:
-    """`out/log.parquet` is `ref/log.parquet`: the same columns and rows, every value within 1e-9."""
+def assert_same_log(ref: Path, out: Path, min_rows: int = 4000, stopped_tail_s: float = 0.0) -> None:
+    """`out/log.parquet` is `ref/log.parquet`: the same columns and rows, every value within 1e-9.
+    stopped_tail_s > 0: `out` is a drive stopped before its end (SIGTERM), whose last rows are the
+    stop's own (the gateway is stopped first, and the plant goes on without its commands): its rows
+    before its last `stopped_tail_s` of simulated time are `ref`'s first ones."""
     a = pq.read_table(ref / "log.parquet").to_pydict()
     b = pq.read_table(out / "log.parquet").to_pydict()
-    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > min_rows
+    assert set(a) == set(b), sorted(set(a) ^ set(b))
+    n = len(b["t"])
+    if stopped_tail_s > 0.0:
+        assert len(a["t"]) >= n, (len(a["t"]), n)
+        n = int(np.searchsorted(np.asarray(b["t"], float), b["t"][-1] - stopped_tail_s, side="right"))
+    else:
+        assert len(a["t"]) == n, (len(a["t"]), n)
+    assert n > min_rows, (n, min_rows)
     for col in a:
-        np.testing.assert_allclose(np.asarray(b[col], float), np.asarray(a[col], float), rtol=0, atol=1e-9,
+        np.testing.assert_allclose(np.asarray(b[col], float)[:n], np.asarray(a[col], float)[:n], rtol=0, atol=1e-9,
                                    err_msg=col)
 
 
