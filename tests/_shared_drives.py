@@ -13,10 +13,11 @@ both, and each test asserts its part.
 
 The drives whose outside clients must see every message stay drives of their own. On this
 machine's two cores, the router does not deliver every message in time to that many clients:
-- two stock observers, two recorders and the monitor beside one drive each missed about the same
-  ~400 of 5191 states (~8 %), though the relay's own queue dropped none; the observers must see
-  99.9 %. That drive was also the one in which the supervisor answered the clock later than
-  250 ms: the reason for its grace of its own (bus/clock.py);
+- two stock observers, two recorders and the monitor beside one drive: the supervisor answered
+  the clock later than 250 ms twice (the reason for its grace of its own, bus/clock.py); with the
+  supervisor at SCHED_FIFO (an experiment, not kept) every client missed about the same ~400 of
+  5191 states (~8 %) though the relay's own queue dropped none, where the observers must see
+  99.9 %;
 - two observers and up's recorder: the observers saw everything in 4 drives, and so did the
   recorder in 3; in the fourth (in the full suite) it missed 990 of ~5190 commands, where a whole
   recording must miss none.
@@ -117,9 +118,10 @@ def run_killed_clients_drive(tmp: Path) -> KilledClientsDrive:
         # Counted, not timed: the monitor is killed once it has drawn MONITOR_DRAWN messages of the
         # drift (it runs at normal priority beside the services' SCHED_FIFO: on a loaded machine it
         # drew 4 tangent spaces in 3 s of wall time), the recorder once RECORDER_KILL_S have passed
-        # and its MCAP holds RECORDER_KILL_BYTES (a recorder starved by the monitor had written
-        # 437 states 2 s into the drift). A monitor that ends by itself, or a drive that ends
-        # first, ends the loop: the tests read what happened from `notes`.
+        # and its MCAP holds RECORDER_KILL_BYTES (a recorder starved beside the monitor, in a run with
+        # the supervisor at SCHED_FIFO, had written 437 states 2 s into the drift, where the test
+        # asks for 500). A monitor that ends by itself, or a drive that ends first, ends the loop:
+        # the tests read what happened from `notes`.
         while (monitor.poll() is None or "recorder_killed_after_s" not in d.notes) and proc.poll() is None \
                 and time.monotonic() < deadline:
             if "recorder_killed_after_s" not in d.notes and time.monotonic() - t_drift >= RECORDER_KILL_S \
