@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from _procs import pids_in, stop_all, terminate
+from _procs import stop_all, terminate
 from driftgate.bus import keys
 from driftgate.bus import messages as m
 from driftgate.bus import session as zs
@@ -67,32 +67,26 @@ def run_killed_clients_drive(tmp: Path) -> KilledClientsDrive:
     from driftgate.bus.service import ZenohSection, write_config
     from driftgate.monitor.service import MonitorServiceConfig
     from test_monitor import RERUN, rerun_binary
-    from test_services_up import _stock_client
+    from test_services_up import _pids, _start, _stock_client, _text, _wait_for
 
     subprocess.run([RERUN, "analytics", "disable"], capture_output=True, timeout=60)
     port = zs.free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    d = KilledClientsDrive(rc=-1, text="", out=tmp / "up", rec=tmp / "rec", rerun_saved=tmp / "server.rrd",
-                           monitor_log=tmp / "monitor.log")
+    rec = tmp / "rec"
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         rport = s.getsockname()[1]
-    log_path = tmp / "up.txt"
-    text = lambda: log_path.read_text(errors="replace") if log_path.exists() else ""  # noqa: E731
     server = subprocess.Popen([rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(rport), "--save",
-                               str(d.rerun_saved)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                               str(tmp / "server.rrd")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    d = KilledClientsDrive(rc=-1, text="", out=tmp / "up", rec=rec, rerun_saved=tmp / "server.rrd",
+                           monitor_log=tmp / "monitor.log")
     monitor = watch = proc = None
     try:
-        with open(log_path, "wb") as log:
-            proc = subprocess.Popen([sys.executable, "-m", "driftgate", "up", "--sim", "--out", str(d.out),
-                                     "--endpoint", endpoint, "--record", str(d.rec)],
-                                    stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        proc, _, _ = _start(tmp, "--record", str(rec), port=port)  # up --sim: --out tmp/up, its output tmp/up.txt
         deadline = time.monotonic() + 600
 
         def wait_for(pattern: str) -> None:
-            while pattern not in text():
-                assert proc.poll() is None and time.monotonic() < deadline, text()
-                time.sleep(0.1)
+            assert _wait_for(tmp, proc, pattern, deadline - time.monotonic()), _text(tmp)
 
         wait_for("Zenoh router on")
         cfg = MonitorServiceConfig(zenoh=ZenohSection(mode="client", connect=[endpoint]),
@@ -111,7 +105,7 @@ def run_killed_clients_drive(tmp: Path) -> KilledClientsDrive:
 
         watch.declare_subscriber(keys.health_key("amg", "monitor"), on_beat)
         wait_for("controller mode DRIFT\n")
-        recorder = int(re.search(r"started recorder pid (\d+)", text()).group(1))
+        recorder = int(re.search(r"started recorder pid (\d+)", _text(tmp)).group(1))
         mcap = d.rec / "drive.mcap"
         t_drift, start = time.monotonic(), drawn[0]
         d.notes["monitor_drawn_at_drift"] = start
@@ -141,7 +135,7 @@ def run_killed_clients_drive(tmp: Path) -> KilledClientsDrive:
         if watch is not None:
             watch.close()
         if proc is not None:
-            stop_all(proc, pids_in(text()))
+            stop_all(proc, _pids(tmp))
         if monitor is not None:
             terminate(monitor)
         server.send_signal(signal.SIGINT)
@@ -150,4 +144,5 @@ def run_killed_clients_drive(tmp: Path) -> KilledClientsDrive:
         except subprocess.TimeoutExpired:
             server.kill()
             server.wait(timeout=10)
-        d.text = text()
+        if proc is not None:
+            d.text = _text(tmp)
