@@ -456,15 +456,65 @@ def peak_slip_angle(tp: np.ndarray, fz: float) -> float:
 
 
 @njit(cache=True)
+def _jr(ctx, af, iz, rdot_des, jg):
+    """nmi_solve_weighted's r_dot term of the objective at grid thrust angle jg (its expression)."""
+    rd = (af - ctx[N_WR0 + jg]) / iz
+    return (rd - rdot_des) ** 2
+
+
+@njit(cache=True)
+def _improving_range(ctx, af, iz, rdot_des, j_best, n):
+    """The grid thrust angles [j_lo, j_hi) of one steering row whose r_dot term alone is below
+    j_best: where nmi_solve_weighted's search can improve (every other point it skips). With the
+    terms b F sin(gamma) non-decreasing over the grid (the caller checks it) and iz > 0, r_dot is
+    non-increasing in jg (IEEE subtraction and division by a positive number are monotone), so the
+    term is non-increasing up to the first jg with r_dot <= r_dot_des and non-decreasing from there:
+    the set is one interval, found by bisection. The caller scans it in order with the full loop's
+    test, so the search's result is the full loop's, to the last bit."""
+    # the first jg whose r_dot is at or below the demand (n if none)
+    a = 0
+    b = n
+    while a < b:
+        m = (a + b) // 2
+        if (af - ctx[N_WR0 + m]) / iz - rdot_des <= 0.0:
+            b = m
+        else:
+            a = m + 1
+    j0 = a
+    # left of j0 the term is non-increasing: the first jg in [0, j0) below j_best
+    a = 0
+    b = j0
+    while a < b:
+        m = (a + b) // 2
+        if _jr(ctx, af, iz, rdot_des, m) < j_best:
+            b = m
+        else:
+            a = m + 1
+    j_lo = a
+    # from j0 on it is non-decreasing: the first jg in [j0, n) at or above j_best
+    a = j0
+    b = n
+    while a < b:
+        m = (a + b) // 2
+        if _jr(ctx, af, iz, rdot_des, m) >= j_best:
+            b = m
+        else:
+            a = m + 1
+    return j_lo, a
+
+
+@njit(cache=True)
 def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi):
     """`nmi_solve`, with a demand outside the tangent space projected to the achievable point
     minimising (r_dot - r_dot_des)^2 + (w_phi (phi_dot - phi_dot_des))^2 instead of YSPP's
     (w_phi -> 0 is YSPP: r_dot_des kept). The minimum is searched on the admissible box's grid
-    (the solve's N_GRID steering angles x N_GRID thrust angles, the YSPP solution a candidate too)
-    and the model inverted exactly at the image point found (status STATUS_YSPP); where that
-    inversion fails, the YSPP solution stands. The thrust angle's terms are computed once per grid
-    thrust angle (ctx scratch) and the second solve reuses the first's front
-    forces: the same numbers as evaluating them at every grid point."""
+    (the solve's N_GRID steering angles x N_GRID thrust angles, the YSPP solution a candidate too);
+    the grid point found is the solution (status STATUS_YSPP): the model's exact preimage of the
+    image point, which a second solve for it found again to its Newton tolerance (1e-10 in phi_dot)
+    for ~5 us more. The thrust angle's terms are computed once per grid thrust angle (ctx scratch),
+    and per steering row only the thrust angles whose r_dot term alone is below the best found so
+    far are visited (`_improving_range`): the same numbers and the same point as evaluating the
+    objective at every grid point."""
     status = nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out)
     if status == STATUS_INSIDE or status == STATUS_NO_SOLUTION or w_phi <= 0.0:
         return status
@@ -480,19 +530,27 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi):
     bF = ctx[N_B] * F
     iz = ctx[N_IZ]
     mV = ctx[N_M] * V
+    monotone = iz > 0.0
     for jg in range(n):
         g = glo + (ghi - glo) * jg / (n - 1)
         ctx[N_WR0 + jg] = bF * math.sin(g)
         ctx[N_WP0 + jg] = F * math.sin(g - beta)
+        if jg > 0 and not ctx[N_WR0 + jg - 1] <= ctx[N_WR0 + jg]:
+            monotone = False
     r_b = math.nan
     p_b = math.nan
-    d_b = 0.0
+    k_b = 0
+    j_b = 0
     for k in range(n):
         d = d_lo + k * step
         fyf = ctx[N_FY0 + k]
         af = ctx[N_A] * fyf * math.cos(d)
         pf = fyf * math.cos(d - beta)
-        for jg in range(n):
+        j_lo = 0
+        j_hi = n
+        if monotone and math.isfinite(af):
+            j_lo, j_hi = _improving_range(ctx, af, iz, rdot_des, j_best, n)
+        for jg in range(j_lo, j_hi):
             rd = (af - ctx[N_WR0 + jg]) / iz
             jr = (rd - rdot_des) ** 2
             if jr >= j_best:  # J = jr + a square >= jr: it cannot improve (the same result, skipped)
@@ -503,12 +561,11 @@ def nmi_solve_weighted(ctx, tp, rdot_des, phidot_des, delta_prev, out, w_phi):
                 j_best = J
                 r_b = rd
                 p_b = pd
-                d_b = d
+                k_b = k
+                j_b = jg
     if math.isnan(r_b):
         return status
-    st2 = nmi_solve(ctx, tp, r_b, p_b, d_b, out, True)
-    if st2 == STATUS_NO_SOLUTION:
-        return nmi_solve(ctx, tp, rdot_des, phidot_des, delta_prev, out, True)
+    # the grid point found is the model's exact preimage of its image (r_b, p_b): its solution
     st = STATUS_COLLAPSED if status == STATUS_COLLAPSED else STATUS_YSPP
-    out[O_STATUS] = st
+    _write_solution(out, F, d_lo + k_b * step, glo + (ghi - glo) * j_b / (n - 1), r_b, p_b, st, ctx[N_FY0 + k_b])
     return st

@@ -73,23 +73,40 @@ Integration: Heun's method (explicit trapezoidal RK2): k1 = f(x), k2 = f(x + h k
 x+ = x + h/2 (k1 + k2), h = dt = 10 ms, commands held over each step.
 
 Adaptive step (`Predictor(adaptive_step=True)`, the drift controller's default,
-`controller.predictor_step`): where the model allows it, one Heun step spans two samples,
-k1 = f(x, u_j), k2 = f(x + 2h k1, u_j+1), x+ = x + h (k1 + k2) (the trapezoid over the two held
-commands), and the skipped sample's row of `horizon` is interpolated. What limits the step is the
-rear axle's speed: through a gripping tyre's slip stiffness, -d omega'/d omega = R^2 dF_x/dkappa /
-(I_r |v_x|) reaches 140-150 /s in the drift's entry from grip (500-1800 /s rolling slowly in
-grip), beyond Heun's stability limit at 2h = 20 ms (|z| <= 2); once the axle spins past its force
-peak (the drift) it is 5-75 /s. Every other mode of the model is slower: the load transfer's
-1/T_lt = 17 /s, the steering's PT2 |lambda| = 17.7 /s, the engine's 1/T = 11 /s, and the fastest,
-the steering's rate state while its rate limit binds, 2 zeta omega_n + k_aw = 71.5 /s
-(`actuator_stiffness`). So the stiffness (`wheel_stiffness`, one more rear-axle evaluation) is
-checked at the horizon's start and at its middle, and the step is doubled where 2h x it <=
-STIFF_LIMIT = 1.6; a model whose actuators are too fast for that (the latency sweep's ideal ones:
-the engine's T = 10 ms, 100 /s) keeps the fixed step everywhere. Measured on the figure-eight's
-recorded drift against the fixed step (same inputs, open loop): yaw rate within 0.0023 rad/s,
-sideslip within 0.0003 rad and the wheel speed within 0.09 rad/s (p99), for 20 evaluations of the
-model and two of its rear axle instead of 40; the model's own error over the horizon is 20-75x
-that (0.045 rad/s of yaw rate, 0.023 rad of sideslip: LatencyScheduleGains in drift.py).
+`controller.predictor_step`): where the model allows it, one step spans SPAN = 4 samples (40 ms).
+Over a span the actuators are integrated on their own, sample by sample, with the command in force
+over each (`span_step`): the steering is decoupled from the chassis, so its Heun steps are the
+fixed step's, bit for bit; the engine's only coupling is its power limit through the engine speed,
+taken at the wheel speed's first-stage estimate (w0 + t omega'(x0)). The chassis (r, beta, V, omega,
+the pose and the lagged accelerations) takes one Heun step over the span with the actuator states
+at its ends, k1 = f(x, u_j), k2 = f(x + s h k1 with the actuators' end values), x+ = x + s h (k1 +
+k2) / 2; the chassis rows between the span's ends are interpolated, the actuators' are their own.
+What limits the span is the rear axle's speed: through a gripping tyre's slip stiffness, -d
+omega'/d omega = R^2 dF_x/dkappa / (I_r |v_x|) (`wheel_stiffness`, one more rear-axle
+evaluation, checked at the horizon's start and at its middle) reaches 140-150 /s in the drift's
+entry from grip (500-1800 /s rolling slowly in grip); once the axle spins past its force peak (the
+drift) it is 5-75 /s, a median 7 /s on the figure-eight. Every other mode of the chassis is slower:
+the load transfer's 1/T_lt = 17 /s (s h / T_lt = 0.67 at four samples). So the span is four
+samples where SPAN h x the stiffness <= STIFF_LIMIT = 1.6 (Heun's method is stable on the negative
+real axis to 2; its factor 1 + z + z^2 / 2 at z = -1.6 is 0.68: damped, not oscillating in sign),
+else two; and where even two are beyond that (the gripping axle), the wheel speed is advanced by
+ROS2 (Verwer et al. 1999, gamma = 1 + 1/sqrt 2), a W-method whose W matrix has the wheel speed's
+row only: d omega'/d omega = -stiffness and, through the slip kappa = (R omega - v_x)/v_x,
+d omega'/d V = stiffness omega cos(beta) / v_x and d omega'/d beta = -stiffness omega V sin(beta)
+/ v_x. ROS2 is second order for any W matrix, L-stable for the mode it holds, and on the rows that
+W leaves zero it is Heun's method itself, so only the wheel speed's update differs. Without the
+coupling terms the gripping axle lagged the car: 15 % of the speed gained over the horizon lost at
+10 m/s (tests/test_predictor.py). A model whose actuators are too fast for 2 h (the latency sweep's
+ideal ones: the engine's T = 10 ms, 100 /s; `actuator_stiffness`) keeps the fixed step everywhere.
+
+Measured on the figure-eight's recorded drift against the fixed step (same inputs, open loop; p99
+over the drift modes): yaw rate within 0.0071 rad/s, sideslip within 0.0011 rad, speed within
+0.013 m/s and the wheel speed within 0.56 rad/s, the steering and the engine torque the fixed
+step's; for 10 evaluations of the model and two of its rear axle in the drift (20 in the entry's
+gripping spans) instead of 40. The spans of two samples this replaced (Heun over the actuators
+too) were within 0.0023 rad/s, 0.0003 rad and 0.08 rad/s at 20 evaluations. The model's own error
+over the horizon is 6-20x the span's on yaw rate and sideslip (0.045 rad/s, 0.023 rad:
+LatencyScheduleGains in drift.py).
 
 Command history and dead times
 ------------------------------
@@ -213,6 +230,11 @@ N_M = 11
 # (`wheel_stiffness`) is at most this; Heun's method is stable on the negative real axis to 2 (the
 # factor 1 + z + z^2 / 2 at z = -1.6 is 0.68: damped, not oscillating in sign)
 STIFF_LIMIT = 1.6
+# the adaptive step's widest span [samples] (module docstring, "Adaptive step")
+SPAN = 4
+# ROS2's gamma (Verwer, Spee, Blom, Hundsdorfer 1999), 1 + 1/sqrt(2): the rear axle speed's
+# L-stable update where a span is beyond Heun's stability on it
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 # --- pre-predictor history row ------------------------------------------------------------
 H_R, H_BETA, H_V, H_DELTA, H_AX, H_AY, H_TAU = range(7)
@@ -457,6 +479,73 @@ def actuator_stiffness(cp: np.ndarray, sp: np.ndarray, ep: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def span_step(xi, j, s, mu, h, cmd_bank, n_delta, n_tau, cp, tp, sp, ep, k1, k2, xt, f, horizon, lam):
+    """One step of the chassis over s samples (s h) from horizon sample j, k1 = f_dyn(xi) already
+    evaluated, the actuators (steering, engine) integrated on their own at every sample (module
+    docstring, "Adaptive step"): Heun's method, and for lam > 0 (the rear axle speed's stiffness,
+    beyond Heun's stability over the span) ROS2 on the wheel speed. Writes horizon rows j+1 .. j+s
+    and xi; two f_dyn evaluations in all (k1 the caller's)."""
+    d = xi[P_DELTA]
+    v = xi[P_DELTA_DOT]
+    tq = xi[P_TAU]
+    w0 = xi[P_OMEGA]
+    wd = k1[P_OMEGA]
+    gear = cp[C_GEAR]
+    u_d = 0.0
+    u_t = 0.0
+    for m in range(s):
+        u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j + m)
+        a1, b1 = act.steer_deriv(sp, d, v, u_d)
+        a2, b2 = act.steer_deriv(sp, d + h * a1, v + h * b1, u_d)
+        d += 0.5 * h * (a1 + a2)
+        v += 0.5 * h * (b1 + b2)
+        # the engine speed's limit (power) at the wheel speed's first-stage estimate over the span
+        e1 = act.engine_deriv(ep, tq, u_t, gear * (w0 + m * h * wd))
+        e2 = act.engine_deriv(ep, tq + h * e1, u_t, gear * (w0 + (m + 1) * h * wd))
+        tq += 0.5 * h * (e1 + e2)
+        horizon[j + m + 1, P_DELTA] = d
+        horizon[j + m + 1, P_TAU] = tq
+    H = s * h
+    n = xi.shape[0]
+    # ROS2 on the wheel speed (lam > 0): its row of the W matrix, d omega'/d omega = -lam and, through
+    # the slip kappa = (R omega - v_x)/v_x, d omega'/d v_x = lam omega / v_x with v_x = V cos(beta)
+    c = 1.0
+    jv = 0.0
+    jb = 0.0
+    if lam > 0.0:
+        c = 1.0 / (1.0 + ROS2_GAMMA * H * lam)
+        V = xi[P_V]
+        cb = math.cos(xi[P_BETA])
+        vx = max(V * cb, tp[T_VXLOW])
+        g = ROS2_GAMMA * H * lam * xi[P_OMEGA] / vx
+        jv = g * cb
+        jb = -g * V * math.sin(xi[P_BETA])
+    k1w = c * (k1[P_OMEGA] + jv * k1[P_V] + jb * k1[P_BETA])
+    for i in range(n):
+        xt[i] = xi[i] + H * k1[i]
+    xt[P_OMEGA] = xi[P_OMEGA] + H * k1w
+    xt[P_DELTA] = d
+    xt[P_DELTA_DOT] = v
+    xt[P_TAU] = tq
+    f_dyn(xt, u_d, u_t, mu, cp, tp, sp, ep, k2, f)
+    k2w = c * (k2[P_OMEGA] - 2.0 * k1w + jv * (k2[P_V] - 2.0 * k1[P_V]) + jb * (k2[P_BETA] - 2.0 * k1[P_BETA]))
+    w_next = xi[P_OMEGA] + 1.5 * H * k1w + 0.5 * H * k2w
+    for i in range(n):
+        xi[i] += 0.5 * H * (k1[i] + k2[i])
+    xi[P_OMEGA] = w_next
+    xi[P_DELTA] = d
+    xi[P_DELTA_DOT] = v
+    xi[P_TAU] = tq
+    for m in range(1, s):  # the chassis between the span's ends: interpolated
+        w = m / s
+        for i in range(N_P):
+            if i != P_DELTA and i != P_TAU:
+                horizon[j + m, i] = (1.0 - w) * horizon[j, i] + w * xi[i]
+    for i in range(N_P):
+        horizon[j + s, i] = xi[i]
+
+
+@njit(cache=True)
 def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
                  cmd_bank, hist, cp, tp, sp, ep, horizon, past, corr_a, corr_gain, corr_scale, out,
                  stiff_limit=0.0):
@@ -527,29 +616,27 @@ def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     nfev = 0
     j = 0
     check = 0  # the horizon sample at which the wheel-speed mode's stiffness is (next) checked
-    wide = False
+    lam = 0.0  # the rear axle speed's stiffness (wheel_stiffness), checked at the start and the middle
     while j < n_steps:
         u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j)
         f_dyn(xi, u_d, u_t, mu, cp, tp, sp, ep, k1, f)
-        nfev += 1
-        if stiff_limit > 0.0 and j >= check:
-            wide = 2.0 * h * wheel_stiffness(cp, tp, xi, k1, mu, f) <= stiff_limit
-            check = j + n_steps // 2 if j == 0 else n_steps
-        if wide and j + 2 <= n_steps:
-            # one Heun step over two samples: the second stage at its end, with the command in force
-            # over the second sample (the trapezoid over both held commands)
-            u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j + 1)
-            heun_finish(xi, u_d, u_t, mu, 2.0 * h, cp, tp, sp, ep, k1, k2, xt, f)
-            for i in range(N_P):
-                horizon[j + 2, i] = xi[i]
-                horizon[j + 1, i] = 0.5 * (horizon[j, i] + xi[i])  # the skipped sample: interpolated
-            j += 2
+        if stiff_limit > 0.0:
+            if j >= check:
+                lam = wheel_stiffness(cp, tp, xi, k1, mu, f)
+                check = j + n_steps // 2 if j == 0 else n_steps
+            # the span: SPAN samples where Heun's method is stable on the wheel speed's mode, else
+            # two; beyond Heun's stability at two, the wheel speed by ROS2 (L-stable)
+            s = SPAN if SPAN * h * lam <= stiff_limit else 2
+            s = min(s, n_steps - j)
+            span_step(xi, j, s, mu, h, cmd_bank, n_delta, n_tau, cp, tp, sp, ep, k1, k2, xt, f, horizon,
+                      lam if s * h * lam > stiff_limit else 0.0)
+            j += s
         else:
             heun_finish(xi, u_d, u_t, mu, h, cp, tp, sp, ep, k1, k2, xt, f)
             for i in range(N_P):
                 horizon[j + 1, i] = xi[i]
             j += 1
-        nfev += 1
+        nfev += 2
     meta[I_NFEV] = nfev
     for i in range(N_P):
         out[i] = horizon[n_steps, i]
@@ -697,3 +784,6 @@ class Predictor:
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]
         return out
+
+
+

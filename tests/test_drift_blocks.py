@@ -429,10 +429,11 @@ def test_mf_rear_force_magnitude_at_the_equilibrium_is_the_friction_circle(world
 
 
 def test_weighted_projection_searches_the_grid_it_states(world):
-    """nmi_solve_weighted's search (its thrust-angle terms computed once per grid angle, the points
-    whose r_dot term alone cannot improve skipped, the second solve reusing the first's front
-    forces) against the plain evaluation at every point of the N_GRID x N_GRID box grid: the same
-    image point, to the last bit, and the same solution as a fresh solve for it."""
+    """nmi_solve_weighted's search (its thrust-angle terms computed once per grid angle, per
+    steering row only the interval of thrust angles whose r_dot term alone is below the best found
+    scanned) against the plain evaluation at every point of the N_GRID x N_GRID box grid: the same
+    image point, to the last bit, and as the solution the grid point itself, an exact preimage (the
+    model maps it to that image; a fresh solve for it finds the same steering to 1e-9 rad)."""
     vp, cp, tp, eq = world
     w = 3.0
     found = 0
@@ -458,12 +459,35 @@ def test_weighted_projection_searches_the_grid_it_states(world):
                 p_ = (fyf * math.cos(d - beta) + F * math.sin(g - beta)) / (ctx2[nmi.N_M] * V)
                 J = (r_ - rd) ** 2 + (w * (p_ - pd)) ** 2
                 if J < best:
-                    best, point = J, (r_, p_, d)
+                    best, point = J, (r_, p_, d, g)
         if point is None:  # no grid point beats YSPP's: its solution stands
             assert np.array_equal(out, ref)
             continue
         found += 1
+        assert out[nmi.O_RDOT] == point[0] and out[nmi.O_PHIDOT] == point[1]
+        assert out[nmi.O_DELTA] == point[2] and out[nmi.O_GAMMA] == point[3]
+        assert out[nmi.O_STATUS] == nmi.STATUS_YSPP
+        assert nmi.ts_map(ctx2, tp, point[2], point[3]) == pytest.approx((point[0], point[1]), rel=1e-12, abs=1e-9)
         nmi.nmi_solve(ctx2, tp, point[0], point[1], point[2], ref)
-        assert out[nmi.O_DELTA] == ref[nmi.O_DELTA] and out[nmi.O_GAMMA] == ref[nmi.O_GAMMA]
-        assert out[nmi.O_RDOT] == ref[nmi.O_RDOT] and out[nmi.O_PHIDOT] == ref[nmi.O_PHIDOT]
+        assert ref[nmi.O_DELTA] == pytest.approx(point[2], abs=1e-9)
+        assert ref[nmi.O_GAMMA] == pytest.approx(point[3], abs=1e-9)
     assert found >= 2  # the search moved the solution in most of the cases
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    terms=st.lists(st.floats(-1e5, 1e5), min_size=nmi.N_GRID, max_size=nmi.N_GRID),
+    af=st.floats(-1e5, 1e5),
+    iz=st.floats(1.0, 1e4),
+    rdot_des=st.floats(-50.0, 50.0),
+    j_best=st.floats(0.0, 1e3),
+)
+def test_improving_range_is_exactly_the_points_below_the_best(terms, af, iz, rdot_des, j_best):
+    """nmi._improving_range against every point: with the thrust-angle terms non-decreasing over the
+    grid (nmi_solve_weighted checks it), the interval it returns holds exactly the grid angles whose
+    r_dot term (the search's own expression) is below j_best."""
+    ctx = np.zeros(nmi.N_SIZE)
+    ctx[nmi.N_WR0:nmi.N_WR0 + nmi.N_GRID] = np.sort(np.asarray(terms))
+    lo, hi = nmi._improving_range(ctx, af, iz, rdot_des, j_best, nmi.N_GRID)
+    below = [jg for jg in range(nmi.N_GRID) if ((af - ctx[nmi.N_WR0 + jg]) / iz - rdot_des) ** 2 < j_best]
+    assert list(range(lo, hi)) == below

@@ -566,25 +566,39 @@ def test_wheel_stiffness_of_a_gripping_axle_is_its_slip_stiffness(vp):
     assert 2.0 * DT * lam > 2.0 > P.STIFF_LIMIT  # Heun's stability limit at 2h exceeded
 
 
-def test_adaptive_step_keeps_single_steps_where_the_wheel_grips(vp):
-    """A gripping axle stays stiff over the whole horizon: the adaptive predictor takes every 10 ms
-    step and is the fixed-step predictor bit for bit."""
-    g = _straight_grip(vp)
+@pytest.mark.parametrize("tau", [100.0, 400.0])
+def test_adaptive_step_on_a_gripping_axle_takes_ros2_spans_and_keeps_the_speed_gained(vp, tau):
+    """A gripping axle stays stiff over the whole horizon (2h x its stiffness > 2): the adaptive
+    predictor takes spans of two samples with ROS2 on the wheel speed, 20 model evaluations instead
+    of the fixed step's 40. The speed gained over the horizon is within 4 % of a 1 ms fixed-step
+    reference (the 10 ms fixed step: 1.1 / 0.2 %), the wheel speed within 0.05 rad/s; the steering
+    and the engine torque are the fixed step's, bit for bit (integrated on their own, sample by
+    sample). Without the W matrix's coupling of the wheel speed to V (its diagonal only) the axle
+    lagged the car: 15 / 7 % of the speed gained lost."""
+    g = _straight_grip(vp, tau=tau)
     fixed = P.Predictor(vp, horizon_s=0.2)
     adaptive = P.Predictor(vp, horizon_s=0.2, adaptive_step=True)
-    for p in (fixed, adaptive):
+    fine = P.Predictor(vp, horizon_s=0.2, dt=0.001)
+    for p in (fixed, adaptive, fine):
         p.reset(0.0, g["tau"])
-    assert np.array_equal(fixed.predict(**g), adaptive.predict(**g))
-    assert np.array_equal(fixed.horizon, adaptive.horizon)
-    assert fixed.evaluations == adaptive.evaluations == 40
+    xf, xa, xr = fixed.predict(**g), adaptive.predict(**g), fine.predict(**g)
+    assert (fixed.evaluations, adaptive.evaluations) == (40, 20)
+    gained = xr[P.P_V] - g["V"]
+    assert gained > 0.15  # the car accelerates over the horizon
+    assert abs(xf[P.P_V] - xr[P.P_V]) < 0.015 * gained
+    assert abs(xa[P.P_V] - xr[P.P_V]) < 0.04 * gained
+    assert abs(xa[P.P_OMEGA] - xr[P.P_OMEGA]) < 0.05
+    assert np.array_equal(adaptive.horizon[:, P.P_DELTA], fixed.horizon[:, P.P_DELTA])
+    assert np.array_equal(adaptive.horizon[:, P.P_TAU], fixed.horizon[:, P.P_TAU])
 
 
-def test_adaptive_step_in_a_drift_halves_the_evaluations_and_follows_the_fixed_step(vp, drift):
-    """In the steady drift (the rear axle spinning past its force peak: 6 /s) every Heun step spans
-    two samples: 20 evaluations instead of 40. With a steering step and a torque step in the
-    horizon (issued 4 and 10 periods ago) the prediction stays within 1e-3 of the fixed step's on
-    r, beta, V, within 0.2 rad/s on omega and 3 Nm on the torque, against moves of 0.07 rad/s of
-    r, 4.6 rad/s of omega and 166 Nm over the horizon; the skipped samples are interpolated."""
+def test_adaptive_step_in_a_drift_spans_four_samples_and_follows_the_fixed_step(vp, drift):
+    """In the steady drift (the rear axle spinning past its force peak: 6 /s) every step spans
+    four samples: 10 evaluations instead of 40. With a steering step and a torque step in the
+    horizon (issued 4 and 10 periods ago) the prediction stays within 3e-3 of the fixed step's on
+    r, beta, V and within 0.5 rad/s on omega, against moves of 0.07 rad/s of r, 4.6 rad/s of omega
+    and 166 Nm over the horizon; the steering and the torque are the fixed step's, bit for bit, at
+    every sample, and the chassis between a span's ends is interpolated."""
     eq2, xs = drift
     cmd = (eq2.steer_rad, eq2.engine_torque_nm)
     fixed = P.Predictor(vp, horizon_s=0.2)
@@ -596,14 +610,18 @@ def test_adaptive_step_in_a_drift_halves_the_evaluations_and_follows_the_fixed_s
             p.push_command(cmd[0] + (0.04 if k >= 16 else 0.0), cmd[1] + (250.0 if k >= 10 else 0.0))
     m = measured(xs)
     xf, xa = fixed.predict(**m), adaptive.predict(**m)
-    assert (fixed.evaluations, adaptive.evaluations) == (40, 20)
+    assert (fixed.evaluations, adaptive.evaluations) == (40, 10)
     d = np.abs(xa - xf)
-    assert max(d[P.P_R], d[P.P_BETA], d[P.P_V]) < 1e-3
-    assert d[P.P_OMEGA] < 0.2 and d[P.P_TAU] < 3.0
-    assert max(d[P.P_X], d[P.P_Y], d[P.P_PSI], d[P.P_DELTA]) < 3e-4
+    assert max(d[P.P_R], d[P.P_BETA], d[P.P_V]) < 3e-3
+    assert d[P.P_OMEGA] < 0.5
+    assert max(d[P.P_X], d[P.P_Y], d[P.P_PSI]) < 1e-3
     assert abs(xf[P.P_R] - m["r"]) > 0.05 and abs(xf[P.P_OMEGA] - m["omega_meas"]) > 4.0  # the horizon moves
-    H = adaptive.horizon
-    assert np.array_equal(H[1], 0.5 * (H[0] + H[2])) and np.array_equal(H[-1], xa)
+    H, F = adaptive.horizon, fixed.horizon
+    assert np.array_equal(H[:, P.P_DELTA], F[:, P.P_DELTA]) and np.array_equal(H[:, P.P_TAU], F[:, P.P_TAU])
+    # the torque step starts inside the span [8, 12] (at sample 10 -> 11), where the rows are the engine's own
+    assert H[10, P.P_TAU] == H[8, P.P_TAU] and H[11, P.P_TAU] - H[10, P.P_TAU] > 20.0
+    assert np.allclose(H[1, :P.P_DELTA], 0.75 * H[0, :P.P_DELTA] + 0.25 * H[4, :P.P_DELTA], rtol=0.0, atol=1e-12)
+    assert np.array_equal(H[-1], xa)
 
 
 def test_adaptive_step_only_where_the_actuator_model_is_slow_enough(vp):
