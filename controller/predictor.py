@@ -548,14 +548,26 @@ def span_step(xi, j, s, mu, h, cmd_bank, n_delta, n_tau, cp, tp, sp, ep, k1, k2,
 @njit(cache=True)
 def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
                  cmd_bank, hist, cp, tp, sp, ep, horizon, past, corr_a, corr_gain, corr_scale, out,
-                 stiff_limit=0.0):
-    """One predictor call. buf (N_B, B_*): the M_* measurement vector (omega = delayed
-    measurement) at B_MEAS and the call's state and scratch. Writes horizon (n_steps+1, N_P), the
+                 stiff_limit, r, beta, V, omega_meas, x, y, psi, delta, tau, ax, ay):
+    """One predictor call from the measurements r .. ay (`Predictor.predict`'s; scalar arguments:
+    numba unboxes a float in a fraction of what a NumPy item assignment from Python costs), which
+    it stores as the M_* vector at B_MEAS of buf (N_B, B_*: the call's state and scratch). Writes horizon (n_steps+1, N_P), the
     prediction returned to the controller into out (N_P: the horizon's last row, with the
     prediction-error correction when corr_gain != 0; `_correct`) and returns omega_present;
     stiff_limit > 0: the adaptive step (module docstring), the f_dyn evaluations in meta[I_NFEV].
     Allocation-free."""
     meas = buf[B_MEAS:B_MEAS + N_M]
+    meas[M_R] = r
+    meas[M_BETA] = beta
+    meas[M_V] = V
+    meas[M_OMEGA] = omega_meas
+    meas[M_X] = x
+    meas[M_Y] = y
+    meas[M_PSI] = psi
+    meas[M_DELTA] = delta
+    meas[M_TAU] = tau
+    meas[M_AX] = ax
+    meas[M_AY] = ay
     obs = buf[B_OBS:B_OBS + N_O]
     xi = buf[B_XI:B_XI + N_PI]
     k1 = buf[B_K1:B_K1 + N_PI]
@@ -761,18 +773,6 @@ class Predictor:
         (omega_meas is the delayed rear wheel speed, tau the actual engine torque feedback,
         ax/ay the body accelerations, mu the friction the model assumes); into out (N_P float64)
         if given, else a new array."""
-        m = self._meas
-        m[M_R] = r
-        m[M_BETA] = beta
-        m[M_V] = V
-        m[M_OMEGA] = omega_meas
-        m[M_X] = x
-        m[M_Y] = y
-        m[M_PSI] = psi
-        m[M_DELTA] = delta
-        m[M_TAU] = tau
-        m[M_AX] = ax
-        m[M_AY] = ay
         n = self.n_steps if self.enabled else 0
         if out is None:
             out = np.empty(N_P)
@@ -780,6 +780,8 @@ class Predictor:
             self._buf, self._meta, float(mu), self.enabled, n, self.n_delta, self.n_tau, self.n_omega, self.dt,
             self._cmd, self._hist, self.cp, self.tp, self.sp, self.ep, self.horizon, self._past,
             self.correction_a, self.correction_gain, float(self.correction_scale), out, self.stiff_limit,
+            float(r), float(beta), float(V), float(omega_meas), float(x), float(y), float(psi), float(delta), float(tau),
+            float(ax), float(ay),
         ))
         if not self.enabled:
             self.horizon[1:] = self.horizon[0]
