@@ -479,6 +479,15 @@ def actuator_stiffness(cp: np.ndarray, sp: np.ndarray, ep: np.ndarray) -> float:
 
 
 @njit(cache=True)
+def _steer_heun(sp, d, v, u, h):
+    """The steering model's Heun step of h from (delta, delta_dot) = (d, v) under the command u:
+    f_dyn's steering rows in a fixed step, to the last bit (the steering is decoupled)."""
+    a1, b1 = act.steer_deriv(sp, d, v, u)
+    a2, b2 = act.steer_deriv(sp, d + h * a1, v + h * b1, u)
+    return d + 0.5 * h * (a1 + a2), v + 0.5 * h * (b1 + b2)
+
+
+@njit(cache=True)
 def span_step(xi, j, s, mu, h, cmd_bank, n_delta, n_tau, cp, tp, sp, ep, k1, k2, xt, f, horizon, lam):
     """One step of the chassis over s samples (s h) from horizon sample j, k1 = f_dyn(xi) already
     evaluated, the actuators (steering, engine) integrated on their own at every sample (module
@@ -495,10 +504,7 @@ def span_step(xi, j, s, mu, h, cmd_bank, n_delta, n_tau, cp, tp, sp, ep, k1, k2,
     u_t = 0.0
     for m in range(s):
         u_d, u_t = _command_at(cmd_bank, n_delta, n_tau, j + m)
-        a1, b1 = act.steer_deriv(sp, d, v, u_d)
-        a2, b2 = act.steer_deriv(sp, d + h * a1, v + h * b1, u_d)
-        d += 0.5 * h * (a1 + a2)
-        v += 0.5 * h * (b1 + b2)
+        d, v = _steer_heun(sp, d, v, u_d, h)
         # the engine speed's limit (power) at the wheel speed's first-stage estimate over the span
         e1 = act.engine_deriv(ep, tq, u_t, gear * (w0 + m * h * wd))
         e2 = act.engine_deriv(ep, tq + h * e1, u_t, gear * (w0 + (m + 1) * h * wd))
@@ -599,9 +605,7 @@ def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
         u_prev = act.delay_peek(cmd_bank[0], n_delta)
         d0 = obs[O_DELTA]
         v0 = obs[O_DELTA_DOT]
-        a1, b1 = act.steer_deriv(sp, d0, v0, u_prev)
-        a2, b2 = act.steer_deriv(sp, d0 + h * a1, v0 + h * b1, u_prev)
-        delta_dot0 = v0 + 0.5 * h * (b1 + b2)
+        _, delta_dot0 = _steer_heun(sp, d0, v0, u_prev, h)
     obs[O_DELTA] = meas[M_DELTA]
     obs[O_DELTA_DOT] = delta_dot0
     meta[I_OBS_VALID] = 1
