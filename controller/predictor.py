@@ -222,7 +222,7 @@ F_AX = 20  # body accelerations (unlagged) F/m
 F_AY = 21
 N_F = 22
 
-# --- measurement vector handed to predict_core ------------------------------------------
+# --- the measurement vector predict_core stores in its buffer from its arguments -----------
 M_R, M_BETA, M_V, M_OMEGA, M_X, M_Y, M_PSI, M_DELTA, M_TAU, M_AX, M_AY = range(11)
 N_M = 11
 
@@ -557,9 +557,10 @@ def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
                  stiff_limit, r, beta, V, omega_meas, x, y, psi, delta, tau, ax, ay):
     """One predictor call from the measurements r .. ay (`Predictor.predict`'s; scalar arguments:
     numba unboxes a float in a fraction of what a NumPy item assignment from Python costs), which
-    it stores as the M_* vector at B_MEAS of buf (N_B, B_*: the call's state and scratch). Writes horizon (n_steps+1, N_P), the
-    prediction returned to the controller into out (N_P: the horizon's last row, with the
-    prediction-error correction when corr_gain != 0; `_correct`) and returns omega_present;
+    it stores as the M_* vector at B_MEAS of buf (N_B, B_*: the call's state and scratch). Writes
+    horizon (n_steps+1, N_P), the prediction returned to the controller into out (N_P: the
+    horizon's last row, with the prediction-error correction when corr_gain != 0; `_correct`) and
+    returns omega_present;
     stiff_limit > 0: the adaptive step (module docstring), the f_dyn evaluations in meta[I_NFEV].
     Allocation-free."""
     meas = buf[B_MEAS:B_MEAS + N_M]
@@ -725,7 +726,6 @@ class Predictor:
         self._meta = np.zeros(N_I, dtype=np.int64)
         self._buf = np.zeros(N_B)
         self._obs = self._buf[B_OBS:B_OBS + N_O]
-        self._meas = self._buf[B_MEAS:B_MEAS + N_M]
         self.horizon = np.zeros((self.n_steps + 1, N_P))
         self.omega_present = 0.0
         # the prediction-error correction (a filtered Smith predictor's): the present measurement
