@@ -49,14 +49,16 @@ from .path_matching import PathMatcher, interp_column
 from .predictor import N_P, P_BETA, P_OMEGA, P_PSI, P_R, P_V, P_X, P_Y, Predictor
 from .reference_adapt import ReferenceAdapter, ReferenceAdaptGains, ScaledReference
 from .slip_mapping import (
+    N_RA,
+    axle_force_angle,
+    axle_forces,
     gamma_for_omega_tsm,
     gamma_interval_for_domega,
     gamma_interval_mf,
     omega_des_mf,
     omega_des_tsm,
-    _rear_axle_forces,
+    rear_axle_at,
     rear_force_and_moment,
-    rear_force_angle,
 )
 from .stanley import StanleyController
 from driftgate.mission.trajectory import SEG_ENTRY, SEG_EXIT, Trajectory
@@ -78,7 +80,11 @@ T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi
 T_ENTRY_FF_GAIN, T_ENTRY_FF_BETA, T_COLLAPSED, T_EDGE, T_K_BRK, T_BRK_SAT, T_BRAKE_ON = range(26, 33)
 N_TAIL = 33
 # tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
+# drift_tail's state: the omega_des filter's; then its scratch, the rear axle at the predicted state
+# (slip_mapping.rear_axle_at)
 S_PREV_OK, S_PREV, S_DOT = range(3)
+S_RA0 = 3
+N_TAIL = S_RA0 + N_RA
 OMEGA_DES_BRACKET = 1.0  # [rad/s] half-width of the slip mapping's first bracket around the previous omega_des
 _DRIFTING = frozenset((Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT))  # the drift modes (the NMI's)
 
@@ -142,8 +148,12 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     tr = pp[T_TR]
     mu_model = pp[T_MU_MODEL]
     v_low = pp[T_VLOW]
+    use_mf = pp[T_USE_MF] != 0.0
+    ra = st[S_RA0:S_RA0 + N_RA]  # the rear axle at the predicted state: every MF evaluation below
+    if use_mf or pp[T_REAR_MF] != 0.0 or pp[T_ENTRY_FF] != 0.0:
+        rear_axle_at(V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low, ra)
     if pp[T_REAR_MF] != 0.0:
-        _, f_pred = rear_force_angle(omega, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        _, f_pred = axle_force_angle(omega, ra, tp)
         ctx[nmi.N_MUFR] = pp[T_MARGIN] * (mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0) * f_pred
     else:
         ctx[nmi.N_MUFR] = pp[T_MARGIN] * mu_r * (fz[2] + fz[3])
@@ -162,10 +172,9 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
             glo = c
         else:
             ghi = -c
-    use_mf = pp[T_USE_MF] != 0.0
     if pp[T_DW] != 0.0:
         if use_mf:
-            lo, hi = gamma_interval_mf(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+            lo, hi = gamma_interval_mf(omega, pp[T_DOMEGA], ra, tp)
         else:
             lo, hi = gamma_interval_for_domega(omega, pp[T_DOMEGA], V, beta, r, b, tr, R, fz[2], fz[3])
         glo, ghi = _intersect_nb(glo, ghi, lo, hi)
@@ -173,7 +182,7 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     if kappa_min > 0.0:
         w_min = V * math.cos(beta) * (1.0 + kappa_min) / R
         if use_mf:
-            g_min, _ = rear_force_angle(w_min, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+            g_min, _ = axle_force_angle(w_min, ra, tp)
         else:
             g_min = gamma_for_omega_tsm(w_min, V, beta, r, b, tr, R, fz[2], fz[3])
         if ccw:
@@ -191,8 +200,7 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
     fxr = sol[nmi.O_FXR] if status != nmi.STATUS_NO_SOLUTION else 0.0
     if use_mf:
         # searched first next to the previous period's answer (the same root, fewer tyre evaluations)
-        omega_des = omega_des_mf(gamma, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low,
-                                 st[S_PREV] if st[S_PREV_OK] != 0.0 else -1.0, OMEGA_DES_BRACKET)
+        omega_des = omega_des_mf(gamma, ra, tp, st[S_PREV] if st[S_PREV_OK] != 0.0 else -1.0, OMEGA_DES_BRACKET)
     else:
         omega_des = omega_des_tsm(gamma, V, beta, r, b, tr, R, fz[2], fz[3])
     dt = 0.01
@@ -212,7 +220,7 @@ def drift_tail(ctx, tp, fz, sol, pp, st, mu_r, V, beta, r, omega, beta_ref, kapp
         # the drift being initiated from grip: the rear tyre still grips, and the wheel speed the NMI
         # asks for needs the tyre's whole longitudinal reaction at it (the model's, on the estimated
         # surface), not the saturated axle's F_xr,des: the torque that breaks the rear loose
-        fx_w, _, _ = _rear_axle_forces(omega_des, V, beta, r, b, tr, R, fz[2], fz[3], tp, mu_model, v_low)
+        fx_w, _, _ = axle_forces(omega_des, ra, tp)
         sc = mu_r / pp[T_MU_R] if pp[T_MU_R] > 0.0 else 1.0
         f_ff = pmax(fxr, pp[T_ENTRY_FF] * sc * fx_w)
     tau = wheel_speed_torque(
@@ -514,7 +522,7 @@ class DriftController:
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
-        self._tail_state = np.zeros(3)
+        self._tail_state = np.zeros(N_TAIL)
         ig = self.g.ied
         self._head = np.array([ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps, self.g.k_beta_i,
                                self.g.beta_i_limit_radps, 1.0 if self.g.friction.mode == "scale" else 0.0])

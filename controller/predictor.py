@@ -127,7 +127,12 @@ The rear wheel speed arrives N_omega = delay_steps(omega_delay_s, dt) steps late
 pre-predictor integrates omega' (same tyre forces, loads from the stored measured a_x, a_y)
 from omega_meas at t_i - N_omega h to t_i over the stored states with Heun's method (state k
 and k+1 both stored): omega_present = omega_meas + sum_k h (omega'_k + omega'_k+1)/2. Until N_omega
-states are stored after a reset the oldest stored one stands in for the missing ones.
+states are stored after a reset the oldest stored one stands in for the missing ones. A stored state
+is passed by ~2 N_omega evaluations over N_omega + 1 calls, each at another wheel speed: what the
+wheel speed does not change there (the rear loads, the wheels' speeds over the ground, their slip
+angles and their tyres' coefficients, tire.fx_fy_coeffs) is computed once per state and friction
+(`_rear_row`, kept in the state's history row), each evaluation then only the wheel's slip and its
+F_x (`_omega_dot_row`: omega_dot's value to the last bit).
 
 Prediction-error correction (off by default)
 --------------------------------------------
@@ -175,7 +180,16 @@ from driftgate.vehicle.params import (
     VehicleParams,
     pack_chassis,
 )
-from driftgate.vehicle.tire import T_VXLOW, load_tire, mf_fx_fy, mf_fy_free_rolling, rolling_resistance
+from driftgate.vehicle.tire import (
+    N_FKC,
+    T_VXLOW,
+    fx_at,
+    fx_fy_coeffs,
+    load_tire,
+    mf_fx_fy,
+    mf_fy_free_rolling,
+    rolling_resistance,
+)
 from driftgate.vehicle.two_track import (
     BRAKE_OMEGA_EPS,
     KAPPA_BOUND,
@@ -238,7 +252,19 @@ ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 # --- pre-predictor history row ------------------------------------------------------------
 H_R, H_BETA, H_V, H_DELTA, H_AX, H_AY, H_TAU = range(7)
-N_H = 7
+# then the rear axle at that state, computed once for every pre-prediction that passes it
+# (`_rear_row`): what omega_dot keeps when only the wheel speed changes (the rear loads, the rear
+# wheels' speeds over the ground and their tyres' tire.fx_fy_coeffs) at the friction H_MU (nan: not
+# computed since the row was stored)
+H_MU = 7
+H_FZ_RL = 8
+H_FZ_RR = 9
+H_W0 = 10  # rear left wheel, then rear right: N_HW values each
+HW_VX = 0  # its centre's longitudinal speed
+HW_DEN = 1  # its slip's denominator
+HW_TC = 2  # its tyre's coefficients at its load and slip angle
+N_HW = HW_TC + N_FKC
+N_H = H_W0 + 2 * N_HW
 
 # --- integer meta: ring head, stored count, steering-observer valid flag -------------------
 I_HEAD = 0
@@ -414,15 +440,53 @@ def _hist_row(hist, meta, k_back):
 
 
 @njit(cache=True)
+def _rear_row(cp, tp, row, mu, f):
+    """The rear axle at a history row's state into the row (H_MU .. N_H) for friction mu: omega_dot's
+    loads, wheel kinematics and slip angles at that state (f: scratch)."""
+    V = row[H_V]
+    beta = row[H_BETA]
+    vx = V * math.cos(beta)
+    vy = V * math.sin(beta)
+    vlow = tp[T_VXLOW]
+    wheel_loads(cp, row[H_AX], row[H_AY], f[F_FZ0:F_FZ0 + 4])
+    for i in range(2, 4):
+        _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, row[H_R], 1.0, 0.0)
+        den = max(abs(vxw), vlow)
+        alpha = math.atan(_clip(-vyw / den, -TAN_ALPHA_BOUND, TAN_ALPHA_BOUND))
+        o = H_W0 + (i - 2) * N_HW
+        row[o + HW_VX] = vxw
+        row[o + HW_DEN] = den
+        fx_fy_coeffs(tp, f[F_FZ0 + i], alpha, 0.0, mu, row, o + HW_TC)
+    row[H_FZ_RL] = f[F_FZ0 + 2]
+    row[H_FZ_RR] = f[F_FZ0 + 3]
+    row[H_MU] = mu
+
+
+@njit(cache=True)
+def _omega_dot_row(cp, tp, row, omega, f):
+    """`omega_dot` at a history row's state (its `_rear_row`) and wheel speed omega, bit for bit."""
+    rw = cp[C_RW]
+    for i in range(2, 4):
+        o = H_W0 + (i - 2) * N_HW
+        kap = _clip((rw * omega - row[o + HW_VX]) / row[o + HW_DEN], -KAPPA_BOUND, KAPPA_BOUND)
+        f[F_FX0 + i] = fx_at(tp, row, o + HW_TC, kap)
+    f[F_FZ0 + 2] = row[H_FZ_RL]
+    f[F_FZ0 + 3] = row[H_FZ_RR]
+    return _omega_dot_from_forces(cp, omega, row[H_TAU], f)
+
+
+@njit(cache=True)
 def _omega_prepredict(hist, meta, n_omega, omega_meas, mu, h, cp, tp, f):
     omega = omega_meas
     for s in range(n_omega, 0, -1):  # from k = n_omega calls ago up to the present
-        a = _hist_row(hist, meta, s)
-        b = _hist_row(hist, meta, s - 1)
-        w1 = omega_dot(cp, tp, hist[a, H_R], hist[a, H_BETA], hist[a, H_V], omega, hist[a, H_DELTA],
-                       hist[a, H_AX], hist[a, H_AY], hist[a, H_TAU], mu, f)
-        w2 = omega_dot(cp, tp, hist[b, H_R], hist[b, H_BETA], hist[b, H_V], omega + h * w1,
-                       hist[b, H_DELTA], hist[b, H_AX], hist[b, H_AY], hist[b, H_TAU], mu, f)
+        a = hist[_hist_row(hist, meta, s)]
+        b = hist[_hist_row(hist, meta, s - 1)]
+        if not a[H_MU] == mu:
+            _rear_row(cp, tp, a, mu, f)
+        if not b[H_MU] == mu:
+            _rear_row(cp, tp, b, mu, f)
+        w1 = _omega_dot_row(cp, tp, a, omega, f)
+        w2 = _omega_dot_row(cp, tp, b, omega + h * w1, f)
         omega += 0.5 * h * (w1 + w2)
     return omega
 
@@ -592,6 +656,7 @@ def predict_core(buf, meta, mu, enabled, n_steps, n_delta, n_tau, n_omega, h,
     hist[head, H_AX] = meas[M_AX]
     hist[head, H_AY] = meas[M_AY]
     hist[head, H_TAU] = meas[M_TAU]
+    hist[head, H_MU] = math.nan  # its rear axle not computed yet (_rear_row)
     head += 1
     if head == cap:
         head = 0
@@ -750,6 +815,7 @@ class Predictor:
         act.delay_fill_py(self._cmd[0], float(delta_cmd))
         act.delay_fill_py(self._cmd[1], float(tau_cmd))
         self._hist[:] = 0.0
+        self._hist[:, H_MU] = math.nan
         self._meta[:] = 0
         self._obs[:] = 0.0
         self.horizon[:] = 0.0

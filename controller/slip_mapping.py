@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 from numba import njit
 
-from driftgate.vehicle.tire import mf_fx_fy
+from driftgate.vehicle.tire import N_FKC, fx_fy_at, fx_fy_coeffs, mf_fx_fy
 
 GAMMA_EPS = 1e-6
 
@@ -85,6 +86,18 @@ KAPPA_MAX = 1.5
 
 
 @njit(cache=True)
+def _rear_wheel(vx, r, t_rear, v_low, side):
+    """(v_x, the slip's denominator) of rear wheel `side` (0: left, 1: right) at the axle's v_x."""
+    vxi = vx - r * (0.5 * t_rear if side == 0 else -0.5 * t_rear)
+    return vxi, max(abs(vxi), v_low)
+
+
+@njit(cache=True)
+def _wheel_kappa(omega, vxi, den, R):
+    return min(max((R * omega - vxi) / den, -KAPPA_MAX), KAPPA_MAX)
+
+
+@njit(cache=True)
 def _rear_axle_forces(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
     """(F_x, F_y, M_x) of the locked rear axle's two MF tyres at wheel speed omega (body axes), and
     the yaw moment of their longitudinal forces about the CG, M_x = (t_r / 2) (F_x,rr - F_x,rl)."""
@@ -94,11 +107,9 @@ def _rear_axle_forces(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_l
     fy = 0.0
     mz = 0.0
     for side in range(2):
-        vxi = vx - r * (0.5 * t_rear if side == 0 else -0.5 * t_rear)
-        den = max(abs(vxi), v_low)
-        kap = min(max((R * omega - vxi) / den, -KAPPA_MAX), KAPPA_MAX)
+        vxi, den = _rear_wheel(vx, r, t_rear, v_low, side)
         alpha = math.atan(-vy / den)
-        f1, f2 = mf_fx_fy(tp, fz_rl if side == 0 else fz_rr, kap, alpha, 0.0, mu)
+        f1, f2 = mf_fx_fy(tp, fz_rl if side == 0 else fz_rr, _wheel_kappa(omega, vxi, den, R), alpha, 0.0, mu)
         fx += f1
         fy += f2
         mz += (-0.5 * t_rear if side == 0 else 0.5 * t_rear) * f1
@@ -122,39 +133,118 @@ def rear_force_and_moment(omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu,
     return math.hypot(fx, fy), mz
 
 
+# The rear axle at one state (V, beta, r, the loads, the friction) for a sweep over its speed (the
+# drift step's thrust-angle range, kappa_min limit, slip-mapping root and feed-forward: ~10
+# evaluations at the predicted state each period): `rear_axle_at` keeps what the wheel speed does not
+# change (the wheels' speeds over the ground, their slip angles and their tyres' `fx_fy_coeffs`), and
+# every `axle_*` evaluation at a wheel speed is then bit for bit the state-argument function's
+# (`_rear_axle_forces`, `rear_force_angle`) for 10 instead of 19 transcendental functions a wheel.
+RA_VX = 0  # the axle's V cos(beta)
+RA_R = 1  # yaw rate
+RA_TR = 2  # rear track
+RA_RW = 3  # wheel radius
+RA_VLOW = 4  # the slip's low-speed floor
+RA_W0 = 5  # rear left wheel, then rear right: N_RAW values each
+RAW_VX = 0  # its centre's longitudinal speed
+RAW_DEN = 1  # its slip's denominator
+RAW_TC = 2  # its tyre's coefficients at its load and slip angle (tire.fx_fy_coeffs)
+N_RAW = RAW_TC + N_FKC
+N_RA = RA_W0 + 2 * N_RAW
+
+
 @njit(cache=True)
-def omega_range_mf(V, beta, R, t_rear, r, v_low):
-    """Wheel speeds from free rolling (kappa = 0 at the slower wheel) to KAPPA_MAX."""
+def rear_axle_at(V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low, ra):
+    """The rear axle at a state into ra (N_RA) for the `axle_*` evaluations."""
     vx = V * math.cos(beta)
+    vy = V * math.sin(beta) - b * r
+    ra[RA_VX] = vx
+    ra[RA_R] = r
+    ra[RA_TR] = t_rear
+    ra[RA_RW] = R
+    ra[RA_VLOW] = v_low
+    for side in range(2):
+        o = RA_W0 + side * N_RAW
+        vxi, den = _rear_wheel(vx, r, t_rear, v_low, side)
+        ra[o + RAW_VX] = vxi
+        ra[o + RAW_DEN] = den
+        fx_fy_coeffs(tp, fz_rl if side == 0 else fz_rr, math.atan(-vy / den), 0.0, mu, ra, o + RAW_TC)
+
+
+def rear_axle(V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low) -> np.ndarray:
+    """`rear_axle_at` into a new array (tests, analysis; not for hot paths)."""
+    ra = np.empty(N_RA)
+    rear_axle_at(float(V), float(beta), float(r), float(b), float(t_rear), float(R), float(fz_rl), float(fz_rr),
+                 tp, float(mu), float(v_low), ra)
+    return ra
+
+
+@njit(cache=True)
+def axle_forces(omega, ra, tp):
+    """`_rear_axle_forces` at wheel speed omega on the axle `rear_axle_at` wrote into ra."""
+    t_rear = ra[RA_TR]
+    R = ra[RA_RW]
+    fx = 0.0
+    fy = 0.0
+    mz = 0.0
+    for side in range(2):
+        o = RA_W0 + side * N_RAW
+        f1, f2 = fx_fy_at(tp, ra, o + RAW_TC, _wheel_kappa(omega, ra[o + RAW_VX], ra[o + RAW_DEN], R))
+        fx += f1
+        fy += f2
+        mz += (-0.5 * t_rear if side == 0 else 0.5 * t_rear) * f1
+    return fx, fy, mz
+
+
+@njit(cache=True)
+def axle_force_angle(omega, ra, tp):
+    """`rear_force_angle` at wheel speed omega on the axle in ra."""
+    fx, fy, _ = axle_forces(omega, ra, tp)
+    return math.atan2(fy, fx), math.hypot(fx, fy)
+
+
+@njit(cache=True)
+def _omega_range(vx, R, t_rear, r, v_low):
     lo = max(vx - 0.5 * t_rear * abs(r), 0.0) / R
     hi = (vx + 0.5 * t_rear * abs(r)) * (1.0 + KAPPA_MAX) / R + KAPPA_MAX * v_low / R
     return lo, hi
 
 
 @njit(cache=True)
-def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low, w_guess=-1.0, dw=0.0):
-    """Rear-axle speed whose MF force direction is gamma_des. The angle falls
-    monotonically with wheel speed on the driving branch, so the root is bracketed by
-    the free-rolling and the KAPPA_MAX speeds; the Illinois variant of regula falsi
+def omega_range_mf(V, beta, R, t_rear, r, v_low):
+    """Wheel speeds from free rolling (kappa = 0 at the slower wheel) to KAPPA_MAX."""
+    return _omega_range(V * math.cos(beta), R, t_rear, r, v_low)
+
+
+@njit(cache=True)
+def axle_omega_range(ra):
+    """`omega_range_mf` of the axle in ra."""
+    return _omega_range(ra[RA_VX], ra[RA_RW], ra[RA_TR], ra[RA_R], ra[RA_VLOW])
+
+
+@njit(cache=True)
+def omega_des_mf(gamma_des, ra, tp, w_guess=-1.0, dw=0.0):
+    """Rear-axle speed whose MF force direction is gamma_des, on the axle `rear_axle_at` wrote into
+    ra. The angle falls monotonically with wheel speed on the driving branch, so the root is
+    bracketed by the free-rolling and the KAPPA_MAX speeds; the Illinois variant of regula falsi
     converges superlinearly (typically 5-7 evaluations) and never leaves the bracket.
 
     w_guess, dw > 0: the root is first looked for in [w_guess - dw, w_guess + dw] (within the
     range; the previous period's answer, a drift's wheel speed moves little in 10 ms): where that
     bracket holds it, the same root to the same tolerance in fewer evaluations (the figure-eight's drift:
     a median 6 a call, 10 from the whole range); where it does not, the whole range as without a guess."""
-    lo, hi = omega_range_mf(V, beta, R, t_rear, r, v_low)
+    lo, hi = axle_omega_range(ra)
     if dw > 0.0 and lo < w_guess < hi:
         a = max(w_guess - dw, lo)
         c = min(w_guess + dw, hi)
-        g_a, _ = rear_force_angle(a, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
-        g_c, _ = rear_force_angle(c, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+        g_a, _ = axle_force_angle(a, ra, tp)
+        g_c, _ = axle_force_angle(c, ra, tp)
         sgn = 1.0 if g_a >= g_c else -1.0
         f_a = sgn * (g_a - gamma_des)
         f_c = sgn * (g_c - gamma_des)
         if f_a > 0.0 > f_c:
-            return _illinois(gamma_des, sgn, a, c, f_a, f_c, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
-    g_lo, _ = rear_force_angle(lo, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
-    g_hi, _ = rear_force_angle(hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+            return _illinois(gamma_des, sgn, a, c, f_a, f_c, ra, tp)
+    g_lo, _ = axle_force_angle(lo, ra, tp)
+    g_hi, _ = axle_force_angle(hi, ra, tp)
     # orientation: for a CCW drift gamma > 0 and it decreases with omega; CW mirrored
     sgn = 1.0 if g_lo >= g_hi else -1.0
     f_lo = sgn * (g_lo - gamma_des)
@@ -163,17 +253,17 @@ def omega_des_mf(gamma_des, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_lo
         return lo
     if f_hi >= 0.0:
         return hi
-    return _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+    return _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, ra, tp)
 
 
 @njit(cache=True)
-def _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
+def _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, ra, tp):
     """`omega_des_mf`'s root in the bracket [lo, hi] (f_lo > 0 > f_hi, f = sgn (gamma - gamma_des))."""
     side = 0
     w = 0.5 * (lo + hi)
     for _ in range(60):
         w = hi - f_hi * (hi - lo) / (f_hi - f_lo)
-        g, _ = rear_force_angle(w, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+        g, _ = axle_force_angle(w, ra, tp)
         f = sgn * (g - gamma_des)
         if abs(f) < 1e-9 or hi - lo < 1e-6:
             break
@@ -191,11 +281,12 @@ def _illinois(gamma_des, sgn, lo, hi, f_lo, f_hi, V, beta, r, b, t_rear, R, fz_r
 
 
 @njit(cache=True)
-def gamma_interval_mf(omega, d_omega, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low):
-    """[gamma_lo, gamma_hi] reachable with |omega_des - omega| <= d_omega under the MF map."""
-    lo, hi = omega_range_mf(V, beta, R, t_rear, r, v_low)
+def gamma_interval_mf(omega, d_omega, ra, tp):
+    """[gamma_lo, gamma_hi] reachable with |omega_des - omega| <= d_omega under the MF map (the axle
+    in ra)."""
+    lo, hi = axle_omega_range(ra)
     w1 = min(max(omega - d_omega, lo), hi)
     w2 = min(max(omega + d_omega, lo), hi)
-    g1, _ = rear_force_angle(w1, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
-    g2, _ = rear_force_angle(w2, V, beta, r, b, t_rear, R, fz_rl, fz_rr, tp, mu, v_low)
+    g1, _ = axle_force_angle(w1, ra, tp)
+    g2, _ = axle_force_angle(w2, ra, tp)
     return min(g1, g2), max(g1, g2)

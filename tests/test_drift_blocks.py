@@ -361,25 +361,26 @@ def test_brake_hand_values():
 
 
 def test_mf_slip_mapping_inverts_the_rear_force_direction(world):
-    from driftgate.controller.slip_mapping import gamma_interval_mf, omega_des_mf, rear_force_angle
+    from driftgate.controller.slip_mapping import gamma_interval_mf, omega_des_mf, rear_axle, rear_force_angle
 
     vp, cp, tp, eq = world
     V, beta, r = eq.speed_mps, eq.beta_rad, eq.yaw_rate_radps
     b, t, R = vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m, vp.wheels.wheel_radius_m
     for fzl, fzr in ((5000.0, 5000.0), (3000.0, 7000.0)):
+        ra = rear_axle(V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
         for gamma in (0.5, 0.8, 1.1):
-            w = omega_des_mf(gamma, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
+            w = omega_des_mf(gamma, ra, tp)
             g, mag = rear_force_angle(w, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
             assert g == pytest.approx(gamma, abs=1e-7)
             assert mag > 0.5 * (fzl + fzr)  # a saturated (sliding) rear axle
         # the angle falls with wheel speed, so the Delta-omega interval is ordered and exact
-        w0 = omega_des_mf(0.8, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
-        lo, hi = gamma_interval_mf(w0, 5.0, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
+        w0 = omega_des_mf(0.8, ra, tp)
+        lo, hi = gamma_interval_mf(w0, 5.0, ra, tp)
         assert lo < 0.8 < hi
         assert rear_force_angle(w0 + 5.0, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)[0] == pytest.approx(lo)
     # at the single-track equilibrium (axle-lumped loads) the mapping gives the equilibrium wheel speed
     fz = 0.5 * eq.fz_rear_n
-    w = omega_des_mf(eq.thrust_angle_rad, V, beta, r, b, 0.0, R, fz, fz, tp, 1.0, 1.0)
+    w = omega_des_mf(eq.thrust_angle_rad, rear_axle(V, beta, r, b, 0.0, R, fz, fz, tp, 1.0, 1.0), tp)
     assert w == pytest.approx(eq.wheel_speed_radps, rel=1e-4)
 
 
@@ -387,23 +388,47 @@ def test_mf_slip_mapping_from_a_guess_finds_the_same_root(world):
     """omega_des_mf with the previous period's answer as a guess: the bracket around it when it holds
     the root, the whole range when it does not (a far guess, one outside the range, a target beyond
     the range's angles): the same wheel speed to the solve's tolerance."""
-    from driftgate.controller.slip_mapping import omega_des_mf, omega_range_mf, rear_force_angle
+    from driftgate.controller.slip_mapping import axle_omega_range, omega_des_mf, omega_range_mf, rear_axle, rear_force_angle
 
     vp, cp, tp, eq = world
     V, beta, r = eq.speed_mps, eq.beta_rad, eq.yaw_rate_radps
     b, t, R = vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m, vp.wheels.wheel_radius_m
     lo, hi = omega_range_mf(V, beta, R, t, r, 1.0)
     for fzl, fzr in ((5000.0, 5000.0), (3000.0, 7000.0)):
+        ra = rear_axle(V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
+        assert axle_omega_range(ra) == (lo, hi)
         for gamma in (0.5, 0.8, 1.1, -0.5, 3.0):
-            w0 = omega_des_mf(gamma, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)
+            w0 = omega_des_mf(gamma, ra, tp)
             for guess in (w0, w0 + 0.4, w0 - 0.9, w0 + 5.0, lo - 1.0, hi + 1.0, -1.0):
-                w = omega_des_mf(gamma, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0, guess, 1.0)
+                w = omega_des_mf(gamma, ra, tp, guess, 1.0)
                 assert w == pytest.approx(w0, abs=2e-6)
                 if lo < w0 < hi:
                     assert rear_force_angle(w, V, beta, r, b, t, R, fzl, fzr, tp, 1.0, 1.0)[0] == pytest.approx(gamma, abs=1e-7)
     # without a guess (dw = 0) the function is the cold solve itself
-    assert omega_des_mf(0.8, V, beta, r, b, t, R, 5000.0, 5000.0, tp, 1.0, 1.0, 30.0, 0.0) == \
-        omega_des_mf(0.8, V, beta, r, b, t, R, 5000.0, 5000.0, tp, 1.0, 1.0)
+    ra = rear_axle(V, beta, r, b, t, R, 5000.0, 5000.0, tp, 1.0, 1.0)
+    assert omega_des_mf(0.8, ra, tp, 30.0, 0.0) == omega_des_mf(0.8, ra, tp)
+
+
+@settings(max_examples=200, deadline=None)
+@given(V=st.floats(0.0, 30.0), beta=st.floats(-1.2, 1.2), r=st.floats(-2.5, 2.5),
+       fzl=st.one_of(st.floats(-100.0, 9000.0), st.sampled_from([0.0])), fzr=st.floats(0.0, 9000.0),
+       mu=st.floats(-0.1, 1.3), omegas=st.lists(st.floats(-5.0, 120.0), min_size=1, max_size=6))
+def test_the_rear_axle_at_a_state_is_the_state_functions_bit_for_bit(world, V, beta, r, fzl, fzr, mu, omegas):
+    """rear_axle_at + axle_forces / axle_force_angle / axle_omega_range (the drift step's sweeps over
+    the wheel speed at the predicted state) give exactly what the state-argument functions give."""
+    from driftgate.controller.slip_mapping import (
+        _rear_axle_forces, axle_force_angle, axle_forces, axle_omega_range, omega_range_mf, rear_axle,
+        rear_force_angle)
+
+    vp, cp, tp, eq = world
+    b, t, R = vp.chassis.cg_to_rear_axle_m, vp.chassis.track_rear_m, vp.wheels.wheel_radius_m
+    ra = rear_axle(V, beta, r, b, t, R, fzl, fzr, tp, mu, 1.0)
+    assert axle_omega_range(ra) == omega_range_mf(V, beta, R, t, r, 1.0)
+    for w in omegas:
+        got = axle_forces(w, ra, tp) + axle_force_angle(w, ra, tp)
+        want = _rear_axle_forces(w, V, beta, r, b, t, R, fzl, fzr, tp, mu, 1.0) + \
+            rear_force_angle(w, V, beta, r, b, t, R, fzl, fzr, tp, mu, 1.0)
+        assert all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(got, want)), (got, want)
 
 
 def test_mf_rear_force_magnitude_at_the_equilibrium_is_the_friction_circle(world):

@@ -428,6 +428,35 @@ def test_extra_latency_shifts_the_history(vp, drift):
 # ---------------------------------------------------------------------------
 # omega pre-predictor
 # ---------------------------------------------------------------------------
+def test_omega_prepredictor_is_heun_over_omega_dot_bit_for_bit(vp, drift):
+    """The pre-predictor's rear axle kept per stored state (_rear_row, _omega_dot_row) is Heun's
+    method over omega_dot at the stored states to the last bit, also when the model's friction
+    changes between calls (every stored row's axle is then computed again for it)."""
+    _, xs = drift
+    pr = P.Predictor(vp)
+    pr.reset(0.1, 400.0)
+    rng = np.random.default_rng(3)
+    stored = []
+    for k, mu in enumerate([1.0] * 6 + [0.8, 0.8, 1.05, 1.0]):
+        m = measured(xs)
+        m.update(r=m["r"] + 0.1 * rng.standard_normal(), beta=m["beta"] + 0.05 * rng.standard_normal(),
+                 V=m["V"] + rng.standard_normal(), omega_meas=m["omega_meas"] + 2.0 * rng.standard_normal(),
+                 tau=400.0 + 100.0 * rng.standard_normal(), ax=rng.standard_normal(), ay=8.0 + rng.standard_normal())
+        stored.append(m)
+        pr.predict(**m, mu=mu)
+        pr.push_command(0.1, 400.0)
+        f = np.zeros(P.N_F)
+        omega = m["omega_meas"]
+        n = pr.n_omega
+        for s in range(n, 0, -1):  # the states stored s and s - 1 calls ago (the oldest while too few)
+            a, b = stored[max(len(stored) - 1 - s, 0)], stored[max(len(stored) - s, 0)]
+            w1 = P.omega_dot(pr.cp, pr.tp, a["r"], a["beta"], a["V"], omega, a["delta"], a["ax"], a["ay"], a["tau"], mu, f)
+            w2 = P.omega_dot(pr.cp, pr.tp, b["r"], b["beta"], b["V"], omega + pr.dt * w1, b["delta"], b["ax"], b["ay"],
+                             b["tau"], mu, f)
+            omega += 0.5 * pr.dt * (w1 + w2)
+        assert pr.omega_present == omega, k
+
+
 def test_omega_prepredictor_on_an_accelerating_wheel(vp, drift):
     """Closed loop with the plant (nominal dead times): a torque step spins the rear wheel up;
     the 30 ms late wheel speed lags by ~2.5 rad/s, omega_present must be much closer."""

@@ -400,6 +400,54 @@ def test_fy_pure_split_in_load_and_slip_is_mf_fy_pure_bit_for_bit(fz, alphas, ga
     assert np.isnan(c[:T.N_FYC]).all() and np.isnan(c[2 * T.N_FYC:]).all()  # nothing outside its slots
 
 
+def _variant(name):
+    """The car's tyre, and variants that take every branch of the combined-slip formula: pure slip
+    only, Fx only, Fy only, a kappa-induced side force (the car's file has RVY6 = 0), no Fy shift,
+    an Fx shift."""
+    tp = _TP_AMG.copy()
+    if name == "pure":
+        tp[T.T_COMBINED] = 0.0
+    elif name == "fx_only":
+        tp[T.T_USE_FY] = 0.0
+    elif name == "fy_only":
+        tp[T.T_USE_FX] = 0.0
+    elif name == "svyk":
+        tp[T.T_RVY1], tp[T.T_RVY4], tp[T.T_RVY5], tp[T.T_RVY6] = 0.05, 10.0, 1.9, 8.0
+    elif name == "no_shifts":
+        tp[T.T_RHY1] = tp[T.T_RHY2] = 0.0
+    elif name == "shift_xa":  # the car's tyre is packed with RHX1 = 0 (symmetrised): the file's value
+        tp[T.T_RHX1] = 0.001683
+    return tp
+
+
+_FK_VARIANTS = {n: _variant(n) for n in ("car", "pure", "fx_only", "fy_only", "svyk", "no_shifts", "shift_xa")}
+
+
+def _same(a, b):
+    return (a == b and math.copysign(1.0, a) == math.copysign(1.0, b)) or (math.isnan(a) and math.isnan(b))
+
+
+@settings(max_examples=400, deadline=None)
+@given(fz=st.one_of(st.floats(-100.0, 12000.0), st.sampled_from([0.0, 1e-12])),
+       alpha=st.one_of(st.floats(-1.6, 1.6), st.sampled_from([0.0, -0.0])),
+       kappas=st.lists(st.one_of(st.floats(-2.0, 2.0), st.sampled_from([0.0, -0.0])), min_size=1, max_size=8),
+       gamma=st.sampled_from([0.0, -0.0, 0.02]), mu=st.one_of(st.floats(-0.1, 1.5), st.sampled_from([0.0, 1e-12])),
+       which=st.sampled_from(sorted(_FK_VARIANTS)))
+def test_fx_fy_split_in_slip_angle_and_slip_ratio_is_mf_fx_fy_bit_for_bit(fz, alpha, kappas, gamma, mu, which):
+    """fx_fy_coeffs + fx_fy_at / fx_at (the rear axle's wheel-speed sweeps: one load and slip angle,
+    many slip ratios) compute exactly mf_fx_fy, the sign of a zero force included, at an offset into
+    a shared array, on every branch of the formula."""
+    tp = _FK_VARIANTS[which]
+    c = np.full(3 * T.N_FKC, np.nan)
+    T.fx_fy_coeffs(tp, fz, alpha, gamma, mu, c, T.N_FKC)
+    for k in kappas:
+        fx, fy = T.fx_fy_at(tp, c, T.N_FKC, k)
+        want_x, want_y = T.mf_fx_fy(tp, fz, k, alpha, gamma, mu)
+        assert _same(fx, want_x) and _same(fy, want_y)
+        assert _same(T.fx_at(tp, c, T.N_FKC, k), want_x)
+    assert np.isnan(c[:T.N_FKC]).all() and np.isnan(c[2 * T.N_FKC:]).all()  # nothing outside its slots
+
+
 def test_load_tire_packs_each_file_once_and_hands_out_copies(tmp_path):
     import msgspec
 

@@ -86,6 +86,10 @@ __all__ = [
     "fy_pure_coeffs",
     "fy_pure_at",
     "N_FYC",
+    "fx_fy_coeffs",
+    "fx_fy_at",
+    "fx_at",
+    "N_FKC",
     "mf_peak_fx",
     "mf_peak_fy",
     "mf_cornering_stiffness",
@@ -504,20 +508,38 @@ def _kya_file(tp, fz, gamma_f):
             * (1.0 - tp[T_PKY3] * abs(gamma_f * tp[T_LGAY])) * tp[T_LKY])
 
 
-@njit(cache=True, fastmath=False)
-def _fx0(tp, fz, dfz, kappa, gamma_f, mu):
-    """Pure longitudinal force Fx0 (file sign = driftgate sign). kappa already clamped."""
-    kx = kappa + (tp[T_PHX1] + tp[T_PHX2] * dfz) * tp[T_LHX]
+@njit(cache=True, fastmath=False, inline="always")
+def _fx0_coeffs(tp, fz, dfz, gamma_f, mu):
+    """The slip-ratio-independent part of `_fx0` at one load: (S_Hx, S_Vx, D_x, C_x, B_x, E_x's
+    load polynomial); C_x and B_x are 0 where D_x < _D_MIN (no grip: Fx0 = S_Vx)."""
+    shx = (tp[T_PHX1] + tp[T_PHX2] * dfz) * tp[T_LHX]
     svx = fz * (tp[T_PVX1] + tp[T_PVX2] * dfz) * tp[T_LVX] * tp[T_LMUX] * mu
     dx = _mux(tp, dfz, gamma_f, mu) * fz
     if dx < _D_MIN:  # no grip (mu ~ 0): avoid B = K / (C D) overflowing
-        return svx
+        return shx, svx, dx, 0.0, 0.0, 0.0
     cx = tp[T_PCX1] * tp[T_LCX]
-    ex = (tp[T_PEX1] + (tp[T_PEX2] + tp[T_PEX3] * dfz) * dfz) * (1.0 - tp[T_PEX4] * _sgn(kx)) * tp[T_LEX]
+    ex_load = tp[T_PEX1] + (tp[T_PEX2] + tp[T_PEX3] * dfz) * dfz
+    bx = _kxk(tp, fz, dfz) / (cx * dx)
+    return shx, svx, dx, cx, bx, ex_load
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _fx0_at(tp, shx, svx, dx, cx, bx, ex_load, kappa):
+    """`_fx0` at slip ratio kappa (already clamped) from its `_fx0_coeffs`."""
+    kx = kappa + shx
+    if dx < _D_MIN:
+        return svx
+    ex = ex_load * (1.0 - tp[T_PEX4] * _sgn(kx)) * tp[T_LEX]
     if ex > 1.0:
         ex = 1.0
-    bx = _kxk(tp, fz, dfz) / (cx * dx)
     return _mf(bx, cx, dx, ex, kx) + svx
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _fx0(tp, fz, dfz, kappa, gamma_f, mu):
+    """Pure longitudinal force Fx0 (file sign = driftgate sign). kappa already clamped."""
+    shx, svx, dx, cx, bx, ex_load = _fx0_coeffs(tp, fz, dfz, gamma_f, mu)
+    return _fx0_at(tp, shx, svx, dx, cx, bx, ex_load, kappa)
 
 
 @njit(cache=True, fastmath=False)
@@ -544,17 +566,27 @@ def _fy0(tp, fz, dfz, alpha_f, gamma_f, mu):
     return _mf(by, cy, dy, ey, ay) + svy, muy
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, inline="always")
+def _exa(tp, dfz):
+    """E_xa of the combined-slip weight of Fx (at most 1)."""
+    exa = tp[T_REX1] + tp[T_REX2] * dfz
+    return 1.0 if exa > 1.0 else exa
+
+
+@njit(cache=True, fastmath=False, inline="always")
 def _gxa(tp, dfz, kappa, alpha_f):
     """Combined-slip weight of Fx: Gxa(alpha, kappa)."""
+    return _gxa_at(tp, _exa(tp, dfz), alpha_f + tp[T_RHX1], kappa)
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _gxa_at(tp, exa, alpha_s, kappa):
+    """`_gxa` from E_xa and the shifted slip angle alpha_s = alpha + S_Hxa."""
     rbx2k = tp[T_RBX2] * kappa
     bxa = tp[T_RBX1] / math.sqrt(1.0 + rbx2k * rbx2k) * tp[T_LXAL]  # cos(atan x) = 1/sqrt(1+x^2)
     cxa = tp[T_RCX1]
-    exa = tp[T_REX1] + tp[T_REX2] * dfz
-    if exa > 1.0:
-        exa = 1.0
     shxa = tp[T_RHX1]
-    x = bxa * (alpha_f + shxa)
+    x = bxa * alpha_s
     g = math.cos(cxa * math.atan(x - exa * (x - math.atan(x))))
     if shxa != 0.0:
         x0 = bxa * shxa
@@ -562,9 +594,10 @@ def _gxa(tp, dfz, kappa, alpha_f):
     return g
 
 
-@njit(cache=True, fastmath=False)
-def _gyk(tp, dfz, kappa, alpha_f):
-    """Combined-slip weight of Fy: Gyk(kappa, alpha)."""
+@njit(cache=True, fastmath=False, inline="always")
+def _gyk_coeffs(tp, dfz, alpha_f):
+    """The slip-ratio-independent part of `_gyk`: (B_yk, E_yk, S_Hyk, the weight's normaliser
+    cos(C_yk atan(...)) at kappa = 0, 1 where S_Hyk = 0)."""
     t = tp[T_RBY2] * (alpha_f - tp[T_RBY3])
     byk = tp[T_RBY1] / math.sqrt(1.0 + t * t) * tp[T_LYKA]
     cyk = tp[T_RCY1]
@@ -572,22 +605,51 @@ def _gyk(tp, dfz, kappa, alpha_f):
     if eyk > 1.0:
         eyk = 1.0
     shyk = tp[T_RHY1] + tp[T_RHY2] * dfz
-    x = byk * (kappa + shyk)
-    g = math.cos(cyk * math.atan(x - eyk * (x - math.atan(x))))
+    g0 = 1.0
     if shyk != 0.0:
         x0 = byk * shyk
-        g /= math.cos(cyk * math.atan(x0 - eyk * (x0 - math.atan(x0))))
+        g0 = math.cos(cyk * math.atan(x0 - eyk * (x0 - math.atan(x0))))
+    return byk, eyk, shyk, g0
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _gyk_at(tp, byk, eyk, shyk, g0, kappa):
+    """`_gyk` at slip ratio kappa from its `_gyk_coeffs`."""
+    x = byk * (kappa + shyk)
+    g = math.cos(tp[T_RCY1] * math.atan(x - eyk * (x - math.atan(x))))
+    if shyk != 0.0:
+        g /= g0
     return g
 
 
-@njit(cache=True, fastmath=False)
-def _svyk(tp, fz, dfz, kappa, alpha_f, gamma_f, muy):
-    """kappa-induced side force SVyk (file sign)."""
+@njit(cache=True, fastmath=False, inline="always")
+def _gyk(tp, dfz, kappa, alpha_f):
+    """Combined-slip weight of Fy: Gyk(kappa, alpha)."""
+    byk, eyk, shyk, g0 = _gyk_coeffs(tp, dfz, alpha_f)
+    return _gyk_at(tp, byk, eyk, shyk, g0, kappa)
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _dvyk(tp, fz, dfz, alpha_f, gamma_f, muy):
+    """D_Vyk of the kappa-induced side force (0 where the file has none: `_svyk_at`)."""
     if tp[T_RVY6] == 0.0 or tp[T_LVYKA] == 0.0:
         return 0.0
     t = tp[T_RVY4] * alpha_f
-    dvyk = muy * fz * (tp[T_RVY1] + tp[T_RVY2] * dfz + tp[T_RVY3] * gamma_f) / math.sqrt(1.0 + t * t)
+    return muy * fz * (tp[T_RVY1] + tp[T_RVY2] * dfz + tp[T_RVY3] * gamma_f) / math.sqrt(1.0 + t * t)
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _svyk_at(tp, dvyk, kappa):
+    """SVyk at slip ratio kappa from its `_dvyk`."""
+    if tp[T_RVY6] == 0.0 or tp[T_LVYKA] == 0.0:
+        return 0.0
     return dvyk * math.sin(tp[T_RVY5] * math.atan(tp[T_RVY6] * kappa)) * tp[T_LVYKA]
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _svyk(tp, fz, dfz, kappa, alpha_f, gamma_f, muy):
+    """kappa-induced side force SVyk (file sign)."""
+    return _svyk_at(tp, _dvyk(tp, fz, dfz, alpha_f, gamma_f, muy), kappa)
 
 
 @njit(cache=True, fastmath=False)
@@ -762,6 +824,101 @@ def fy_pure_at(tp, c, o, alpha):
     ay = a + c[o + FYC_SH1] + c[o + FYC_SH2]
     ey = c[o + FYC_EY_POS] if ay > 0.0 else (c[o + FYC_EY_NEG] if ay < 0.0 else c[o + FYC_EY_ZERO])
     return tp[T_FY_SIGN] * (_mf(c[o + FYC_BY], c[o + FYC_CY], c[o + FYC_DY], ey, ay) + c[o + FYC_SVY])
+
+
+# `mf_fx_fy` at one load and slip angle for many slip ratios (a sweep of the rear axle's speed at one
+# state: the slip mapping's root, the Delta-omega range): what the slip ratio does not change once
+# (`fx_fy_coeffs`: the load's and the slip angle's terms, 8 of the 18 transcendental functions the
+# combined-slip formula evaluates on the car's tyre as packed), then each slip ratio (`fx_fy_at`), the
+# same operations in the same order: bit for bit `mf_fx_fy`
+FKC_MODE = 0  # 0: no load (forces 0), 1: the Magic Formula
+FKC_SHX = 1  # _fx0_coeffs: S_Hx, S_Vx, D_x, C_x, B_x, E_x's load polynomial
+FKC_SVX = 2
+FKC_DX = 3
+FKC_CX = 4
+FKC_BX = 5
+FKC_EX_LOAD = 6
+FKC_EXA = 7  # _gxa: E_xa, the shifted slip angle alpha + S_Hxa
+FKC_ALPHA_S = 8
+FKC_FY0 = 9  # the pure lateral force (file sign)
+FKC_BYK = 10  # _gyk_coeffs: B_yk, E_yk, S_Hyk, the normaliser
+FKC_EYK = 11
+FKC_SHYK = 12
+FKC_GYK0 = 13
+FKC_DVYK = 14  # _dvyk
+N_FKC = 15
+
+
+@njit(cache=True, fastmath=False)
+def fx_fy_coeffs(tp, fz, alpha, gamma, mu, c, o):
+    """The slip-ratio-independent part of `mf_fx_fy(tp, fz, ., alpha, gamma, mu)` into c[o:o + N_FKC]."""
+    c[o + FKC_MODE] = 0.0
+    if fz <= 0.0:
+        return
+    if mu < 0.0:
+        mu = 0.0
+    c[o + FKC_MODE] = 1.0
+    dfz = (fz - tp[T_FZ0P]) * tp[T_INV_FZ0P]
+    a = _clamp(tp[T_ALPHA_SIGN] * alpha, tp[T_ALPMIN], tp[T_ALPMAX])
+    g = _clamp(tp[T_GAMMA_SIGN] * gamma, tp[T_CAMMIN], tp[T_CAMMAX])
+    if tp[T_USE_FX] != 0.0:
+        shx, svx, dx, cx, bx, ex_load = _fx0_coeffs(tp, fz, dfz, g, mu)
+        c[o + FKC_SHX] = shx
+        c[o + FKC_SVX] = svx
+        c[o + FKC_DX] = dx
+        c[o + FKC_CX] = cx
+        c[o + FKC_BX] = bx
+        c[o + FKC_EX_LOAD] = ex_load
+        c[o + FKC_EXA] = _exa(tp, dfz)
+        c[o + FKC_ALPHA_S] = a + tp[T_RHX1]
+    if tp[T_USE_FY] != 0.0:
+        fy0, muy = _fy0(tp, fz, dfz, a, g, mu)
+        byk, eyk, shyk, g0 = _gyk_coeffs(tp, dfz, a)
+        c[o + FKC_FY0] = fy0
+        c[o + FKC_BYK] = byk
+        c[o + FKC_EYK] = eyk
+        c[o + FKC_SHYK] = shyk
+        c[o + FKC_GYK0] = g0
+        c[o + FKC_DVYK] = _dvyk(tp, fz, dfz, a, g, muy)
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _fx_at(tp, c, o, k):
+    fx = 0.0
+    if tp[T_USE_FX] != 0.0:
+        fx = _fx0_at(tp, c[o + FKC_SHX], c[o + FKC_SVX], c[o + FKC_DX], c[o + FKC_CX], c[o + FKC_BX],
+                     c[o + FKC_EX_LOAD], k)
+        if tp[T_COMBINED] != 0.0:
+            fx *= _gxa_at(tp, c[o + FKC_EXA], c[o + FKC_ALPHA_S], k)
+    return fx
+
+
+@njit(cache=True, fastmath=False)
+def fx_at(tp, c, o, kappa):
+    """`fx_fy_at`'s F_x alone (F_x does not depend on F_y): for the wheel's own ODE."""
+    if c[o + FKC_MODE] == 0.0:
+        return 0.0
+    return _fx_at(tp, c, o, _clamp(kappa, tp[T_KPUMIN], tp[T_KPUMAX]))
+
+
+@njit(cache=True, fastmath=False)
+def fx_fy_at(tp, c, o, kappa):
+    """`mf_fx_fy` at slip ratio kappa from the coefficients `fx_fy_coeffs` wrote at c[o:]."""
+    if c[o + FKC_MODE] == 0.0:
+        return 0.0, 0.0
+    k = _clamp(kappa, tp[T_KPUMIN], tp[T_KPUMAX])
+    fy = 0.0
+    combined = tp[T_COMBINED] != 0.0
+    fx = _fx_at(tp, c, o, k)
+    if tp[T_USE_FY] != 0.0:
+        fy0 = c[o + FKC_FY0]
+        if combined:
+            fy = fy0 * _gyk_at(tp, c[o + FKC_BYK], c[o + FKC_EYK], c[o + FKC_SHYK], c[o + FKC_GYK0], k) \
+                + _svyk_at(tp, c[o + FKC_DVYK], k)
+        else:
+            fy = fy0
+        fy *= tp[T_FY_SIGN]
+    return fx, fy
 
 
 @njit(cache=True, fastmath=False)
