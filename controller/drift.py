@@ -79,12 +79,11 @@ T_W_PHI = 25  # the projection's course-rate weight (DriftGains.projection_w_phi
 # brake; the brake control on or off)
 T_ENTRY_FF_GAIN, T_ENTRY_FF_BETA, T_COLLAPSED, T_EDGE, T_K_BRK, T_BRK_SAT, T_BRAKE_ON = range(26, 33)
 N_TAIL = 33
-# tail state: [omega_des_prev valid (0/1), omega_des_prev, omega_des_dot]
-# drift_tail's state: the omega_des filter's; then its scratch, the rear axle at the predicted state
-# (slip_mapping.rear_axle_at)
+# drift_tail's state (st): the omega_des filter's [omega_des_prev valid (0/1), omega_des_prev,
+# omega_des_dot]; then its scratch, the rear axle at the predicted state (slip_mapping.rear_axle_at)
 S_PREV_OK, S_PREV, S_DOT = range(3)
 S_RA0 = 3
-N_TAIL = S_RA0 + N_RA
+N_TAIL_STATE = S_RA0 + N_RA
 OMEGA_DES_BRACKET = 1.0  # [rad/s] half-width of the slip mapping's first bracket around the previous omega_des
 _DRIFTING = frozenset((Mode.DRIFT_ENTRY, Mode.DRIFT, Mode.EXIT))  # the drift modes (the NMI's)
 
@@ -522,7 +521,7 @@ class DriftController:
         self.sol = np.zeros(nmi.O_SIZE)
         self.fz = np.zeros(4)
         self._tail = self._pack_tail()
-        self._tail_state = np.zeros(N_TAIL)
+        self._tail_state = np.zeros(N_TAIL_STATE)
         ig = self.g.ied
         self._head = np.array([ig.k_e, ig.k_edot, ig.k_beta, ig.k_r, ig.cos_dphi_min, ig.v_min_mps, self.g.k_beta_i,
                                self.g.beta_i_limit_radps, 1.0 if self.g.friction.mode == "scale" else 0.0])

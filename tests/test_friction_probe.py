@@ -157,7 +157,7 @@ def test_the_entry_feed_forward_asks_for_the_gripping_tyres_force():
     for ff in (0.0, 0.6):
         pp = ctrl._tail.copy()
         pp[D.T_ENTRY_FF] = ff
-        st = np.zeros(D.N_TAIL)
+        st = np.zeros(D.N_TAIL_STATE)
         out = D.drift_tail(ctrl.ctx, ctrl.tp, ctrl.fz, ctrl.sol, pp, st, ctrl.mu_r, V, 0.0, 0.2, V / R, -0.05, 1 / 22.0,
                            1.0, 0.6, 0.0)
         taus.append(out[0 + 1])

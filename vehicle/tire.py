@@ -508,6 +508,10 @@ def _kya_file(tp, fz, gamma_f):
             * (1.0 - tp[T_PKY3] * abs(gamma_f * tp[T_LGAY])) * tp[T_LKY])
 
 
+# The combined-slip formula's parts below are split in what the slip ratio does not change and what
+# it does (`fx_fy_coeffs` / `fx_fy_at`); inline="always" puts them back together at numba's level,
+# so `mf_fx_fy` compiles to the single function it was: without it the predictor's f_dyn, which
+# calls it four times, ran ~50 % slower (1.60 against 1.04 us an evaluation, one micro-benchmark).
 @njit(cache=True, fastmath=False, inline="always")
 def _fx0_coeffs(tp, fz, dfz, gamma_f, mu):
     """The slip-ratio-independent part of `_fx0` at one load: (S_Hx, S_Vx, D_x, C_x, B_x, E_x's
