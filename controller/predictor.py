@@ -301,23 +301,32 @@ def _clip(v, lo, hi):
     return v
 
 
+@njit(cache=True, inline="always")
+def _wheel_slip_frame(cp, tp, i, vx, vy, r, cd, sd):
+    """(the wheel-frame v_x of wheel i, its slips' denominator, its slip angle) at the body velocity
+    (vx, vy), yaw rate r and the steering's (cd, sd): the steady-state slips' kinematics."""
+    _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, r, cd, sd)
+    den = max(abs(vxw), tp[T_VXLOW])
+    return vxw, den, math.atan(_clip(-vyw / den, -TAN_ALPHA_BOUND, TAN_ALPHA_BOUND))
+
+
+@njit(cache=True, inline="always")
+def _rear_kappa(rw, omega, vxw, den):
+    """A rear wheel's longitudinal slip at the axle speed omega (the slips' bound applied)."""
+    return _clip((rw * omega - vxw) / den, -KAPPA_BOUND, KAPPA_BOUND)
+
+
 @njit(cache=True)
 def _tyre_forces(cp, tp, r, vx, vy, omega, cd, sd, ax, ay, mu, f, first):
     """Steady-state-slip tyre forces of the four wheels into f (F_* layout, loads too) at the body
     velocity (vx, vy) = V (cos beta, sin beta) and the steering's (cd, sd) = (cos delta, sin delta),
     which the caller has computed for its own sums; `first` = 2: the rear wheels only (and all four
     loads), what the wheel's ODE needs (cd, sd are then not used: the rear wheels are not steered)."""
-    vlow = tp[T_VXLOW]
     rw = cp[C_RW]
     wheel_loads(cp, ax, ay, f[F_FZ0:F_FZ0 + 4])
     for i in range(first, 4):
-        _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, r, cd, sd)
-        den = max(abs(vxw), vlow)
-        if i < 2:
-            kap = 0.0
-        else:
-            kap = _clip((rw * omega - vxw) / den, -KAPPA_BOUND, KAPPA_BOUND)
-        alpha = math.atan(_clip(-vyw / den, -TAN_ALPHA_BOUND, TAN_ALPHA_BOUND))
+        vxw, den, alpha = _wheel_slip_frame(cp, tp, i, vx, vy, r, cd, sd)
+        kap = 0.0 if i < 2 else _rear_kappa(rw, omega, vxw, den)
         if i < 2:
             # free rolling front wheel (kappa = 0): the tyre only balances the wheel's rolling
             # resistance torque, F_x = -c_rr F_z (quasi-static limit of the plant's wheel ODE);
@@ -447,12 +456,9 @@ def _rear_row(cp, tp, row, mu, f):
     beta = row[H_BETA]
     vx = V * math.cos(beta)
     vy = V * math.sin(beta)
-    vlow = tp[T_VXLOW]
     wheel_loads(cp, row[H_AX], row[H_AY], f[F_FZ0:F_FZ0 + 4])
     for i in range(2, 4):
-        _, _, vxw, vyw = wheel_kinematics(cp, i, vx, vy, row[H_R], 1.0, 0.0)
-        den = max(abs(vxw), vlow)
-        alpha = math.atan(_clip(-vyw / den, -TAN_ALPHA_BOUND, TAN_ALPHA_BOUND))
+        vxw, den, alpha = _wheel_slip_frame(cp, tp, i, vx, vy, row[H_R], 1.0, 0.0)
         o = H_W0 + (i - 2) * N_HW
         row[o + HW_VX] = vxw
         row[o + HW_DEN] = den
@@ -468,8 +474,7 @@ def _omega_dot_row(cp, tp, row, omega, f):
     rw = cp[C_RW]
     for i in range(2, 4):
         o = H_W0 + (i - 2) * N_HW
-        kap = _clip((rw * omega - row[o + HW_VX]) / row[o + HW_DEN], -KAPPA_BOUND, KAPPA_BOUND)
-        f[F_FX0 + i] = fx_at(tp, row, o + HW_TC, kap)
+        f[F_FX0 + i] = fx_at(tp, row, o + HW_TC, _rear_kappa(rw, omega, row[o + HW_VX], row[o + HW_DEN]))
     f[F_FZ0 + 2] = row[H_FZ_RL]
     f[F_FZ0 + 3] = row[H_FZ_RR]
     return _omega_dot_from_forces(cp, omega, row[H_TAU], f)
