@@ -11,6 +11,7 @@ shared and noisy.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -23,7 +24,10 @@ REPEATS = 5  # replays of the same inputs (the per-step minimum over them)
 GAP_NS = 10_000  # a busy loop's clock reading this much later than the last one: the machine took the core
 
 
+@functools.lru_cache(maxsize=2)
 def _record(max_steps: int):
+    """The figure-eight in lockstep, its controller's inputs recorded (once per process and length:
+    every replay and measurement of a bench run replays the same inputs)."""
     from driftgate.controller.base import make_controller
     from driftgate.simulator.runner import run
     from driftgate.simulator.scenario import load_scenario
@@ -44,14 +48,20 @@ def _record(max_steps: int):
     return sc, world, inputs[: max_steps if max_steps > 0 else None]
 
 
-def _replay(world, inputs, boundary: bool) -> np.ndarray:
-    """One replay of the recorded inputs through a fresh controller: each drift step's time [us]."""
+def _replay(world, inputs, boundary: bool, evict: np.ndarray | None = None, every: int = 0):
+    """One replay of the recorded inputs through a fresh controller: each drift step's time [us].
+    With `evict` (a buffer) and `every` > 0, the buffer is read and written, untimed, before every
+    `every`-th input, and the mask of the drift steps that followed an eviction is returned too."""
     from driftgate.controller.base import make_controller
 
     ctrl = make_controller(world.mission)
     ctrl.reset(*inputs[0])
     times = []
-    for ins, fb in inputs:
+    cold = []
+    for k, (ins, fb) in enumerate(inputs):
+        evicted = evict is not None and every > 0 and k % every == 0
+        if evicted:
+            _touch(evict)
         t0 = time.perf_counter_ns()
         cmd = ctrl.step(ins, fb)
         if boundary and cmd.mode in DRIFT_MODES:
@@ -59,7 +69,20 @@ def _replay(world, inputs, boundary: bool) -> np.ndarray:
         dt = time.perf_counter_ns() - t0
         if cmd.mode in DRIFT_MODES:
             times.append(dt)
-    return np.asarray(times, dtype=float) / 1e3
+            cold.append(evicted)
+    t = np.asarray(times, dtype=float) / 1e3
+    return t if evict is None else (t, np.asarray(cold, dtype=bool))
+
+
+@njit(cache=True)
+def _touch(buf):
+    """Read and write one value per 64-byte line of buf: the caches (and the TLB) then hold buf,
+    not what the step had left there (`cold_cache_timings`)."""
+    s = 0.0
+    for i in range(0, buf.size, 8):
+        s += buf[i]
+        buf[i] = s * 1e-300
+    return s
 
 
 def _stats(a: np.ndarray) -> dict:
@@ -79,9 +102,51 @@ def replay_timings(max_steps: int = 0, boundary: bool = False, repeats: int = 1)
     runs = [_replay(world, inputs, boundary) for _ in range(max(int(repeats), 1))]
     out = _stats(runs[0])
     if len(runs) > 1:
-        out["replays"] = [_stats(a) for a in runs]
-        out["per_step_min"] = _stats(np.min(np.vstack(runs), axis=0))
+        own = np.min(np.vstack(runs), axis=0)
+        out["replays"] = [{**_stats(a), **hit_stats(a, own)} for a in runs]
+        out["per_step_min"] = _stats(own)
     return out
+
+
+def hit_stats(times_us: np.ndarray, own_us: np.ndarray, threshold_us: float = GAP_NS / 1e3) -> dict:
+    """Which steps of one replay the machine slowed: those longer than their own cost (the per-step
+    minimum over the replays) by more than `threshold_us`; their fraction and the median and 90th
+    percentile of their excess [us]. Once the fraction is above 1 %, the replay's p99 is a hit step."""
+    ex = np.asarray(times_us, dtype=float) - np.asarray(own_us, dtype=float)
+    hit = ex[ex > threshold_us]
+    return {
+        "hit_fraction": float(hit.size / ex.size) if ex.size else 0.0,
+        "hit_excess_p50_us": float(np.percentile(hit, 50)) if hit.size else 0.0,
+        "hit_excess_p90_us": float(np.percentile(hit, 90)) if hit.size else 0.0,
+    }
+
+
+def cold_cache_timings(evict_mib: float = 8.0, every: int = 10, max_steps: int = 0, repeats: int = REPEATS) -> dict:
+    """What a cold cache costs the step: `repeats` warm replays alternated with as many in which
+    `evict_mib` MiB were read and written, untimed, before every `every`-th input; each evicted
+    step's minimum over the cold replays against its minimum over the warm ones (both its own cost,
+    the machine's interruptions removed): the excess's p50 and p99 [us]. An interruption of the
+    machine that leaves the caches and the TLB to someone else costs a step this refill beyond the
+    interruption's own time."""
+    sc, world, inputs = _record(max_steps)
+    buf = np.ones(max(int(evict_mib * (1 << 20)) // 8, 8))
+    _touch(buf)
+    warm = []
+    cold = []
+    mask = None
+    for _ in range(max(int(repeats), 1)):
+        warm.append(_replay(world, inputs, False))
+        t, mask = _replay(world, inputs, False, evict=buf, every=every)
+        cold.append(t)
+    own = np.min(np.vstack(warm), axis=0)[mask]
+    ex = np.min(np.vstack(cold), axis=0)[mask] - own
+    return {
+        "evict_mib": float(evict_mib),
+        "steps": int(ex.size),
+        "excess_p50_us": float(np.percentile(ex, 50)) if ex.size else float("nan"),
+        "excess_p99_us": float(np.percentile(ex, 99)) if ex.size else float("nan"),
+        "own_p50_us": float(np.percentile(own, 50)) if ex.size else float("nan"),
+    }
 
 
 def gap_stats(gaps_ns, duration_ns: int) -> dict:
@@ -148,6 +213,7 @@ def bench_controller(baseline_steps: int = 300) -> dict:
     jit = replay_timings(repeats=REPEATS)
     irq = machine_interruptions()
     loop = constant_work_timings(jit["per_step_min"]["p50_us"], jit["steps"])
+    cold = cold_cache_timings()
     jit_b = replay_timings(boundary=True)
     # the baseline records the approach too (Stanley) and times only the drift steps
     base = run_pure_python("driftgate.simulator.bench_controller", f"replay_timings(max_steps={int(baseline_steps) + 1000})",
@@ -160,6 +226,7 @@ def bench_controller(baseline_steps: int = 300) -> dict:
         "speedup_p99": base["p99_us"] / jit["p99_us"],
         "interruptions": irq,
         "constant_work": loop,
+        "cold_cache": cold,
     }
     print("driftgate bench controller: one drift-controller step (figure8 replay, drift modes only)")
     print(f"  {'variant':34s} {'steps':>6s} {'p50 [us]':>10s} {'p99 [us]':>10s} {'max [us]':>10s}")
@@ -172,6 +239,15 @@ def bench_controller(baseline_steps: int = 300) -> dict:
     mn = jit["per_step_min"]
     print(f"  numba, every step's minimum over the {len(runs)} replays (its own cost, the machine's interruptions "
           f"removed): p50 {mn['p50_us']:.1f}, p99 {mn['p99_us']:.1f}, max {mn['max_us']:.1f} us")
+    print(f"  each replay's steps slower than their own cost by over {GAP_NS / 1e3:.0f} us: "
+          + " / ".join(f"{100 * r['hit_fraction']:.1f}" for r in runs) + " %, by a median "
+          + " / ".join(f"{r['hit_excess_p50_us']:.1f}" for r in runs) + " us (p90 "
+          + " / ".join(f"{r['hit_excess_p90_us']:.1f}" for r in runs) + " us): past 1 % of the steps, a replay's p99 "
+          "is one of them")
+    print(f"  the step after {cold['evict_mib']:.0f} MiB of memory was read and written (untimed, before every 10th "
+          f"input; {cold['steps']} steps, each one's minimum over {REPEATS} such replays against its own cost): "
+          f"{cold['excess_p50_us']:+.1f} us p50, {cold['excess_p99_us']:+.1f} us p99: what a cold cache and TLB cost it "
+          "beyond an interruption's own time")
     hit = irq["per_s"] * mn["p50_us"] * 1e-6
     print(f"  this machine's interruptions of a 1 s busy loop, measured after the replays: {irq['per_s']:.0f}/s longer than "
           f"{GAP_NS / 1e3:.0f} us, mean {irq['mean_us']:.1f} us, max {irq['max_us']:.1f} us ({100 * irq['busy_fraction']:.1f} % of "

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from driftgate.simulator.bench import bench_plant
@@ -40,6 +41,43 @@ def test_bench_controller_replays_and_the_per_step_minimum():
     assert {x["steps"] for x in r["replays"]} == {r["per_step_min"]["steps"]} == {r["steps"]}
     for q in ("p50_us", "p99_us", "max_us"):  # a step's minimum is at most what any replay took
         assert 0 < r["per_step_min"][q] <= min(x[q] for x in r["replays"])
+
+
+def test_hit_stats_counts_the_steps_the_machine_slowed():
+    """A replay against its steps' own costs: the steps more than 10 us over theirs are the hit ones
+    (11 us over is hit, 10 us over and faster ones are not), with their excess's median and p90."""
+    from driftgate.simulator.bench_controller import hit_stats
+
+    own = np.full(10, 50.0)
+    t = own + np.array([0.0, 0.5, 10.0, 11.0, 0.0, 30.0, 0.0, 0.0, 90.0, 0.0])
+    r = hit_stats(t, own)
+    assert r["hit_fraction"] == pytest.approx(0.3)
+    assert r["hit_excess_p50_us"] == pytest.approx(30.0)
+    assert r["hit_excess_p90_us"] == pytest.approx(np.percentile([11.0, 30.0, 90.0], 90))
+    assert hit_stats(own, own) == {"hit_fraction": 0.0, "hit_excess_p50_us": 0.0, "hit_excess_p90_us": 0.0}
+    # the replays' own numbers: every replay's hit fraction is a fraction of its steps
+    from driftgate.simulator.bench_controller import replay_timings
+
+    rr = replay_timings(max_steps=1400, repeats=2)
+    for x in rr["replays"]:
+        assert 0.0 <= x["hit_fraction"] <= 1.0 and x["hit_excess_p90_us"] >= x["hit_excess_p50_us"] >= 0.0
+
+
+def test_cold_cache_timings_evicts_before_every_nth_input():
+    """The eviction runs before every 10th input: about a tenth of the drift steps are measured
+    cold, each against its own warm cost (numbers, not a timing assertion)."""
+    from driftgate.simulator import bench_controller as bc
+
+    r = bc.cold_cache_timings(evict_mib=1.0, every=10, max_steps=1400, repeats=2)
+    sc, world, inputs = bc._record(1400)
+    drift = bc.replay_timings(max_steps=1400)["steps"]
+    assert abs(r["steps"] - drift / 10) <= 2 and r["evict_mib"] == 1.0
+    assert np.isfinite(r["excess_p50_us"]) and r["excess_p99_us"] >= r["excess_p50_us"] and r["own_p50_us"] > 0.0
+    buf = np.ones(64)
+    bc._touch(buf)  # one value per 64-byte line (8 float64) read and written, the others untouched
+    assert np.all(buf[::8] < 1e-290) and np.all(np.delete(buf, np.arange(0, 64, 8)) == 1.0)
+    times, cold = bc._replay(world, inputs, False, evict=np.ones(1024), every=10)
+    assert times.shape == cold.shape and 0 < cold.sum() < cold.size
 
 
 def test_machine_interruptions_counts_the_gaps_of_a_busy_loop():
