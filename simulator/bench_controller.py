@@ -6,7 +6,10 @@ then replays them and every `step()` of the drift modes (predictor + IED + NMI w
 tangent space + TSM + wheel-speed loop + brake) is timed with perf_counter_ns.
 The same replay runs in a subprocess with NUMBA_DISABLE_JIT=1 — the same code as
 pure Python — and the ratio is printed. Numbers, not assertions: machines here are
-shared and noisy.
+shared and noisy. What the machine adds is measured beside: every step's minimum over five
+replays (its own cost), the steps of each replay that the machine slowed and by how much, its
+interruptions of a busy loop, a constant-work loop of the step's length, and what a cold cache
+costs the step.
 """
 
 from __future__ import annotations
@@ -142,6 +145,7 @@ def cold_cache_timings(evict_mib: float = 8.0, every: int = 10, max_steps: int =
     ex = np.min(np.vstack(cold), axis=0)[mask] - own
     return {
         "evict_mib": float(evict_mib),
+        "every": int(every),
         "steps": int(ex.size),
         "excess_p50_us": float(np.percentile(ex, 50)) if ex.size else float("nan"),
         "excess_p99_us": float(np.percentile(ex, 99)) if ex.size else float("nan"),
@@ -244,8 +248,8 @@ def bench_controller(baseline_steps: int = 300) -> dict:
           + " / ".join(f"{r['hit_excess_p50_us']:.1f}" for r in runs) + " us (p90 "
           + " / ".join(f"{r['hit_excess_p90_us']:.1f}" for r in runs) + " us): past 1 % of the steps, a replay's p99 "
           "is one of them")
-    print(f"  the step after {cold['evict_mib']:.0f} MiB of memory was read and written (untimed, before every 10th "
-          f"input; {cold['steps']} steps, each one's minimum over {REPEATS} such replays against its own cost): "
+    print(f"  the step after {cold['evict_mib']:.0f} MiB of memory was read and written (untimed, before every "
+          f"{cold['every']}th input; {cold['steps']} steps, each one's minimum over {REPEATS} such replays against its own cost): "
           f"{cold['excess_p50_us']:+.1f} us p50, {cold['excess_p99_us']:+.1f} us p99: what a cold cache and TLB cost it "
           "beyond an interruption's own time")
     hit = irq["per_s"] * mn["p50_us"] * 1e-6
