@@ -105,6 +105,26 @@ def test_bench_latency_flags_one_line_exit_2():
     assert r.returncode == 2 and "--out, --no-realtime only apply to `bench latency`" in r.stderr
 
 
+def test_bench_plant_and_controller_flags_one_line_exit_2():
+    """Each benchmark's own flags: a value out of range or a flag of another benchmark is one line
+    and status 2, before anything runs (an infinite span ended in a traceback; a negative step count ran)."""
+    cases = {
+        ("plant", "--seconds", "inf"): "--seconds inf: expected simulated seconds in (0, 3600]",
+        ("plant", "--seconds", "nan"): "--seconds nan: expected",
+        ("plant", "--baseline-seconds", "0"): "--baseline-seconds 0.0: expected",
+        ("plant", "--baseline-steps", "5"): "--baseline-steps only applies to `bench controller`",
+        ("controller", "--baseline-steps", "-5"): "--baseline-steps -5: expected 1..100000",
+        ("controller", "--baseline-steps", "100001"): "--baseline-steps 100001: expected 1..100000",
+        ("controller", "--seconds", "3"): "--seconds only applies to `bench plant`",
+        ("latency", "--baseline-seconds", "1"): "--baseline-seconds only applies to `bench plant`",
+    }
+    for argv, msg in cases.items():
+        r = subprocess.run([sys.executable, "-m", "driftgate", "bench", *argv], capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 2, (argv, r.stderr)
+        assert len(r.stderr.strip().splitlines()) == 1 and msg in r.stderr, (argv, r.stderr)
+
+
 @pytest.mark.integration
 def test_bench_latency_short_run(tmp_path):
     out = tmp_path / "bench"

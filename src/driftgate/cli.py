@@ -259,14 +259,19 @@ def cmd_sweep(args) -> int:
 _LATENCY_FLAGS = {"duration": "--duration", "out": "--out", "endpoint": "--endpoint", "ncom_port": "--ncom-port",
                   "realtime": "--no-realtime", "baseline": "--baseline", "runs": "--runs",
                   "softirq_priority": "--softirq-priority"}
+# which benchmark each of the other flags belongs to
+_BENCH_FLAGS = {"plant": {"seconds": "--seconds", "baseline_seconds": "--baseline-seconds"},
+                "controller": {"baseline_steps": "--baseline-steps"}, "latency": _LATENCY_FLAGS}
+BENCH_MAX_SECONDS = 3600.0  # bench plant: simulated seconds
+BENCH_MAX_BASELINE_STEPS = 100_000  # bench controller: drift steps replayed as pure Python
 
 
 def cmd_bench(args) -> int:
-    if args.what != "latency":
-        given = [flag for dest, flag in _LATENCY_FLAGS.items() if getattr(args, dest) is not None]
-        if given:
+    for what, flags in _BENCH_FLAGS.items():
+        given = [flag for dest, flag in flags.items() if getattr(args, dest) is not None]
+        if what != args.what and given:
             return _fail(f"bench {args.what}: {', '.join(given)} only appl{'ies' if len(given) == 1 else 'y'} "
-                         "to `bench latency`")
+                         f"to `bench {what}`")
     if args.what == "latency":
         from driftgate.simulator.bench_latency import bench_latency
         from driftgate.simulator.up import link_args_error
@@ -288,15 +293,23 @@ def cmd_bench(args) -> int:
     if args.what == "plant":
         from driftgate.simulator import bench
 
+        seconds = 20.0 if args.seconds is None else args.seconds
+        baseline_seconds = 0.5 if args.baseline_seconds is None else args.baseline_seconds
+        for flag, v in (("--seconds", seconds), ("--baseline-seconds", baseline_seconds)):
+            if not (math.isfinite(v) and 0.0 < v <= BENCH_MAX_SECONDS):
+                return _fail(f"bench plant: {flag} {v}: expected simulated seconds in (0, {BENCH_MAX_SECONDS:.0f}]")
         try:
-            bench.bench_plant(seconds=args.seconds, baseline_seconds=args.baseline_seconds)
+            bench.bench_plant(seconds=seconds, baseline_seconds=baseline_seconds)
         except ValueError as exc:
             return _fail(str(exc))
         return 0
     if args.what == "controller":
         from driftgate.simulator.bench_controller import bench_controller
 
-        bench_controller(baseline_steps=args.baseline_steps)
+        steps = 300 if args.baseline_steps is None else args.baseline_steps
+        if not 1 <= steps <= BENCH_MAX_BASELINE_STEPS:
+            return _fail(f"bench controller: --baseline-steps {steps}: expected 1..{BENCH_MAX_BASELINE_STEPS}")
+        bench_controller(baseline_steps=steps)
         return 0
     return _fail(f"bench: unknown target {args.what!r} (choose: plant, controller, latency)")
 
@@ -449,9 +462,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("bench", help="benchmarks (ratios against a baseline run in the same process)")
     sp.add_argument("what", choices=["plant", "controller", "latency"])
-    sp.add_argument("--seconds", type=float, default=20.0, help="simulated seconds for the plant (default 20)")
-    sp.add_argument("--baseline-seconds", type=float, default=0.5, help="simulated seconds for the solve_ivp baseline")
-    sp.add_argument("--baseline-steps", type=int, default=300, help="controller: drift steps replayed with numba disabled")
+    sp.add_argument("--seconds", type=float, default=None, help="plant: simulated seconds (default 20)")
+    sp.add_argument("--baseline-seconds", type=float, default=None,
+                    help="plant: simulated seconds for the solve_ivp baseline (default 0.5)")
+    sp.add_argument("--baseline-steps", type=int, default=None,
+                    help="controller: drift steps replayed with numba disabled (default 300)")
     sp.add_argument("--duration", type=float, default=None,
                     help="latency: seconds measured after the gateway is ACTIVE (default 60)")
     sp.add_argument("--out", default=None, help="latency: output folder for latency.json, configs, logs "
