@@ -316,7 +316,7 @@ def main(args, probe=None) -> int:
         _log.error_line("up: latency probes need --clock wall")
         return EXIT_USAGE
     err = link_args_error(args.endpoint, args.ncom_port)
-    if err is None and args.duration < 0:
+    if err is None and not (math.isfinite(args.duration) and args.duration >= 0):
         err = f"--duration {args.duration}: expected seconds >= 0"
     if err is not None:
         _log.error_line(f"up: {err}")

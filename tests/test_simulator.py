@@ -152,7 +152,11 @@ def _cli(*args, timeout=600):
 def test_cli_wrong_input_exits_2_with_one_line():
     for args, needle in [(["sim", "--set", "foo.bar=1"], "foo.bar"), (["sim", "--set", "plant.mu=abc"], "plant.mu"),
                          (["sim", "--scenario", "nowhere"], "nowhere"), (["bogus"], "bogus"),
-                         (["sweep", "--grid", "plant.mu=a,b"], "plant.mu")]:
+                         (["sweep", "--grid", "plant.mu=a,b"], "plant.mu"),
+                         # a duration that is not a number of seconds (nan ran the whole drive)
+                         (["up", "--sim", "--duration", "nan"], "--duration nan"),
+                         (["up", "--sim", "--duration", "inf"], "--duration inf"),
+                         (["record", "--out", "unused", "--duration", "nan"], "--duration nan")]:
         p = _cli(*args)
         assert p.returncode == 2, (args, p.stderr)
         lines = [ln for ln in p.stderr.splitlines() if ln.strip()]

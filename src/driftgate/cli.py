@@ -181,7 +181,7 @@ def cmd_record(args) -> int:
     except zs.ConfigError as exc:
         print(f"driftgate: error: record: {exc}", file=sys.stderr)
         return 2
-    if args.duration < 0:
+    if not (math.isfinite(args.duration) and args.duration >= 0):
         print(f"driftgate: error: record: --duration {args.duration}: expected seconds >= 0", file=sys.stderr)
         return 2
     return run(args.out, args.endpoint, vehicle=args.vehicle, secrets=args.secrets,
