@@ -75,6 +75,7 @@ WHEEL_X_M = (1.55, -1.50)
 WHEEL_Y_M = 0.83
 WHEEL_SIZE_M = (0.72, 0.30)
 VELOCITY_ARROW_S = 0.5  # the course arrow is V * this long [m] (beyond the predicted car)
+NOTE_Y = 0.25  # the tangent space's note (log_note), scaled units
 STATUS_PERIOD_S = 0.5  # the text panels are redrawn at most this often (and at every change of state)
 
 _COL_TRACK = (150, 150, 150)
@@ -427,8 +428,9 @@ class RerunBridge:
                      static=True)
 
     def log_note(self, text: str = "shown in the drift modes (entry, drift, exit)") -> None:
-        """The tangent space's note while it has nothing to show."""
-        self._log(bp.TS_NOTE, rr.Points2D([[0.0, 0.55]], labels=[text], radii=rr.Radius.ui_points(0.1),
+        """The tangent space's note while it has nothing to show: between the r_dot axis and the phi_dot
+        tick 0.4 (at 0.5 scaled), where its label covers no tick label (at 0.55 it hid the 0.4)."""
+        self._log(bp.TS_NOTE, rr.Points2D([[0.0, NOTE_Y]], labels=[text], radii=rr.Radius.ui_points(0.1),
                                           colors=[(170, 170, 170)], show_labels=True))
 
     def _set_time(self, t_s: float) -> None:
