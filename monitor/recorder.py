@@ -45,6 +45,7 @@ NCOM_FILE = "ncom.bin"
 SUMMARY_FILE = "recording.json"
 QUEUE_SIZE = 200_000  # ~1 min of the car's traffic
 FLUSH_PERIOD_S = 1.0
+RX_CHANNEL = 50_000  # samples Zenoh's receive thread may hold for the reader (~25 s of the car's traffic)
 _NCOM_HEADER = struct.Struct("<QH")
 
 
@@ -252,6 +253,19 @@ def drain(received, quiet_s: float = DRAIN_QUIET_S, max_s: float = DRAIN_MAX_S) 
             return n - n0
 
 
+def pump_samples(rx, rec: Recorder) -> int:
+    """Move the samples Zenoh's receive thread put into its channel `rx` (a FifoChannel's handler)
+    to the recorder, in order, until the channel is closed and empty. Returns how many."""
+    n = 0
+    while True:
+        try:
+            s = rx.recv()  # waits without the GIL
+        except Exception:  # the channel closed (the subscriber undeclared, the session closed) and empty
+            return n
+        rec.on_sample(str(s.key_expr), s.payload.to_bytes())
+        n += 1
+
+
 def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets: str = "",
         allow_non_loopback: bool = False, duration_s: float = 0.0, say=None) -> int:
     """What `driftgate record` runs: until SIGTERM / Ctrl-C (or `duration_s`); exit status."""
@@ -273,14 +287,24 @@ def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets
     except zs.JoinError as exc:
         say(str(exc))
         return 1
-    # Zenoh's receive thread must get the GIL at once from the writer thread (Python's default
-    # switch interval, 5 ms, held it long enough for the router to drop samples to this client)
+    # Zenoh's receive thread never waits for the GIL: it puts each sample into a channel of Zenoh's
+    # own (RX_CHANNEL samples) and a Python thread moves them to the writer's queue. With a Python
+    # callback, the receive thread waited for the GIL held by the writer thread (Python's default
+    # switch interval, 5 ms, was long enough for the router to drop samples to this client; at
+    # 0.5 ms the receive thread once still read nothing for ~1.4 s in a full-suite run, the likeliest
+    # reason a GIL holder the scheduler had preempted, and the router dropped 177 periods of every
+    # key). The shorter switch interval stays: the channel's reader gets the GIL sooner.
     import sys
+
+    import zenoh
 
     sys.setswitchinterval(0.0005)
     rec = Recorder(out, vehicle)
+    pump = None
     try:
-        session.declare_subscriber(keys.wildcard(vehicle), lambda s: rec.on_sample(str(s.key_expr), s.payload.to_bytes()))
+        sub = session.declare_subscriber(keys.wildcard(vehicle), zenoh.handlers.FifoChannel(RX_CHANNEL))
+        pump = threading.Thread(target=pump_samples, args=(sub.handler, rec), name="recorder-rx", daemon=True)
+        pump.start()
         say(f"recording {keys.wildcard(vehicle)} from {endpoint} into {rec.dir}")
         t_end = time.monotonic() + duration_s if duration_s > 0 else None
         while not stop.wait(0.2):
@@ -288,7 +312,9 @@ def run(out: str, endpoint: str, *, vehicle: str = keys.DEFAULT_VEHICLE, secrets
                 break
         drain(lambda: rec.received)
     finally:
-        session.close()
+        session.close()  # closes the channel: the reader takes what is still in it, then ends
+        if pump is not None:
+            pump.join(timeout=10.0)
         summary = rec.close()
     total = sum(summary["messages"].values())
     say(f"wrote {total} messages on {len(summary['messages'])} keys ({summary['dropped']} dropped, "

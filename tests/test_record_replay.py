@@ -285,6 +285,34 @@ def test_recorder_drains_what_is_in_flight_before_it_closes():
     assert 0.3 <= _time.monotonic() - t0 < 4.0  # ended by max_s although the bus never fell silent
 
 
+def test_the_recorders_reader_moves_every_sample_in_order_until_the_channel_closes(tmp_path):
+    """Zenoh's receive thread puts samples into a channel of its own; the reader (pump_samples) hands
+    each to the recorder in order, and ends when the channel is closed and empty (Zenoh's handler
+    raises then), so `run` can join it before the recording is closed."""
+    from types import SimpleNamespace
+
+    from driftgate.bus import keys
+    from driftgate.bus import messages as m
+    from driftgate.monitor.recorder import Recorder, pump_samples
+
+    class Channel:
+        def __init__(self, samples):
+            self.samples = list(samples)
+
+        def recv(self):
+            if not self.samples:
+                raise RuntimeError("channel is empty and closed")
+            return self.samples.pop(0)
+
+    key = keys.key(keys.DEFAULT_VEHICLE, "gateway/status")
+    payloads = [m.encode(m.GatewayStatus(t_ns=i, seq=i)) for i in range(1, 6)]
+    samples = [SimpleNamespace(key_expr=key, payload=SimpleNamespace(to_bytes=lambda p=p: p)) for p in payloads]
+    rec = Recorder(tmp_path / "rec")
+    assert pump_samples(Channel(samples), rec) == 5
+    summary = rec.close()
+    assert rec.received == 5 and summary["messages"] == {"gateway/status": 5} and not summary["missed"]
+
+
 def test_a_cut_recording_replays_to_where_every_periodic_stream_still_runs(tmp_path):
     """A recorder killed between a command's frames and the command itself: the replay ends at the
     last instant every 100 Hz stream reached (a complete recording: at its last message)."""
