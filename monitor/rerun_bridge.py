@@ -75,6 +75,7 @@ WHEEL_X_M = (1.55, -1.50)
 WHEEL_Y_M = 0.83
 WHEEL_SIZE_M = (0.72, 0.30)
 VELOCITY_ARROW_S = 0.5  # the course arrow is V * this long [m] (beyond the predicted car)
+TICK_LABEL_Y = -0.09  # the tangent space's r_dot tick labels, just below its axis (scaled units)
 NOTE_Y = 0.25  # the tangent space's note (log_note), scaled units
 STATUS_PERIOD_S = 0.5  # the text panels are redrawn at most this often (and at every change of state)
 
@@ -413,7 +414,7 @@ class RerunBridge:
         for v in (-6.0, -4.0, -2.0, 2.0, 4.0, 6.0):  # r_dot [rad/s^2]
             x = v / sx
             lines.append([[x, -0.03], [x, 0.03]])
-            pts.append([x, -0.09])
+            pts.append([x, TICK_LABEL_Y])
             labels.append(f"{v:g}")
         for v in (-0.8, -0.4, 0.4, 0.8):  # phi_dot [rad/s]
             y = v / sy

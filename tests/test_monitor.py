@@ -362,12 +362,10 @@ def test_the_tangent_space_note_covers_no_tick_label():
     """Outside the drift modes the tangent space shows a one-line note centred on its phi_dot axis:
     it lies between the r_dot axis's tick labels (just below the axis) and the first phi_dot tick
     label (0.4 rad/s), a label's height (~0.1 scaled) clear of both."""
-    from driftgate.monitor.rerun_bridge import NOTE_Y
+    from driftgate.monitor.rerun_bridge import NOTE_Y, TICK_LABEL_Y
 
-    sy = bp.TS_SCALE[1]
-    r_tick_labels_y = -0.09
-    first_phi_tick_y = 0.4 / sy
-    assert NOTE_Y - r_tick_labels_y >= 0.2 and first_phi_tick_y - NOTE_Y >= 0.2
+    first_phi_tick_y = 0.4 / bp.TS_SCALE[1]
+    assert NOTE_Y - TICK_LABEL_Y >= 0.2 and first_phi_tick_y - NOTE_Y >= 0.2
 
 
 def test_blueprint_status_tab():

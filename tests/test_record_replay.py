@@ -293,7 +293,7 @@ def test_the_recorders_reader_moves_every_sample_in_order_until_the_channel_clos
 
     from driftgate.bus import keys
     from driftgate.bus import messages as m
-    from driftgate.monitor.recorder import Recorder, pump_samples
+    from driftgate.monitor.recorder import MCAP_FILE, Recorder, pump_samples, read_mcap
 
     class Channel:
         def __init__(self, samples):
@@ -311,6 +311,7 @@ def test_the_recorders_reader_moves_every_sample_in_order_until_the_channel_clos
     assert pump_samples(Channel(samples), rec) == 5
     summary = rec.close()
     assert rec.received == 5 and summary["messages"] == {"gateway/status": 5} and not summary["missed"]
+    assert [data for *_, data in read_mcap(tmp_path / "rec" / MCAP_FILE)] == payloads  # in order
 
 
 def test_a_cut_recording_replays_to_where_every_periodic_stream_still_runs(tmp_path):
